@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Installs what triscan needs on Debian/Ubuntu: the system libraries Open3D loads and a
+# virtual environment (.venv) with triscan and its test tools. Safe to run again.
+set -euo pipefail
+cd "$(dirname "$0")"
+
+PY=${PYTHON:-python3}
+if ! "$PY" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; then
+    echo "install.sh: triscan needs Python 3.11 or newer; '$PY' is $("$PY" --version 2>&1)" >&2
+    exit 1
+fi
+
+# System libraries: libusb, EGL and GL are loaded by Open3D even when it renders nothing;
+# libgomp is its OpenMP runtime.
+need=(libusb-1.0-0 libegl1 libgl1 libgomp1)
+"$PY" -c 'import ensurepip' 2>/dev/null || need+=(python3-venv)
+missing=()
+for p in "${need[@]}"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+    echo "install.sh: installing system packages: ${missing[*]}" >&2
+    SUDO=""
+    [ "$(id -u)" -eq 0 ] || SUDO=sudo
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
+
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+.venv/bin/python -m pip install -q --upgrade pip
+.venv/bin/python -m pip install -q -e '.[test]'
+echo "install.sh: ready (.venv/bin/triscan)" >&2

@@ -1,0 +1,565 @@
+"""Laser stripe extraction: one sub-pixel stripe point per image row.
+
+The scanner's laser plane contains (roughly) the vertical rotation axis, so in
+the image the stripe runs from top to bottom and crosses every row at most once
+(a second crossing is a reflection).  Everything here is a pure function of
+the frames: arrays in, arrays out.
+
+Conventions
+-----------
+* Frames are ``uint8`` (or ``uint16``) arrays, ``(H, W, 3)`` BGR or ``(H, W)``
+  grayscale, as OpenCV delivers them.
+* Pixels follow OpenCV: pixel centres at integer coordinates, ``u`` = column,
+  ``v`` = row.
+* Intensities ("levels") are 8-bit levels.  ``uint16`` frames are scaled by
+  ``255 / 65535`` before any threshold is applied, which is the same as
+  multiplying every threshold by 257; reported peaks stay in 8-bit levels.
+
+Method of :func:`extract_line`
+------------------------------
+1. ``D = clip(weights . (on - off), 0)``: the laser-on minus laser-off
+   difference, channels combined with ``LineParams.channel_weights``, float32.
+2. A small Gaussian blur along the rows (``smooth_sigma``) gives a copy ``S``
+   used only to *find* the peak and judge reflections; it is robust to single
+   noisy pixels.
+3. Per row: ``j = argmax(S)``, then only a few columns around ``j`` are read
+   from the unblurred ``D``: contrast test, half-maximum crossings (width test),
+   and a reflection test (the row maximum of ``S`` outside the main peak).
+4. Sub-pixel centre: weighted least-squares parabola through ``log D`` in
+   ``j ± max(window, ceil(FWHM))`` (a Gaussian fit; exact, hence unbiased, for
+   a Gaussian sampled at pixel centres), with weights ``D**2`` because
+   ``var(log D) ~ noise**2 / D**2``.  Rows whose laser-on pixels are saturated
+   use the midpoint of the two half-maximum crossings instead (the log of a
+   flat top is no parabola).  A centre outside the fit window or outside the
+   half-maximum crossings is a failed fit and the row is dropped.
+
+No step loops over rows in Python.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "LaserLine",
+    "LineParams",
+    "extract_line",
+    "extract_line_baseline",
+]
+
+# 65535 / 255: a uint16 level per 8-bit level.
+_U16_PER_U8 = 257.0
+
+
+@dataclass(frozen=True, eq=False)
+class LaserLine:
+    """Stripe points found in one frame, one per image row at most.
+
+    Attributes
+    ----------
+    rows : (M,) int64 array
+        Image rows ``v`` that have a valid stripe point, increasing.
+    cols : (M,) float64 array
+        Sub-pixel column ``u`` of the stripe centre in each of those rows,
+        pixels (OpenCV convention, pixel centres at integers).
+    peak : (M,) float64 array
+        Peak contrast of the stripe, 8-bit levels (of the weighted on - off
+        difference for :func:`extract_line`, of the raw channel for
+        :func:`extract_line_baseline`).
+    width : (M,) float64 array
+        Apparent width, pixels: full width at half maximum for
+        :func:`extract_line`, number of pixels above threshold for the baseline.
+    """
+
+    rows: np.ndarray
+    cols: np.ndarray
+    peak: np.ndarray
+    width: np.ndarray
+
+    def __post_init__(self) -> None:
+        rows = np.asarray(self.rows, dtype=np.int64)
+        if rows.ndim != 1:
+            raise ValueError(f"LaserLine.rows must be 1-D, got shape {rows.shape}")
+        object.__setattr__(self, "rows", rows)
+        for name in ("cols", "peak", "width"):
+            arr = np.asarray(getattr(self, name), dtype=np.float64)
+            if arr.shape != rows.shape:
+                raise ValueError(
+                    f"LaserLine.{name} must have shape {rows.shape} like rows, got {arr.shape}"
+                )
+            object.__setattr__(self, name, arr)
+
+    @property
+    def pixels(self) -> np.ndarray:
+        """(M, 2) float64 array of stripe points ``(u, v)`` = (column, row), pixels."""
+        return np.stack([self.cols, self.rows.astype(np.float64)], axis=1)
+
+    def __len__(self) -> int:
+        return int(self.rows.shape[0])
+
+
+@dataclass(frozen=True)
+class LineParams:
+    """Tuning of :func:`extract_line`.
+
+    Attributes
+    ----------
+    min_contrast : float
+        Smallest accepted peak of the weighted on - off difference, 8-bit
+        levels (uint16 frames are scaled to 8-bit levels first).
+    window : int
+        Half-width, pixels, of the sub-pixel fit: ``2 * window + 1`` samples
+        around the peak pixel (more for wide stripes, see ``adaptive_window``).
+        At least 1.
+    max_width : float
+        Rows whose stripe is wider than this (full width at half maximum,
+        pixels) are rejected: diffuse reflections and blooming.
+    secondary_ratio : float
+        A row is rejected as ambiguous when, at more than the exclusion
+        distance from the main peak, the smoothed difference rises above
+        ``secondary_ratio`` times the main peak (usually a reflection).  In
+        ``(0, 1]``; 1 disables the test.
+    channel_weights : tuple of 3 float
+        Weights of the B, G, R channel differences (ignored for grayscale
+        frames).  The default suits a red laser.  Negative weights are allowed
+        (e.g. ``(-0.5, -0.5, 1)`` to suppress white light); at least one must be
+        positive.
+    smooth_sigma : float
+        Sigma, pixels, of the Gaussian blur along rows used to find the peak
+        and to judge reflections (not for the fit).  0 disables it.
+    min_separation : float
+        Least exclusion distance, pixels, for the reflection test; the
+        distance actually used is ``max(min_separation, FWHM)`` of the row.
+    saturation_level : float or None
+        Raw laser-on level (in the frame's own units) at or above which a pixel
+        counts as saturated; ``None`` means the dtype's maximum (255 or 65535).
+        Use e.g. 4095 for 12-bit data in uint16 frames.
+    adaptive_window : bool
+        Grow the fit half-width of a row to ``ceil(FWHM)`` when that exceeds
+        ``window`` (capped at ``max_width / 2 + 1``).  With a fixed ±3 window a
+        sigma = 3 px stripe is fitted on its top only, which costs ~40 % more
+        noise; ``False`` keeps ``window`` exactly.
+    fit_floor : float
+        Samples below this fraction of the peak are left out of the fit, in
+        ``[0, 0.5)``.
+    """
+
+    min_contrast: float = 12.0
+    window: int = 3
+    max_width: float = 20.0
+    secondary_ratio: float = 0.6
+    channel_weights: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    smooth_sigma: float = 1.0
+    min_separation: float = 5.0
+    saturation_level: float | None = None
+    adaptive_window: bool = True
+    fit_floor: float = 0.1
+
+    def __post_init__(self) -> None:
+        def finite(name: str, value: object) -> float:
+            try:
+                f = float(value)  # type: ignore[arg-type]
+            except (TypeError, ValueError):
+                raise ValueError(f"LineParams.{name} must be a number, got {value!r}") from None
+            if not math.isfinite(f):
+                raise ValueError(f"LineParams.{name} must be finite, got {value!r}")
+            return f
+
+        if finite("min_contrast", self.min_contrast) < 0:
+            raise ValueError(f"LineParams.min_contrast must be >= 0, got {self.min_contrast}")
+        if isinstance(self.window, bool) or not isinstance(self.window, int | np.integer):
+            raise ValueError(f"LineParams.window must be an int, got {self.window!r}")
+        if self.window < 1:
+            raise ValueError(f"LineParams.window must be >= 1, got {self.window}")
+        if finite("max_width", self.max_width) <= 0:
+            raise ValueError(f"LineParams.max_width must be > 0, got {self.max_width}")
+        if not 0.0 < finite("secondary_ratio", self.secondary_ratio) <= 1.0:
+            raise ValueError(
+                f"LineParams.secondary_ratio must be in (0, 1], got {self.secondary_ratio}"
+            )
+        weights = tuple(self.channel_weights)
+        if len(weights) != 3:
+            raise ValueError(
+                f"LineParams.channel_weights must be 3 numbers (B, G, R), got {weights!r}"
+            )
+        weights = tuple(finite("channel_weights", w) for w in weights)
+        if max(weights) <= 0:
+            raise ValueError(f"LineParams.channel_weights needs a positive weight, got {weights!r}")
+        object.__setattr__(self, "channel_weights", weights)
+        if finite("smooth_sigma", self.smooth_sigma) < 0:
+            raise ValueError(f"LineParams.smooth_sigma must be >= 0, got {self.smooth_sigma}")
+        if finite("min_separation", self.min_separation) < 0:
+            raise ValueError(f"LineParams.min_separation must be >= 0, got {self.min_separation}")
+        if not 0.0 <= finite("fit_floor", self.fit_floor) < 0.5:
+            raise ValueError(f"LineParams.fit_floor must be in [0, 0.5), got {self.fit_floor}")
+        if not isinstance(self.adaptive_window, bool | np.bool_):
+            raise ValueError(
+                f"LineParams.adaptive_window must be a bool, got {self.adaptive_window!r}"
+            )
+        if self.saturation_level is not None and (
+            finite("saturation_level", self.saturation_level) <= 0
+        ):
+            raise ValueError(
+                f"LineParams.saturation_level must be > 0 or None, got {self.saturation_level}"
+            )
+
+
+_DEFAULT_PARAMS = LineParams()
+
+
+def _check_frame(frame: np.ndarray, name: str) -> np.ndarray:
+    if not isinstance(frame, np.ndarray):
+        raise ValueError(f"{name} frame must be a numpy array, got {type(frame).__name__}")
+    if frame.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"{name} frame must be uint8 or uint16, got {frame.dtype}")
+    if not (frame.ndim == 2 or (frame.ndim == 3 and frame.shape[2] == 3)):
+        raise ValueError(f"{name} frame must have shape (H, W) or (H, W, 3), got {frame.shape}")
+    if frame.shape[0] < 1 or frame.shape[1] < 1:
+        raise ValueError(f"{name} frame is empty: shape {frame.shape}")
+    return frame
+
+
+def _check_roi(
+    roi: tuple[int, int, int, int] | None, width: int, height: int
+) -> tuple[int, int, int, int]:
+    if roi is None:
+        return 0, 0, width, height
+    try:
+        x0, y0, x1, y1 = (int(v) for v in roi)
+    except (TypeError, ValueError):
+        raise ValueError(f"roi must be (x0, y0, x1, y1) integers, got {roi!r}") from None
+    if not (0 <= x0 < x1 <= width and 0 <= y0 < y1 <= height):
+        raise ValueError(
+            f"roi {(x0, y0, x1, y1)} must satisfy 0 <= x0 < x1 <= {width} and "
+            f"0 <= y0 < y1 <= {height} (frame is {width}x{height})"
+        )
+    return x0, y0, x1, y1
+
+
+def _empty_line() -> LaserLine:
+    z = np.zeros(0)
+    return LaserLine(np.zeros(0, np.int64), z, z, z)
+
+
+def _difference(
+    on: np.ndarray, off: np.ndarray | None, weights: tuple[float, float, float]
+) -> np.ndarray:
+    """Weighted, clipped on - off difference, (h, w) C-contiguous float32, 8-bit levels."""
+    scale = 1.0 / _U16_PER_U8 if on.dtype == np.uint16 else 1.0
+    if on.ndim == 2:
+        channels = [(None, scale)]
+    else:
+        channels = [(c, w * scale) for c, w in enumerate(weights) if w != 0.0]
+
+    if len(channels) == 1:
+        c, w = channels[0]
+        a = on if c is None else cv2.extractChannel(on, c)
+        if off is None:
+            d = a.astype(np.float32)
+        else:
+            b = off if c is None else cv2.extractChannel(off, c)
+            # Signed difference straight into float32: no uint8 wrap-around, one pass.
+            d = cv2.subtract(a, b, dtype=cv2.CV_32F)
+        if w != 1.0:
+            d *= np.float32(w)
+    else:
+        m = np.array([[weights[0], weights[1], weights[2]]], np.float32) * np.float32(scale)
+        src = np.ascontiguousarray(on)
+        if off is None:
+            src = src.astype(np.float32)
+        else:
+            src = cv2.subtract(src, np.ascontiguousarray(off), dtype=cv2.CV_32F)
+        d = cv2.transform(src, m)
+    d = np.ascontiguousarray(d, dtype=np.float32).reshape(on.shape[:2])
+    np.maximum(d, 0.0, out=d)
+    return d
+
+
+def _smooth_rows(d: np.ndarray, sigma: float) -> np.ndarray:
+    if sigma <= 0.0:
+        return d.copy()
+    radius = max(1, math.ceil(3.0 * sigma))
+    kx = cv2.getGaussianKernel(2 * radius + 1, sigma, cv2.CV_32F)
+    ky = np.ones((1, 1), np.float32)
+    return cv2.sepFilter2D(d, cv2.CV_32F, kx, ky, borderType=cv2.BORDER_REPLICATE)
+
+
+def _saturated(
+    on: np.ndarray,
+    r: np.ndarray,
+    c: np.ndarray,
+    weights: tuple[float, float, float],
+    level: float,
+) -> np.ndarray:
+    """True where a positively weighted channel of ``on`` at (r, c) is at ``level``."""
+    if on.ndim == 2:
+        return on[r, c] >= level
+    sat = np.zeros(np.broadcast_shapes(r.shape, c.shape), bool)
+    for ch, w in enumerate(weights):
+        if w > 0.0:
+            sat |= on[r, c, ch] >= level
+    return sat
+
+
+def _log_parabola_offset(v: np.ndarray, usable: np.ndarray, half: int) -> np.ndarray:
+    """Sub-pixel offset of a Gaussian peak from weighted LSQ on log-intensities.
+
+    Parameters
+    ----------
+    v : (n, 2 * half + 1) float64 array
+        Difference samples (levels) at offsets ``-half .. half`` from the peak pixel.
+    usable : (n, 2 * half + 1) bool array
+        Samples allowed in the fit (positive, inside the image, not saturated).
+    half : int
+        The fit half-width.
+
+    Returns
+    -------
+    (n,) float64 array
+        Offset ``-b / 2c`` of the parabola's vertex, pixels; NaN where the fit is
+        singular, not concave or has fewer than 3 samples.
+    """
+    x = np.arange(-half, half + 1, dtype=np.float64)
+    safe = np.where(usable, v, 1.0)
+    y = np.log(safe)
+    # var(log v) ~ sigma_noise**2 / v**2, so weight by v**2: dim tail samples, whose
+    # logarithm noise and background residue dominate, barely count.
+    wt = np.where(usable, safe * safe, 0.0)
+    xp = np.stack([np.ones_like(x), x, x * x, x**3, x**4])  # (5, k)
+    s = wt @ xp.T  # (n, 5): sum w x^k
+    t = (wt * y) @ xp[:3].T  # (n, 3): sum w y x^k
+    s0, s1, s2, s3, s4 = s.T
+    t0, t1, t2 = t.T
+    # Cramer's rule on the 3x3 normal equations [[s0 s1 s2] [s1 s2 s3] [s2 s3 s4]].
+    det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s2 * s3) + s2 * (s1 * s3 - s2 * s2)
+    det_b = s0 * (t1 * s4 - s3 * t2) - t0 * (s1 * s4 - s2 * s3) + s2 * (s1 * t2 - t1 * s2)
+    det_c = s0 * (s2 * t2 - t1 * s3) - s1 * (s1 * t2 - t1 * s2) + t0 * (s1 * s3 - s2 * s2)
+    n_ok = usable.sum(axis=1)
+    scale = s0 * s2 * s4
+    with np.errstate(divide="ignore", invalid="ignore"):
+        good = (n_ok >= 3) & (np.abs(det) > 1e-12 * np.abs(scale)) & (det_c * det < 0)
+        offset = np.where(good, -det_b / (2.0 * np.where(good, det_c, 1.0)), np.nan)
+    return offset
+
+
+def extract_line(
+    on: np.ndarray,
+    off: np.ndarray | None = None,
+    params: LineParams = _DEFAULT_PARAMS,
+    *,
+    roi: tuple[int, int, int, int] | None = None,
+) -> LaserLine:
+    """Find the laser stripe, one sub-pixel point per image row.
+
+    Parameters
+    ----------
+    on : (H, W, 3) or (H, W) uint8 or uint16 array
+        Frame with the laser on, BGR or grayscale.
+    off : array like ``on``, optional
+        Same view with the laser off; subtracting it removes ambient light and
+        texture.  Without it the raw weighted ``on`` image is used.
+    params : LineParams
+        Thresholds and fit settings; thresholds are in 8-bit levels also for
+        uint16 frames (which are scaled by 255/65535, i.e. thresholds x 257).
+    roi : (x0, y0, x1, y1) ints, optional
+        Search only columns ``x0 <= u < x1`` and rows ``y0 <= v < y1``.
+        Returned coordinates are still those of the full frame.
+
+    Returns
+    -------
+    LaserLine
+        Rows with an accepted stripe point.  A row is dropped when its peak is
+        below ``min_contrast``, its FWHM exceeds ``max_width`` or cannot be
+        measured inside the search area, a second peak makes it ambiguous
+        (see ``secondary_ratio``), or the sub-pixel fit fails or puts the centre
+        outside ``± window`` of the peak pixel.
+
+    Raises
+    ------
+    ValueError
+        If a frame is not uint8/uint16 of shape (H, W) or (H, W, 3), ``on`` and
+        ``off`` differ in shape or dtype, or ``roi`` is outside the frame.
+    """
+    _check_frame(on, "on")
+    if off is not None:
+        _check_frame(off, "off")
+        if off.shape != on.shape:
+            raise ValueError(f"on and off frames differ in shape: {on.shape} vs {off.shape}")
+        if off.dtype != on.dtype:
+            raise ValueError(f"on and off frames differ in dtype: {on.dtype} vs {off.dtype}")
+    if not isinstance(params, LineParams):
+        raise ValueError(f"params must be a LineParams, got {type(params).__name__}")
+    x0, y0, x1, y1 = _check_roi(roi, on.shape[1], on.shape[0])
+    on = on[y0:y1, x0:x1]
+    if off is not None:
+        off = off[y0:y1, x0:x1]
+
+    weights = params.channel_weights
+    d = _difference(on, off, weights)
+    s = _smooth_rows(d, params.smooth_sigma)
+    h, w = d.shape
+    r = np.arange(h)
+    j = s.argmax(axis=1)
+    peak_s = s[r, j]
+
+    # Columns around the peak pixel; the width search needs up to max_width/2 + 1 per side.
+    half_w = max(math.ceil(params.max_width / 2.0) + 1, int(params.window))
+    offs = np.arange(-half_w, half_w + 1)
+    cols = j[:, None] + offs
+    inside = (cols >= 0) & (cols < w)
+    cols_c = np.clip(cols, 0, w - 1)
+    # NaN outside the frame: never "below half maximum", so a stripe cut by the edge
+    # has no measurable width and is dropped rather than mis-measured.
+    win = np.where(inside, d[r[:, None], cols_c], np.float32(np.nan)).astype(np.float64)
+
+    k = half_w  # index of the peak pixel in win
+    peak = np.fmax(np.fmax(win[:, k - 1], win[:, k]), win[:, k + 1])
+    half = 0.5 * peak
+
+    # Half-maximum crossings, linearly interpolated, as offsets from j.
+    below = win < half[:, None]
+    right = below[:, k + 1 :]
+    m_r = right.argmax(axis=1)
+    found_r = right[r, m_r]
+    va, vb = win[r, k + m_r], win[r, np.minimum(k + m_r + 1, 2 * k)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_right = m_r + (va - half) / (va - vb)
+    left = below[:, k - 1 :: -1]
+    m_l = left.argmax(axis=1)
+    found_l = left[r, m_l]
+    va, vb = win[r, k - m_l], win[r, np.maximum(k - m_l - 1, 0)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_left = -m_l - (va - half) / (va - vb)
+    found = found_r & found_l
+    x_left = np.where(found, x_left, np.nan)
+    x_right = np.where(found, x_right, np.nan)
+    width = np.where(found, x_right - x_left, np.inf)
+
+    # Fit half-width per row: at least `window`, grown to ±FWHM for wide stripes so
+    # the fit sees the flanks (near the Cramer-Rao bound for sigma up to ~3 px).
+    if params.adaptive_window:
+        grow = np.ceil(np.nan_to_num(width, posinf=0.0))
+        half_fit = np.clip(grow, params.window, half_w).astype(np.int64)
+    else:
+        half_fit = np.full(h, params.window, np.int64)
+    in_fit = np.abs(offs)[None, :] <= half_fit[:, None]
+
+    # Saturated laser-on pixels are excluded from the log fit; a saturated peak uses
+    # the midpoint of the half-maximum crossings (centre of the plateau) instead.
+    level = params.saturation_level
+    if level is None:
+        level = float(np.iinfo(on.dtype).max)
+    sat = _saturated(on, r[:, None], cols_c, weights, level) & inside
+    sat_peak = sat[:, k - 1 : k + 2].any(axis=1)
+
+    # The floor drops dim flank samples: their log is mostly noise and background
+    # residue, and at the far ends of the window they have large leverage.  The
+    # peak's direct neighbours always count, so a very narrow stripe still gets
+    # a 3-point Gaussian fit (a lone hot pixel, with dark neighbours, gets none).
+    # Local pedestal: a constant left under the stripe (ambient change between the
+    # frames, no off frame, background residue) bends log D and biases the fit when
+    # the window is off-centre (~0.05 px for a pedestal of 10 % of the peak).  Take
+    # the lower of the two shoulder levels just outside the half-maximum crossings,
+    # where a Gaussian is below 1 % of its peak; the lower one, so that something
+    # bright on one side cannot eat into the stripe.
+    sh = np.ceil(np.nan_to_num(width, posinf=0.0)).astype(np.int64) + 1
+    sh_cols = j[:, None] + np.stack([-sh - 1, -sh, sh, sh + 1], axis=1)
+    sh_in = (sh_cols >= 0) & (sh_cols < w)
+    sh_val = np.where(sh_in, d[r[:, None], np.clip(sh_cols, 0, w - 1)], 0.0)
+    n_l, n_r = sh_in[:, :2].sum(axis=1), sh_in[:, 2:].sum(axis=1)
+    ped_l = np.where(n_l > 0, sh_val[:, :2].sum(axis=1) / np.maximum(n_l, 1), np.inf)
+    ped_r = np.where(n_r > 0, sh_val[:, 2:].sum(axis=1) / np.maximum(n_r, 1), np.inf)
+    pedestal = np.minimum(np.minimum(ped_l, ped_r), 0.5 * peak)
+    pedestal = np.where(np.isfinite(pedestal), pedestal, 0.0)
+    lifted = np.nan_to_num(win) - pedestal[:, None]
+
+    bright = (lifted > params.fit_floor * peak[:, None]) | (np.abs(offs) <= 1)[None, :]
+    usable = in_fit & inside & ~sat & bright & (lifted > 0.0)
+    offset = _log_parabola_offset(lifted, usable, half_w)
+    mid = 0.5 * (x_left + x_right)
+    offset = np.where(sat_peak, mid, offset)
+    # Sanity clamp: a symmetric stripe's centre lies between its half-maximum
+    # crossings and inside the fit window; anything else is a failed fit.
+    with np.errstate(invalid="ignore"):
+        fit_ok = (
+            np.isfinite(offset)
+            & (np.abs(offset) <= half_fit)
+            & (offset >= x_left)
+            & (offset <= x_right)
+        )
+
+    # Reflection test: blank the main peak's neighbourhood in s (our own scratch
+    # copy) and look at what is left of the row.
+    excl = np.minimum(np.maximum(params.min_separation, np.nan_to_num(width, posinf=0.0)), half_w)
+    zoffs = np.where(np.abs(offs)[None, :] <= excl[:, None], offs[None, :], 0)
+    s[r[:, None], np.clip(j[:, None] + zoffs, 0, w - 1)] = 0.0
+    secondary = s.max(axis=1)
+
+    ok = (
+        (peak >= params.min_contrast)
+        & (width <= params.max_width)
+        & (secondary <= params.secondary_ratio * peak_s)
+        & fit_ok
+    )
+    return LaserLine(
+        rows=r[ok] + y0,
+        cols=j[ok] + offset[ok] + x0,
+        peak=peak[ok],
+        width=width[ok],
+    )
+
+
+def extract_line_baseline(on: np.ndarray, threshold: float = 50.0, channel: int = 2) -> LaserLine:
+    """Plain Horus-style extraction, for comparison in benchmarks.
+
+    Thresholds the raw laser-on image (no laser-off subtraction) and takes the
+    intensity-weighted centre of mass of the pixels above the threshold in each
+    row.
+
+    Parameters
+    ----------
+    on : (H, W, 3) or (H, W) uint8 or uint16 array
+        Frame with the laser on.
+    threshold : float
+        Pixels at or below this level (8-bit levels; x 257 for uint16) are ignored.
+    channel : int
+        Channel of a 3-channel frame to use (2 = red in BGR); ignored for grayscale.
+
+    Returns
+    -------
+    LaserLine
+        Rows with at least one pixel above threshold; ``peak`` is the row's
+        maximum level (8-bit levels), ``width`` the count of pixels above threshold.
+
+    Raises
+    ------
+    ValueError
+        If the frame has the wrong shape or dtype, or ``channel`` is not 0, 1 or 2.
+    """
+    _check_frame(on, "on")
+    if on.ndim == 3:
+        if channel not in (0, 1, 2):
+            raise ValueError(f"channel must be 0, 1 or 2, got {channel!r}")
+        img = cv2.extractChannel(on, channel)
+    else:
+        img = on
+    scale = 1.0 / _U16_PER_U8 if on.dtype == np.uint16 else 1.0
+    a = img.astype(np.float32)
+    if scale != 1.0:
+        a *= np.float32(scale)
+    # THRESH_TOZERO keeps a pixel only if a > threshold.
+    cv2.threshold(a, float(threshold), 0.0, cv2.THRESH_TOZERO, dst=a)
+    mass = a.sum(axis=1, dtype=np.float64)
+    moment = a @ np.arange(a.shape[1], dtype=np.float32)
+    ok = mass > 0
+    rows = np.flatnonzero(ok)
+    return LaserLine(
+        rows=rows,
+        cols=moment[ok] / mass[ok],
+        peak=a[ok].max(axis=1),
+        width=np.count_nonzero(a[ok], axis=1),
+    )

@@ -1,0 +1,276 @@
+"""The laser-turntable scan loop.
+
+For each step: move the table (and read back where it really is), capture a
+laser-off frame, then one frame per laser with only that laser on; extract
+the stripe, triangulate it against that laser's plane, turn it into the object
+frame by the table angle and take its colour from the laser-off frame.  Only
+points are kept, never images, so memory does not grow with the frame count.
+
+Every way out of the loop (done, Ctrl-C, a device error) switches the lasers
+off and returns the points captured so far.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calibration.file import Calibration, LaserCalibration
+from scanner.camera import Camera, Frame
+from scanner.cloud import PointCloud
+from scanner.controller import Controller
+from scanner.errors import CalibrationError, DeviceError, InputError
+from scanner.geometry import rotation_z
+from scanner.laser import LineParams, extract_line
+from scanner.triangulate import camera_to_object, sample_bilinear, triangulate_laser
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ScanResult", "ScanSettings", "process_laser_frame", "run_scan"]
+
+
+@dataclass(frozen=True)
+class ScanSettings:
+    """What to scan and how.
+
+    Parameters
+    ----------
+    steps : int
+        Table positions over a full turn (360 / steps degrees apart).
+    lasers : tuple of str
+        Names (from the calibration) of the lasers to use, in capture order.
+    line : LineParams
+        Stripe extraction parameters.
+    start_deg : float
+        Table angle of the first step, degrees.
+    min_z_mm : float
+        Points lower than this above the table top are dropped (the table itself).
+    max_radius_mm : float
+        Points farther than this from the axis are dropped (off the table).
+    max_height_mm : float
+        Points higher than this above the table are dropped.
+    capture_timeout_s : float
+        Deadline for each frame.
+    """
+
+    steps: int = 200
+    lasers: tuple[str, ...] = ("left", "right")
+    line: LineParams = field(default_factory=LineParams)
+    start_deg: float = 0.0
+    min_z_mm: float = 0.5
+    max_radius_mm: float = 100.0
+    max_height_mm: float = 300.0
+    capture_timeout_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise InputError(f"steps must be at least 1, got {self.steps}")
+        if not self.lasers:
+            raise InputError("at least one laser must be chosen")
+        if len(set(self.lasers)) != len(self.lasers):
+            raise InputError(f"laser listed twice in {','.join(self.lasers)}")
+
+
+@dataclass
+class ScanResult:
+    """Points and figures of a scan, complete or not.
+
+    Attributes
+    ----------
+    cloud : PointCloud
+        Object-frame points (mm) with colours, viewpoints, laser and step.
+    steps_done, steps_total : int
+        Completed steps and requested steps.
+    stopped_by : str or None
+        Why the scan ended early (one line), or None if it completed.
+    seconds : dict of str to float
+        Wall time spent moving, capturing and processing.
+    """
+
+    cloud: PointCloud
+    steps_done: int
+    steps_total: int
+    stopped_by: str | None = None
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def complete(self) -> bool:
+        """True when every step was scanned."""
+        return self.stopped_by is None and self.steps_done == self.steps_total
+
+
+def process_laser_frame(
+    on: np.ndarray,
+    off: np.ndarray,
+    calibration: Calibration,
+    laser: LaserCalibration,
+    angle_deg: float,
+    settings: ScanSettings,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Turn one laser-on / laser-off frame pair into object-frame points.
+
+    Parameters
+    ----------
+    on, off : (H, W, 3) uint8 arrays
+        BGR frames with the laser on and all lasers off, same table angle.
+    calibration : Calibration
+        Camera, turntable pose and laser planes.
+    laser : LaserCalibration
+        The laser that was on.
+    angle_deg : float
+        Table angle of the frames, degrees.
+    settings : ScanSettings
+        Extraction parameters and the working volume.
+
+    Returns
+    -------
+    points : (N, 3) float64 array
+        Object-frame points, millimetres.
+    colors : (N, 3) uint8 array
+        RGB colour of each point from the laser-off frame.
+    """
+    line = extract_line(on, off, settings.line)
+    if len(line) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    pixels = line.pixels
+    cam_pts = triangulate_laser(pixels, calibration.camera, laser.plane)
+    obj = camera_to_object(cam_pts, calibration.table_to_camera, angle_deg)
+    radius = np.hypot(obj[:, 0], obj[:, 1])
+    keep = (
+        np.isfinite(obj).all(axis=1)
+        & (obj[:, 2] >= settings.min_z_mm)
+        & (obj[:, 2] <= settings.max_height_mm)
+        & (radius <= settings.max_radius_mm)
+    )
+    bgr = sample_bilinear(off, pixels[keep])
+    colors = np.clip(np.rint(bgr[:, ::-1]), 0, 255).astype(np.uint8)
+    return obj[keep], colors
+
+
+def run_scan(
+    controller: Controller,
+    camera: Camera,
+    calibration: Calibration,
+    settings: ScanSettings,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+    frame_hook: Callable[[int, float, Frame, list[tuple[LaserCalibration, Frame]]], None]
+    | None = None,
+) -> ScanResult:
+    """Scan a full turn.
+
+    Parameters
+    ----------
+    controller : Controller
+        The turntable and laser board.
+    camera : Camera
+        The camera; its frame size must match the calibration.
+    calibration : Calibration
+        Camera, turntable pose, laser planes.
+    settings : ScanSettings
+        Steps, lasers, extraction, working volume.
+    progress : callable or None
+        Called as ``progress(steps_done, steps_total)`` after each step.
+    frame_hook : callable or None
+        Called as ``frame_hook(step, angle_deg, off_frame, [(laser, on_frame), ...])``
+        with each step's frames before they are dropped (saving raw frames, benchmarks).
+
+    Returns
+    -------
+    ScanResult
+        Always returned, also when a device fails or the user presses Ctrl-C:
+        ``stopped_by`` then says why and the cloud holds every completed step.
+
+    Raises
+    ------
+    CalibrationError
+        If the calibration does not fit the camera or lacks a chosen laser
+        (checked before anything moves).
+    """
+    if tuple(camera.size) != calibration.camera.size:
+        raise CalibrationError(
+            f"calibration is for a {calibration.camera.width}x{calibration.camera.height} image "
+            f"but camera {camera.name} delivers {camera.size[0]}x{camera.size[1]}"
+        )
+    lasers = [calibration.laser(name) for name in settings.lasers]
+    parts: list[PointCloud] = []
+    seconds = {"move": 0.0, "capture": 0.0, "process": 0.0}
+    done = 0
+    stopped_by: str | None = None
+    centre = calibration.camera_center_table
+    try:
+        controller.lasers_off()
+        for step in range(settings.steps):
+            t0 = time.perf_counter()
+            angle = controller.move_to(settings.start_deg + step * 360.0 / settings.steps)
+            t1 = time.perf_counter()
+            # Frames exposed before the table stopped may show it moving: never use them.
+            off = camera.capture(timeout=settings.capture_timeout_s, not_before=time.monotonic())
+            frames = []
+            for las in lasers:
+                controller.set_laser(las.output, True)
+                switched = time.monotonic()
+                try:
+                    frames.append(camera.capture(timeout=settings.capture_timeout_s,
+                                                 not_before=switched))
+                finally:
+                    controller.set_laser(las.output, False)
+            t2 = time.perf_counter()
+            if frame_hook is not None:
+                frame_hook(step, angle, off, list(zip(lasers, frames, strict=True)))
+            for las, on in zip(lasers, frames, strict=True):
+                pts, cols = process_laser_frame(on.image, off.image, calibration, las, angle,
+                                                settings)
+                # The camera centre as seen from the object at this angle orients normals later.
+                view = np.tile(rotation_z(-angle) @ centre, (len(pts), 1))
+                parts.append(PointCloud(
+                    points=pts, colors=cols, normals=None, viewpoints=view,
+                    laser=np.full(len(pts), las.output, np.int8),
+                    step=np.full(len(pts), step, np.int32),
+                ))
+            t3 = time.perf_counter()
+            seconds["move"] += t1 - t0
+            seconds["capture"] += t2 - t1
+            seconds["process"] += t3 - t2
+            done = step + 1
+            if progress is not None:
+                progress(done, settings.steps)
+    except KeyboardInterrupt:
+        stopped_by = f"interrupted by the user at step {done + 1} of {settings.steps}"
+    except DeviceError as exc:
+        stopped_by = f"{exc} (at step {done + 1} of {settings.steps})"
+    finally:
+        controller.lasers_off(quiet=True)
+    if stopped_by:
+        log.warning("scan stopped: %s", stopped_by)
+    cloud = PointCloud.concatenate(parts) if parts else _empty_cloud()
+    return ScanResult(cloud, done, settings.steps, stopped_by, seconds)
+
+
+def _empty_cloud() -> PointCloud:
+    return PointCloud(
+        points=np.zeros((0, 3)), colors=np.zeros((0, 3), np.uint8), normals=None,
+        viewpoints=np.zeros((0, 3)), laser=np.zeros(0, np.int8), step=np.zeros(0, np.int32),
+    )
+
+
+def laser_names(text: str, available: Sequence[str]) -> tuple[str, ...]:
+    """Parse ``--lasers left,right`` against the calibration's laser names.
+
+    Raises
+    ------
+    InputError
+        Naming an unknown laser.
+    """
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    for n in names:
+        if n not in available:
+            raise InputError(f"unknown laser {n!r} in --lasers (calibration has: "
+                             f"{', '.join(available)})")
+    if not names:
+        raise InputError("--lasers names no laser")
+    return names

@@ -1,0 +1,82 @@
+"""A simulated camera that reads its sibling devices' state.
+
+At each capture it asks the virtual firmware where the table is and which
+lasers are on at the moment of exposure, and renders that.  Fault-injection
+knobs reproduce what real webcams do: latency (frames that show the world as
+it was a moment ago), dropped frames, a disconnect after N frames.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from scanner.camera import Camera
+from scanner.errors import CameraError
+from sim.firmware import VirtualFirmware
+from sim.render import Renderer
+
+__all__ = ["SimCamera"]
+
+
+class SimCamera(Camera):
+    """Camera backend rendering the simulated scene.
+
+    Parameters
+    ----------
+    renderer : Renderer
+        Renders the scene at a table angle with lasers on or off.
+    firmware : VirtualFirmware
+        The virtual board whose table angle and laser outputs the frames show.
+    latency_s : float
+        Age of the scene a frame shows when it is delivered (a webcam's pipeline
+        delay); frame timestamps are the true exposure time.
+    drop_every : int or None
+        Every n-th frame never arrives (the capture times out).
+    disconnect_after : int or None
+        After this many frames the camera is gone (``CameraError``).
+    """
+
+    def __init__(
+        self,
+        renderer: Renderer,
+        firmware: VirtualFirmware,
+        *,
+        latency_s: float = 0.0,
+        drop_every: int | None = None,
+        disconnect_after: int | None = None,
+    ) -> None:
+        super().__init__("sim", renderer.rig.camera.size)
+        self.renderer = renderer
+        self.firmware = firmware
+        self.latency_s = latency_s
+        self.drop_every = drop_every
+        self.disconnect_after = disconnect_after
+        self.frames_rendered = 0
+        self.render_seconds = 0.0
+        self._attempts = 0
+
+    def _capture(self, timeout: float, not_before: float | None) -> tuple[np.ndarray, float]:
+        self._attempts += 1
+        if self.disconnect_after is not None and self.frames_rendered >= self.disconnect_after:
+            raise CameraError(f"camera {self.name} disconnected")
+        if self.drop_every and self._attempts % self.drop_every == 0:
+            time.sleep(timeout)
+            raise CameraError(f"camera {self.name} delivered no frame within {timeout:.1f} s")
+        now = time.monotonic()
+        if not_before is not None and now - self.latency_s < not_before:
+            # Wait for the pipeline to catch up rather than render frames that would be dropped.
+            wait = not_before + self.latency_s - now
+            if wait > timeout:
+                time.sleep(timeout)
+                raise CameraError(f"camera {self.name} delivered no fresh frame in {timeout:.1f} s")
+            time.sleep(wait)
+            now = time.monotonic()
+        stamp = now - self.latency_s
+        state = self.firmware.state_at(stamp)
+        t0 = time.perf_counter()
+        image = self.renderer.render(state.angle_deg, state.lasers)
+        self.render_seconds += time.perf_counter() - t0
+        self.frames_rendered += 1
+        return image, stamp

@@ -1,0 +1,253 @@
+"""Ray-cast rendering of the simulated scanner (Open3D ``RaycastingScene``, CPU).
+
+The table and object stay fixed in the object frame; a table angle is applied
+by rotating the camera rays and the lasers the other way, so the scene is
+built once.  Geometry (one ray per pixel centre) is cached per angle, so the
+laser-off frame and each laser frame at one step share a single cast.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from scanner.geometry import rotation_z
+from sim.objects import SimObject, albedo
+from sim.rig import Rig
+
+__all__ = ["Renderer"]
+
+_LUT_LEVELS = 16384
+
+
+@dataclass
+class _Geometry:
+    angle: float
+    pixel: np.ndarray  # (M,) flat indices of pixels whose ray hit something
+    points: np.ndarray  # (M, 3) hit points, turntable (world) frame at this angle, mm
+    normals: np.ndarray  # (M, 3) unit normals facing the camera, world frame
+    albedo: np.ndarray  # (M, 3) linear RGB
+    base: np.ndarray  # (M, 3) linear radiance under ambient and room light
+
+
+class Renderer:
+    """Renders the camera's view of the rig at a table angle with lasers on or off.
+
+    Parameters
+    ----------
+    rig : Rig
+        Camera, lasers, optics, table.
+    obj : SimObject
+        The object on the table (turntable frame at angle 0).
+    seed : int
+        Seed of the camera noise.
+    """
+
+    def __init__(self, rig: Rig, obj: SimObject, *, seed: int = 0) -> None:
+        self.rig = rig
+        self.obj = obj
+        self._rng = np.random.default_rng(seed)
+        w, h = rig.camera.size
+        self._shape = (h, w)
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        rays_cam = rig.camera.pixel_to_ray(np.stack([u.ravel(), v.ravel()], axis=1))
+        cam_to_table = rig.table_to_camera.inverse()
+        self._dirs = cam_to_table.apply_vectors(rays_cam).astype(np.float32)
+        self._eye = cam_to_table.translation.astype(np.float32)
+        table = o3d.geometry.TriangleMesh.create_cylinder(
+            radius=rig.table_radius_mm, height=rig.table_thickness_mm, resolution=240, split=1
+        )
+        table.translate((0.0, 0.0, -rig.table_thickness_mm / 2))
+        table_t = o3d.t.geometry.TriangleMesh.from_legacy(table)
+        # Shadow rays need the whole scene; the object alone is cast per angle.
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(obj.tensor_mesh())
+        self.scene.add_triangles(table_t)
+        self._object_scene = o3d.t.geometry.RaycastingScene()
+        self._object_scene.add_triangles(obj.tensor_mesh())
+        self.rays_cast = 0
+        self._init_table(table_t)
+        self._init_object_region()
+        gamma = rig.optics.gamma
+        self._lut = np.round(
+            255.0 * np.linspace(0.0, 1.0, _LUT_LEVELS) ** (1.0 / gamma)
+        ).astype(np.uint8)
+        # A bank of standard normals read at random offsets: as good as fresh noise for a
+        # camera model and 10x cheaper than drawing 3.7 million numbers per frame.
+        n = h * w * 3
+        self._noise_bank = self._rng.standard_normal(2 * n + 1, dtype=np.float32)
+        self._geom: _Geometry | None = None
+
+    def _cast(self, scene: o3d.t.geometry.RaycastingScene, eye: np.ndarray, dirs: np.ndarray):
+        rays = np.empty((dirs.shape[0], 6), np.float32)
+        rays[:, :3] = eye
+        rays[:, 3:] = dirs
+        self.rays_cast += rays.shape[0]
+        return scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)
+
+    def _init_table(self, table_t: o3d.t.geometry.TriangleMesh) -> None:
+        # The disc is symmetric about the axis (rings depend on radius only), so its view
+        # does not change with the angle: cast it once.
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(table_t)
+        ans = self._cast(scene, self._eye, self._dirs)
+        t = ans["t_hit"].numpy()
+        self._table_t = np.where(np.isfinite(t), t, np.inf).astype(np.float32)
+        normals = ans["primitive_normals"].numpy()
+        flip = np.einsum("ij,ij->i", normals, self._dirs) > 0
+        normals[flip] *= -1
+        self._table_normals = normals
+
+    def _init_object_region(self) -> None:
+        # Pixels whose rays can meet the object at some angle: those that cross the
+        # cylinder swept by the object's bounding box.
+        v = self.obj.vertices
+        radius = float(np.hypot(v[:, 0], v[:, 1]).max()) + 1.0
+        top = float(v[:, 2].max()) + 1.0
+        cyl = o3d.geometry.TriangleMesh.create_cylinder(radius=radius, height=top + 2.0,
+                                                        resolution=180, split=1)
+        cyl.translate((0.0, 0.0, top / 2.0))
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(cyl))
+        t = self._cast(scene, self._eye, self._dirs)["t_hit"].numpy()
+        self._object_pixels = np.flatnonzero(np.isfinite(t))
+
+    # -- geometry -----------------------------------------------------------------------------
+
+    def geometry(self, angle_deg: float) -> _Geometry:
+        """Ray-cast the view at ``angle_deg`` (cached for the last angle)."""
+        if self._geom is not None and self._geom.angle == angle_deg:
+            return self._geom
+        rot = rotation_z(angle_deg).astype(np.float32)  # object frame -> world
+        cand = self._object_pixels
+        dirs_obj = self._dirs[cand] @ rot  # = rot.T @ d for each row
+        ans = self._cast(self._object_scene, rot.T @ self._eye, dirs_obj)
+        t_obj = ans["t_hit"].numpy()
+        in_front = np.isfinite(t_obj) & (t_obj < self._table_t[cand])
+        obj_pix = cand[in_front]
+        t_all = self._table_t.copy()
+        t_all[obj_pix] = t_obj[in_front]
+        pixel = np.flatnonzero(np.isfinite(t_all))
+        is_obj = np.zeros(t_all.shape, bool)
+        is_obj[obj_pix] = True
+        is_obj = is_obj[pixel]
+        points = self._eye + self._dirs[pixel] * t_all[pixel, None]
+        normals = self._table_normals[pixel]
+        n_obj = ans["primitive_normals"].numpy()[in_front] @ rot.T
+        flip = np.einsum("ij,ij->i", n_obj, self._dirs[obj_pix]) > 0
+        n_obj[flip] *= -1  # face the camera whatever the mesh's winding
+        normals[is_obj] = n_obj
+        alb = np.empty((pixel.size, 3), np.float32)
+        alb[is_obj] = albedo(points[is_obj] @ rot)  # texture is fixed to the object
+        tp = points[~is_obj]
+        # The table: dark grey with faint rings, so it reads as a turntable in a picture.
+        ring = 0.22 + 0.04 * np.cos(np.hypot(tp[:, 0], tp[:, 1]) * (2 * np.pi / 12.0))
+        alb[~is_obj] = ring[:, None].astype(np.float32)
+        optics = self.rig.optics
+        light = np.array([0.35, -0.45, 0.82], np.float32)
+        light /= np.linalg.norm(light)
+        shade = optics.ambient + optics.room_light * np.clip(normals @ light, 0.0, None)
+        base = alb * shade[:, None]
+        self._geom = _Geometry(angle_deg, pixel, points, normals, alb, base)
+        return self._geom
+
+    # -- images -------------------------------------------------------------------------------
+
+    def laser_irradiance(self, geom: _Geometry, laser_index: int) -> tuple[np.ndarray, np.ndarray]:
+        """Irradiance of one laser on the hit points, with the shadow test.
+
+        Returns
+        -------
+        sel : (K,) int array
+            Indices into ``geom`` of the points the laser reaches.
+        irradiance : (K,) float32 array
+            Linear irradiance at those points.
+        """
+        las = self.rig.lasers[laser_index]
+        normal = las.plane.normal.astype(np.float32)
+        origin = las.origin.astype(np.float32)
+        dist = geom.points @ normal - np.float32(las.plane.distance)
+        sigma = las.sigma_mm
+        sel = np.flatnonzero(np.abs(dist) < 5.0 * sigma)
+        if sel.size == 0:
+            return sel, np.zeros(0, np.float32)
+        p = geom.points[sel]
+        n = geom.normals[sel]
+        to_laser = origin - p
+        r = np.linalg.norm(to_laser, axis=1)
+        to_laser /= r[:, None]
+        cos_i = np.einsum("ij,ij->i", n, to_laser)
+        front = cos_i > 0
+        sel, p, n, to_laser, r, cos_i = sel[front], p[front], n[front], to_laser[front], r[front], \
+            cos_i[front]
+        if sel.size == 0:
+            return sel, np.zeros(0, np.float32)
+        # Shadow rays, in the object frame where the scene lives.
+        rot = rotation_z(geom.angle).astype(np.float32)
+        rays = np.concatenate([(p + n * 0.02) @ rot, to_laser @ rot], axis=1).astype(np.float32)
+        hidden = self.scene.test_occlusions(
+            o3d.core.Tensor(rays), tnear=0.0, tfar=float("inf"), nthreads=0
+        ).numpy()
+        # test_occlusions has one tfar for all rays: compare against each ray's own length.
+        if hidden.any():
+            ans = self.scene.cast_rays(o3d.core.Tensor(rays[hidden]), nthreads=0)
+            hit_t = ans["t_hit"].numpy()
+            still = hit_t < (r[hidden] - 0.05)
+            hidden_idx = np.flatnonzero(hidden)
+            hidden[:] = False
+            hidden[hidden_idx[still]] = True
+        lit = ~hidden
+        d = dist[sel[lit]]
+        irr = (las.power * (300.0 / r[lit]) ** 2 * cos_i[lit]
+               * np.exp(-0.5 * (d / sigma) ** 2)).astype(np.float32)
+        return sel[lit], irr
+
+    def render(self, angle_deg: float, lasers_on: Sequence[bool] = ()) -> np.ndarray:
+        """A camera frame.
+
+        Parameters
+        ----------
+        angle_deg : float
+            Table angle, degrees.
+        lasers_on : sequence of bool
+            Power state indexed by firmware laser output; outputs without a
+            simulated laser are ignored.
+
+        Returns
+        -------
+        (H, W, 3) uint8 array
+            BGR image, gamma-encoded, with blur and noise.
+        """
+        geom = self.geometry(angle_deg)
+        h, w = self._shape
+        radiance = np.zeros((h * w, 3), np.float32)
+        radiance[:] = 0.01  # a dim backdrop
+        radiance[geom.pixel] = geom.base
+        for i, las in enumerate(self.rig.lasers):
+            if las.output < len(lasers_on) and lasers_on[las.output]:
+                sel, irr = self.laser_irradiance(geom, i)
+                color = las.color.astype(np.float32)
+                radiance[geom.pixel[sel]] += geom.albedo[sel] * irr[:, None] * color
+        return self.expose(radiance.reshape(h, w, 3))
+
+    def expose(self, radiance: np.ndarray) -> np.ndarray:
+        """Turn linear radiance (H, W, 3) RGB into an 8-bit BGR frame (blur, noise, gamma)."""
+        optics = self.rig.optics
+        img = radiance
+        if optics.blur_sigma_px > 0:
+            img = cv2.GaussianBlur(img, (0, 0), optics.blur_sigma_px)
+        electrons = img * np.float32(optics.exposure * optics.full_well)
+        if optics.noise:
+            # Shot noise (variance = signal) and read noise, as one Gaussian.
+            sd = np.sqrt(np.maximum(electrons, 0.0) + np.float32(optics.read_noise ** 2))
+            n = electrons.size
+            start = int(self._rng.integers(0, self._noise_bank.size - n))
+            electrons += sd * self._noise_bank[start:start + n].reshape(electrons.shape)
+        scale = np.float32((_LUT_LEVELS - 1) / optics.full_well)
+        idx = np.clip(electrons * scale + 0.5, 0, _LUT_LEVELS - 1).astype(np.uint16)
+        out = self._lut[idx]
+        return np.ascontiguousarray(out[:, :, ::-1])

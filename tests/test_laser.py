@@ -1,0 +1,316 @@
+"""Tests of scanner.laser on synthetic frames with known stripe centres."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scanner.laser import LaserLine, LineParams, extract_line, extract_line_baseline
+
+H, W = 240, 320
+
+
+def stripe_centres(rng: np.random.Generator, h: int = H, w: int = W) -> np.ndarray:
+    """(h,) slanted, curved stripe centres with a random sub-pixel part in [-0.5, 0.5]."""
+    v = np.arange(h)
+    base = 0.4 * w + 0.12 * v + 6.0 * np.sin(v / 30.0)
+    return np.round(base) + rng.uniform(-0.5, 0.5, h)
+
+
+def gaussian_rows(centres: np.ndarray, sigma: float, amp: float, w: int = W) -> np.ndarray:
+    """(h, w) float64 Gaussian profiles sampled at pixel centres; NaN centre = no laser."""
+    x = np.arange(w, dtype=np.float64)
+    c = np.nan_to_num(centres, nan=-1e6)
+    return amp * np.exp(-0.5 * ((x[None, :] - c[:, None]) / sigma) ** 2)
+
+
+def make_pair(
+    *,
+    sigma: float = 1.5,
+    amp: float = 150.0,
+    read_noise: float = 0.0,
+    texture: float = 0.0,
+    gaps: tuple[slice, ...] = (),
+    seed: int = 0,
+    extra: np.ndarray | None = None,
+    full_scale: float = 255.0,
+    dtype: type = np.uint8,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A BGR laser-on / laser-off pair and the true centres (NaN where the laser is absent).
+
+    The background is a smooth ambient level plus optional speckle ``texture``
+    (levels) that is the same in both frames; noise is read noise plus shot noise.
+    """
+    rng = np.random.default_rng(seed)
+    centres = stripe_centres(rng)
+    for g in gaps:
+        centres[g] = np.nan
+    background = 8.0 + 4.0 * np.sin(np.arange(W) / 40.0)[None, :] + np.zeros((H, 1))
+    if texture:
+        background = background + texture * rng.random((H, W))
+    laser = gaussian_rows(centres, sigma, amp)
+    if extra is not None:
+        laser = laser + extra
+    k = full_scale / 255.0
+
+    def shoot(img: np.ndarray) -> np.ndarray:
+        if read_noise:
+            # Shot noise ~ sqrt(signal) (gain 1 level/electron-ish) plus read noise.
+            img = img + rng.normal(0.0, 1.0, img.shape) * np.sqrt(read_noise**2 + 0.05 * img)
+        return np.clip(np.rint(img * k), 0, full_scale).astype(dtype)
+
+    bgr_off = np.stack([background * 0.9, background * 1.1, background], axis=-1)
+    bgr_on = bgr_off.copy()
+    bgr_on[..., 2] += laser
+    bgr_on[..., 1] += 0.05 * laser  # a little laser light leaks into green
+    return shoot(bgr_on), shoot(bgr_off), centres
+
+
+def errors(line: LaserLine, centres: np.ndarray) -> np.ndarray:
+    return line.cols - centres[line.rows]
+
+
+@pytest.mark.parametrize("sigma", [0.8, 1.0, 1.5, 2.0, 2.5, 3.0])
+def test_noise_free_subpixel_error(sigma: float) -> None:
+    on, off, centres = make_pair(sigma=sigma, amp=200.0, seed=int(sigma * 10))
+    line = extract_line(on, off)
+    assert len(line) == H
+    np.testing.assert_array_equal(line.rows, np.arange(H))
+    assert np.max(np.abs(errors(line, centres))) < 0.02
+    fwhm = 2.0 * np.sqrt(2.0 * np.log(2.0)) * sigma
+    assert np.median(line.width) == pytest.approx(fwhm, rel=0.15)
+    assert np.median(line.peak) == pytest.approx(200.0, rel=0.1)
+
+
+@pytest.mark.parametrize("sigma", [0.8, 1.5, 3.0])
+def test_gaussian_fit_unbiased_without_quantisation(sigma: float) -> None:
+    # 16-bit frames make quantisation negligible, so what is left is the method's bias.
+    on, off, centres = make_pair(
+        sigma=sigma, amp=200.0, full_scale=65535.0, dtype=np.uint16, seed=3
+    )
+    line = extract_line(on, off)
+    assert len(line) == H
+    err = errors(line, centres)
+    assert np.max(np.abs(err)) < 2e-3
+    assert abs(np.mean(err)) < 5e-4
+
+
+@pytest.mark.parametrize("sigma", [1.0, 2.0, 3.0])
+def test_noisy_frames_beat_centre_of_mass(sigma: float) -> None:
+    on, off, centres = make_pair(sigma=sigma, amp=120.0, read_noise=2.0, texture=20.0, seed=7)
+    line = extract_line(on, off)
+    assert len(line) >= 0.95 * H
+    rms = np.sqrt(np.mean(errors(line, centres) ** 2))
+    assert rms < 0.1
+
+    base = extract_line_baseline(on, threshold=50.0)
+    base_rms = np.sqrt(np.mean(errors(base, centres) ** 2))
+    assert rms < 0.5 * base_rms
+
+
+def test_rows_without_laser_are_not_returned() -> None:
+    gaps = (slice(0, 30), slice(100, 140), slice(230, H))
+    on, off, centres = make_pair(read_noise=2.5, texture=60.0, gaps=gaps, seed=11)
+    line = extract_line(on, off)
+    absent = np.isnan(centres)
+    assert not absent[line.rows].any()
+    assert len(line) >= 0.95 * np.count_nonzero(~absent)
+    assert np.sqrt(np.mean(errors(line, centres) ** 2)) < 0.1
+
+
+def test_laser_off_everywhere_gives_empty_line() -> None:
+    on, off, _ = make_pair(read_noise=3.0, texture=80.0, gaps=(slice(0, H),), seed=5)
+    line = extract_line(on, off)
+    assert len(line) == 0
+    assert line.pixels.shape == (0, 2)
+
+
+def test_weak_laser_below_min_contrast_is_rejected() -> None:
+    on, off, _ = make_pair(amp=8.0)
+    assert len(extract_line(on, off)) == 0
+    assert len(extract_line(on, off, LineParams(min_contrast=5.0))) == H
+
+
+def test_secondary_reflection_rejects_the_row() -> None:
+    rng = np.random.default_rng(2)
+    centres = stripe_centres(rng)
+    refl = np.full(H, np.nan)
+    strong = np.arange(40, 60)  # reflection weaker than the laser but above 0.6 of it
+    brighter = np.arange(120, 130)  # reflection brighter than the laser
+    weak = np.arange(180, 200)  # faint reflection: harmless
+    refl[strong] = centres[strong] + 45.0
+    refl[brighter] = centres[brighter] - 60.0
+    refl[weak] = centres[weak] + 45.0
+    amp = np.zeros(H)
+    amp[strong], amp[brighter], amp[weak] = 0.8, 1.3, 0.3
+    extra = gaussian_rows(refl, 2.0, 150.0) * amp[:, None]
+    on, off, truth = make_pair(extra=extra, read_noise=1.0, seed=2)
+    np.testing.assert_allclose(truth, centres)
+
+    line = extract_line(on, off)
+    got = set(line.rows.tolist())
+    assert got.isdisjoint(strong.tolist())
+    assert got.isdisjoint(brighter.tolist())
+    assert set(weak.tolist()) <= got
+    # Whatever is reported is the laser, never the reflection.
+    assert np.max(np.abs(errors(line, centres))) < 0.3
+
+
+def test_narrow_stripe_and_hot_pixels() -> None:
+    on, off, centres = make_pair(sigma=0.5, amp=200.0, seed=17)
+    line = extract_line(on, off)
+    assert len(line) == H
+    assert np.max(np.abs(errors(line, centres))) < 0.02
+
+    # A lone hot pixel with dark neighbours is no stripe.
+    on, off, _ = make_pair(gaps=(slice(0, H),), seed=18)
+    on[::10, 33, 2] = 200
+    assert len(extract_line(on, off)) == 0
+
+
+def test_too_wide_blob_is_rejected() -> None:
+    on, off, _ = make_pair(sigma=12.0, amp=150.0)  # FWHM 28 px > max_width 20
+    assert len(extract_line(on, off)) == 0
+    assert len(extract_line(on, off, LineParams(max_width=40.0))) == H
+
+
+@pytest.mark.parametrize("texture", [0.0, 30.0])
+def test_saturated_plateau_gives_plateau_centre(texture: float) -> None:
+    # Peak of 1500 levels clipped at 255: a flat top some 5 px wide.
+    on, off, centres = make_pair(sigma=1.5, amp=1500.0, texture=texture, seed=4)
+    assert (on[..., 2] == 255).sum(axis=1).min() >= 4
+    line = extract_line(on, off)
+    assert len(line) == H
+    assert np.max(np.abs(errors(line, centres))) < 0.1
+
+
+def test_saturated_flat_top_profile() -> None:
+    # A flat-topped (super-Gaussian) stripe, saturated: the log fit would fail.
+    rng = np.random.default_rng(9)
+    c = stripe_centres(rng)
+    x = np.arange(W)
+    prof = 400.0 * np.exp(-(((x[None, :] - c[:, None]) / 3.0) ** 4))
+    on = np.clip(np.rint(prof + 10.0), 0, 255).astype(np.uint8)
+    line = extract_line(on)
+    assert len(line) == H
+    assert np.max(np.abs(line.cols - c[line.rows])) < 0.1
+
+
+def test_saturation_level_for_12_bit_data_in_uint16() -> None:
+    on, off, centres = make_pair(amp=1500.0, full_scale=4095.0, dtype=np.uint16, seed=6)
+    line = extract_line(on, off, LineParams(saturation_level=4095))
+    assert len(line) == H
+    assert np.max(np.abs(errors(line, centres))) < 0.1
+
+
+def test_uint16_frames_scale_the_contrast_threshold() -> None:
+    on, off, centres = make_pair(amp=150.0, full_scale=65535.0, dtype=np.uint16, seed=8)
+    line = extract_line(on, off)
+    assert len(line) == H
+    assert np.median(line.peak) == pytest.approx(150.0, rel=0.05)  # still 8-bit levels
+    assert np.max(np.abs(errors(line, centres))) < 0.01
+
+    weak_on, weak_off, _ = make_pair(amp=8.0, full_scale=65535.0, dtype=np.uint16)
+    assert len(extract_line(weak_on, weak_off)) == 0  # 8 levels < 12: threshold was scaled
+
+
+def test_grayscale_and_no_off_frame() -> None:
+    on, off, centres = make_pair(seed=12)
+    gray_line = extract_line(on[..., 2], off[..., 2])
+    np.testing.assert_allclose(gray_line.cols, extract_line(on, off).cols)
+    line = extract_line(on)  # the smooth background is no stripe
+    assert len(line) == H
+    assert np.max(np.abs(errors(line, centres))) < 0.05
+
+
+def test_channel_weights_select_the_laser_colour() -> None:
+    on, off, centres = make_pair(seed=13)
+    green_on = on[..., [0, 2, 1]]  # stripe now in the green channel
+    green_off = off[..., [0, 2, 1]]
+    assert len(extract_line(green_on, green_off)) == 0
+    line = extract_line(green_on, green_off, LineParams(channel_weights=(0.0, 1.0, 0.0)))
+    assert len(line) == H
+    mixed = extract_line(on, off, LineParams(channel_weights=(-0.5, 0.2, 1.0)))
+    assert len(mixed) == H
+    assert np.max(np.abs(errors(mixed, centres))) < 0.05
+
+
+def test_roi_limits_search_and_keeps_frame_coordinates() -> None:
+    on, off, centres = make_pair(seed=14)
+    roi = (60, 50, 260, 180)
+    line = extract_line(on, off, roi=roi)
+    np.testing.assert_array_equal(line.rows, np.arange(50, 180))
+    assert np.max(np.abs(errors(line, centres))) < 0.02
+    # An roi beside the stripe finds nothing.
+    assert len(extract_line(on, off, roi=(0, 0, 60, H))) == 0
+
+
+def test_stripe_at_the_image_edge_does_not_crash() -> None:
+    on, off, _ = make_pair(seed=15)
+    line = extract_line(np.ascontiguousarray(on[:, 120:]), np.ascontiguousarray(off[:, 120:]))
+    assert np.all((line.cols >= 0) & (line.cols <= W - 121))
+
+
+def test_laser_line_container() -> None:
+    line = LaserLine(rows=[3, 5], cols=[10.25, 11.5], peak=[100, 90], width=[3.0, 3.2])
+    assert len(line) == 2
+    np.testing.assert_allclose(line.pixels, [[10.25, 3.0], [11.5, 5.0]])
+    assert line.rows.dtype == np.int64 and line.cols.dtype == np.float64
+    with pytest.raises(ValueError, match="cols"):
+        LaserLine(rows=[1, 2], cols=[1.0], peak=[1.0, 1.0], width=[1.0, 1.0])
+
+
+def test_baseline_centre_of_mass() -> None:
+    on, _, centres = make_pair(gaps=(slice(0, 20),), seed=16)
+    line = extract_line_baseline(on)
+    np.testing.assert_array_equal(line.rows, np.arange(20, H))
+    assert np.sqrt(np.mean(errors(line, centres) ** 2)) < 0.2
+    with pytest.raises(ValueError, match="channel"):
+        extract_line_baseline(on, channel=3)
+
+
+@pytest.mark.parametrize(
+    ("on", "off", "match"),
+    [
+        (np.zeros((10, 10, 3), np.uint8), np.zeros((10, 12, 3), np.uint8), "shape"),
+        (np.zeros((10, 10, 3), np.uint8), np.zeros((10, 10), np.uint8), "shape"),
+        (np.zeros((10, 10, 3), np.uint8), np.zeros((10, 10, 3), np.uint16), "dtype"),
+        (np.zeros((10, 10, 3), np.float32), None, "uint8 or uint16"),
+        (np.zeros((10, 10, 4), np.uint8), None, r"\(H, W\) or \(H, W, 3\)"),
+        (np.zeros((10,), np.uint8), None, r"\(H, W\) or \(H, W, 3\)"),
+        ([[0, 1], [2, 3]], None, "numpy array"),
+    ],
+)
+def test_bad_frames_raise(on: object, off: object, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        extract_line(on, off)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("roi", [(0, 0, 0, 10), (5, 0, 3, 10), (0, 0, 11, 10), (-1, 0, 5, 5)])
+def test_bad_roi_raises(roi: tuple[int, int, int, int]) -> None:
+    with pytest.raises(ValueError, match="roi"):
+        extract_line(np.zeros((10, 10), np.uint8), roi=roi)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"min_contrast": -1.0},
+        {"window": 0},
+        {"window": 2.5},
+        {"max_width": 0.0},
+        {"secondary_ratio": 0.0},
+        {"secondary_ratio": 1.5},
+        {"channel_weights": (0.0, 0.0, 0.0)},
+        {"channel_weights": (1.0, 0.0)},
+        {"channel_weights": (0.0, float("nan"), 1.0)},
+        {"smooth_sigma": -0.5},
+        {"min_separation": -1.0},
+        {"saturation_level": 0.0},
+        {"fit_floor": 0.5},
+        {"min_contrast": float("inf")},
+    ],
+)
+def test_bad_params_raise(kwargs: dict) -> None:
+    with pytest.raises(ValueError, match="LineParams"):
+        LineParams(**kwargs)
