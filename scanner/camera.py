@@ -74,7 +74,9 @@ class Camera(abc.ABC):
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                raise CameraError(f"camera {self.name} delivered no fresh frame within {timeout:.1f} s")
+                raise CameraError(
+                    f"camera {self.name} delivered no fresh frame within {timeout:.1f} s"
+                )
             image, stamp = self._capture(remaining, not_before)
             if not_before is not None and stamp < not_before:
                 log.debug("dropping stale frame from %s (%.3f s early)", self.name,

@@ -71,6 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
     scan.add_argument("--resolution", type=_resolution, default=(1280, 960), metavar="WxH",
                       help="simulator camera resolution (default: 1280x960)")
     scan.add_argument("--no-noise", action="store_true", help="simulator: noise-free camera")
+    scan.add_argument("--sim-faults", default="", metavar="K=V,...",
+                      help="simulator fault injection: drop=P (lost replies), garbage=P "
+                           "(corrupt bytes), stall_after=N (board hangs), latency=S (camera)")
     scan.add_argument("--timeout", type=float, default=2.0,
                       help="seconds to wait for each reply from the board (default: 2)")
     scan.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -108,7 +111,7 @@ def cmd_scan(args: argparse.Namespace) -> int:
         raise InputError("--port cannot be combined with --sim (the simulator has its own board)")
     rig = load_backend("sim")(
         object=args.object, seed=args.seed, width=args.resolution[0],
-        height=args.resolution[1], noise=not args.no_noise,
+        height=args.resolution[1], noise=not args.no_noise, **_sim_faults(args.sim_faults),
     )
     try:
         print(rig.describe(), file=sys.stderr)
@@ -149,6 +152,27 @@ def cmd_scan(args: argparse.Namespace) -> int:
         return 0
     finally:
         rig.close()
+
+
+_FAULTS = {"drop": ("drop_reply", float), "garbage": ("garbage", float),
+           "stall_after": ("stall_after", int), "latency": ("latency_s", float)}
+
+
+def _sim_faults(text: str) -> dict[str, float | int]:
+    """Parse ``--sim-faults drop=0.1,stall_after=20`` into simulator keyword arguments."""
+    out: dict[str, float | int] = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        key, _, value = item.partition("=")
+        if key not in _FAULTS:
+            raise InputError(f"--sim-faults: unknown fault {key!r} (known: {', '.join(_FAULTS)})")
+        name, kind = _FAULTS[key]
+        try:
+            out[name] = kind(value)
+        except ValueError:
+            raise InputError(
+                f"--sim-faults: {key} needs a {kind.__name__}, got {value!r}"
+            ) from None
+    return out
 
 
 class _NoBar:

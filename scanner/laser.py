@@ -22,16 +22,18 @@ Method of :func:`extract_line`
 2. A small Gaussian blur along the rows (``smooth_sigma``) gives a copy ``S``
    used only to *find* the peak and judge reflections; it is robust to single
    noisy pixels.
-3. Per row: ``j = argmax(S)``, then only a few columns around ``j`` are read
-   from the unblurred ``D``: contrast test, half-maximum crossings (width test),
-   and a reflection test (the row maximum of ``S`` outside the main peak).
+3. Per row: ``j = argmax(S)`` (moved to the brightest neighbour in ``D``), then
+   only a few columns around ``j`` are read from the unblurred ``D``: contrast
+   test, half-maximum crossings (width test), and a reflection test (the row
+   maximum of ``S`` outside the main peak).
 4. Sub-pixel centre: weighted least-squares parabola through ``log D`` in
    ``j ± max(window, ceil(FWHM))`` (a Gaussian fit; exact, hence unbiased, for
    a Gaussian sampled at pixel centres), with weights ``D**2`` because
-   ``var(log D) ~ noise**2 / D**2``.  Rows whose laser-on pixels are saturated
-   use the midpoint of the two half-maximum crossings instead (the log of a
-   flat top is no parabola).  A centre outside the fit window or outside the
-   half-maximum crossings is a failed fit and the row is dropped.
+   ``var(log D) ~ noise**2 / D**2``, after removing the local pedestal (the
+   lower shoulder level just outside the stripe).  Rows whose laser-on pixels
+   are saturated use the midpoint of the two half-maximum crossings instead
+   (the log of a flat top is no parabola).  A centre outside the fit window or
+   outside the half-maximum crossings is a failed fit and the row is dropped.
 
 No step loops over rows in Python.
 """
@@ -133,7 +135,8 @@ class LineParams:
         and to judge reflections (not for the fit).  0 disables it.
     min_separation : float
         Least exclusion distance, pixels, for the reflection test; the
-        distance actually used is ``max(min_separation, FWHM)`` of the row.
+        distance actually used is ``max(min_separation, FWHM)`` of the row,
+        at most ``ceil(max_width / 2) + 1``.
     saturation_level : float or None
         Raw laser-on level (in the frame's own units) at or above which a pixel
         counts as saturated; ``None`` means the dtype's maximum (255 or 65535).
@@ -146,6 +149,14 @@ class LineParams:
     fit_floor : float
         Samples below this fraction of the peak are left out of the fit, in
         ``[0, 0.5)``.
+    min_run : int
+        A stripe is a continuous line: points are kept only in runs of at
+        least this many consecutive rows whose centres move by at most
+        ``max_jump`` pixels from row to row.  This removes isolated noise
+        peaks, which in dark, gamma-encoded regions reach 5 sigma somewhere in
+        almost every frame.  1 disables it.
+    max_jump : float
+        Largest column change, pixels, between consecutive rows of one run.
     """
 
     min_contrast: float = 12.0
@@ -158,6 +169,8 @@ class LineParams:
     saturation_level: float | None = None
     adaptive_window: bool = True
     fit_floor: float = 0.1
+    min_run: int = 3
+    max_jump: float = 4.0
 
     def __post_init__(self) -> None:
         def finite(name: str, value: object) -> float:
@@ -200,6 +213,11 @@ class LineParams:
             raise ValueError(
                 f"LineParams.adaptive_window must be a bool, got {self.adaptive_window!r}"
             )
+        if isinstance(self.min_run, bool) or not isinstance(self.min_run, int | np.integer) \
+                or self.min_run < 1:
+            raise ValueError(f"LineParams.min_run must be an int >= 1, got {self.min_run!r}")
+        if finite("max_jump", self.max_jump) <= 0:
+            raise ValueError(f"LineParams.max_jump must be > 0, got {self.max_jump}")
         if self.saturation_level is not None and (
             finite("saturation_level", self.saturation_level) <= 0
         ):
@@ -315,7 +333,7 @@ def _log_parabola_offset(v: np.ndarray, usable: np.ndarray, half: int) -> np.nda
     usable : (n, 2 * half + 1) bool array
         Samples allowed in the fit (positive, inside the image, not saturated).
     half : int
-        The fit half-width.
+        Half-width of the sample rows (which samples are fitted is ``usable``).
 
     Returns
     -------
@@ -376,7 +394,7 @@ def extract_line(
         below ``min_contrast``, its FWHM exceeds ``max_width`` or cannot be
         measured inside the search area, a second peak makes it ambiguous
         (see ``secondary_ratio``), or the sub-pixel fit fails or puts the centre
-        outside ``± window`` of the peak pixel.
+        outside the fit window or outside the half-maximum crossings.
 
     Raises
     ------
@@ -405,6 +423,10 @@ def extract_line(
     r = np.arange(h)
     j = s.argmax(axis=1)
     peak_s = s[r, j]
+    # Centre on the brightest raw pixel beside the smoothed maximum, so the half-maximum
+    # search starts from the top of the profile.
+    nb = d[r[:, None], np.clip(j[:, None] + np.arange(-1, 2), 0, w - 1)]
+    j = np.clip(j + nb.argmax(axis=1) - 1, 0, w - 1)
 
     # Columns around the peak pixel; the width search needs up to max_width/2 + 1 per side.
     half_w = max(math.ceil(params.max_width / 2.0) + 1, int(params.window))
@@ -417,7 +439,7 @@ def extract_line(
     win = np.where(inside, d[r[:, None], cols_c], np.float32(np.nan)).astype(np.float64)
 
     k = half_w  # index of the peak pixel in win
-    peak = np.fmax(np.fmax(win[:, k - 1], win[:, k]), win[:, k + 1])
+    peak = win[:, k]
     half = 0.5 * peak
 
     # Half-maximum crossings, linearly interpolated, as offsets from j.
@@ -442,7 +464,7 @@ def extract_line(
     # Fit half-width per row: at least `window`, grown to ±FWHM for wide stripes so
     # the fit sees the flanks (near the Cramer-Rao bound for sigma up to ~3 px).
     if params.adaptive_window:
-        grow = np.ceil(np.nan_to_num(width, posinf=0.0))
+        grow = np.ceil(np.nan_to_num(width, posinf=0.0, neginf=0.0))
         half_fit = np.clip(grow, params.window, half_w).astype(np.int64)
     else:
         half_fit = np.full(h, params.window, np.int64)
@@ -466,7 +488,7 @@ def extract_line(
     # the lower of the two shoulder levels just outside the half-maximum crossings,
     # where a Gaussian is below 1 % of its peak; the lower one, so that something
     # bright on one side cannot eat into the stripe.
-    sh = np.ceil(np.nan_to_num(width, posinf=0.0)).astype(np.int64) + 1
+    sh = np.ceil(np.nan_to_num(width, posinf=0.0, neginf=0.0)).astype(np.int64) + 1
     sh_cols = j[:, None] + np.stack([-sh - 1, -sh, sh, sh + 1], axis=1)
     sh_in = (sh_cols >= 0) & (sh_cols < w)
     sh_val = np.where(sh_in, d[r[:, None], np.clip(sh_cols, 0, w - 1)], 0.0)
@@ -494,7 +516,9 @@ def extract_line(
 
     # Reflection test: blank the main peak's neighbourhood in s (our own scratch
     # copy) and look at what is left of the row.
-    excl = np.minimum(np.maximum(params.min_separation, np.nan_to_num(width, posinf=0.0)), half_w)
+    excl = np.minimum(
+        np.maximum(params.min_separation, np.nan_to_num(width, posinf=0.0, neginf=0.0)), half_w
+    )
     zoffs = np.where(np.abs(offs)[None, :] <= excl[:, None], offs[None, :], 0)
     s[r[:, None], np.clip(j[:, None] + zoffs, 0, w - 1)] = 0.0
     secondary = s.max(axis=1)
@@ -505,12 +529,24 @@ def extract_line(
         & (secondary <= params.secondary_ratio * peak_s)
         & fit_ok
     )
+    rows = r[ok] + y0
+    cols = j[ok] + offset[ok] + x0
+    keep = _in_runs(rows, cols, params.min_run, params.max_jump)
     return LaserLine(
-        rows=r[ok] + y0,
-        cols=j[ok] + offset[ok] + x0,
-        peak=peak[ok],
-        width=width[ok],
+        rows=rows[keep],
+        cols=cols[keep],
+        peak=peak[ok][keep],
+        width=width[ok][keep],
     )
+
+
+def _in_runs(rows: np.ndarray, cols: np.ndarray, min_run: int, max_jump: float) -> np.ndarray:
+    """Mask of points (rows ascending) lying in runs of >= min_run coherent consecutive rows."""
+    if min_run <= 1 or rows.size == 0:
+        return np.ones(rows.size, bool)
+    linked = (np.diff(rows) == 1) & (np.abs(np.diff(cols)) <= max_jump)
+    run_id = np.concatenate([[0], np.cumsum(~linked)])
+    return np.bincount(run_id)[run_id] >= min_run
 
 
 def extract_line_baseline(on: np.ndarray, threshold: float = 50.0, channel: int = 2) -> LaserLine:

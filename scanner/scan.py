@@ -246,7 +246,7 @@ def run_scan(
     finally:
         controller.lasers_off(quiet=True)
     if stopped_by:
-        log.warning("scan stopped: %s", stopped_by)
+        log.info("scan stopped: %s", stopped_by)
     cloud = PointCloud.concatenate(parts) if parts else _empty_cloud()
     return ScanResult(cloud, done, settings.steps, stopped_by, seconds)
 

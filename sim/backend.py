@@ -67,7 +67,7 @@ class SimRig:
 
 def create_rig(
     *,
-    object: str = "vase",  # noqa: A002 - the CLI option's name
+    object: str = "vase",
     seed: int = 0,
     width: int = 1280,
     height: int = 960,

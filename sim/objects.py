@@ -74,7 +74,8 @@ class SimObject:
             + (r1 * (1 - r2))[:, None] * t[:, 1]
             + (r1 * r2)[:, None] * t[:, 2]
         )
-        normals = cross[face] / np.maximum(np.linalg.norm(cross[face], axis=1, keepdims=True), 1e-12)
+        length = np.linalg.norm(cross[face], axis=1, keepdims=True)
+        normals = cross[face] / np.maximum(length, 1e-12)
         return pts, normals
 
     @property

@@ -140,7 +140,9 @@ class Rig:
         return replace(self, optics=replace(self.optics, **changes))
 
 
-def _laser(name: str, output: int, origin: np.ndarray, aim: np.ndarray, tilt_deg: float) -> LaserSpec:
+def _laser(
+    name: str, output: int, origin: np.ndarray, aim: np.ndarray, tilt_deg: float
+) -> LaserSpec:
     """A laser at ``origin`` whose fan contains the line to ``aim``, tilted about it."""
     origin = np.asarray(origin, dtype=np.float64)
     forward = np.asarray(aim, dtype=np.float64) - origin

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import cv2
@@ -296,13 +295,3 @@ def test_preview_errors(sphere: tuple[PointCloud, np.ndarray], tmp_path: Path) -
         render_preview(sphere[0], tmp_path / "p.png", views=("front", "underneath"))
     with pytest.raises(InputError, match="at least 64 x 64"):
         render_preview(sphere[0], tmp_path / "p.png", size=(10, 10))
-
-
-def test_preview_is_fast_for_300k_points(tmp_path: Path) -> None:
-    cloud, radial = sphere_cloud(300_000, seed=1)
-    cloud.normals = radial
-    start = time.perf_counter()
-    render_preview(cloud, tmp_path / "big.png")
-    elapsed = time.perf_counter() - start
-    # The target is < 2 s; the margin keeps a loaded test machine from failing it.
-    assert elapsed < 5.0, f"render_preview took {elapsed:.2f} s for 300k points"

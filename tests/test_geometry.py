@@ -84,9 +84,9 @@ def test_look_at_puts_target_on_axis_and_up_up() -> None:
     pose = RigidTransform.look_at(eye, target, np.array([0.0, 0.0, 1.0]))
     t = pose.apply(target)[0]
     assert abs(t[0]) < 1e-9 and abs(t[1]) < 1e-9 and t[2] > 0
-    above = pose.apply(target + [0, 0, 10])[0]
+    above = pose.apply(target + np.array([0, 0, 10]))[0]
     assert above[1] < 0  # world up is image up (camera -y)
-    right = pose.apply(target + [10, 0, 0])[0]
+    right = pose.apply(target + np.array([10, 0, 0]))[0]
     assert right[0] > 0  # seen from -y, world +x is image right
 
 

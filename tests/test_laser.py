@@ -223,6 +223,18 @@ def test_grayscale_and_no_off_frame() -> None:
     assert np.max(np.abs(errors(line, centres))) < 0.05
 
 
+@pytest.mark.parametrize("sigma", [1.0, 3.0])
+def test_pedestal_under_the_stripe_does_not_bias(sigma: float) -> None:
+    # No off frame and a background of 15 % of the peak: the log of (Gaussian +
+    # constant) is no parabola, so without pedestal removal the fit is biased.
+    rng = np.random.default_rng(19)
+    c = stripe_centres(rng)
+    on = gaussian_rows(c, sigma, 100.0) + 15.0
+    line = extract_line(np.rint(on * 257.0).astype(np.uint16))
+    assert len(line) == H
+    assert np.max(np.abs(line.cols - c[line.rows])) < 5e-3
+
+
 def test_channel_weights_select_the_laser_colour() -> None:
     on, off, centres = make_pair(seed=13)
     green_on = on[..., [0, 2, 1]]  # stripe now in the green channel
@@ -314,3 +326,29 @@ def test_bad_roi_raises(roi: tuple[int, int, int, int]) -> None:
 def test_bad_params_raise(kwargs: dict) -> None:
     with pytest.raises(ValueError, match="LineParams"):
         LineParams(**kwargs)
+
+
+def test_isolated_noise_peaks_are_not_stripe_points() -> None:
+    # Dark frame, strong isolated spikes (as gamma-amplified noise gives) in a few rows,
+    # and a real stripe in rows 100..199: only the stripe survives.
+    on = np.zeros((240, 320, 3), np.uint8)
+    off = np.zeros_like(on)
+    cols = np.arange(320)
+    for row in range(100, 200):
+        on[row, :, 2] = np.clip(120 * np.exp(-0.5 * ((cols - 150.3) / 1.5) ** 2), 0, 255)
+    for row, col in [(10, 40), (30, 280), (60, 200), (220, 10)]:
+        on[row, col - 1:col + 2, 2] = [20, 40, 20]
+    line = extract_line(on, off)
+    assert set(line.rows.tolist()) == set(range(100, 200))
+    # With the run filter off the spikes come through: the test above can fail.
+    loose = extract_line(on, off, LineParams(min_run=1))
+    assert {10, 30, 60, 220} <= set(loose.rows.tolist())
+
+
+def test_run_filter_splits_at_jumps() -> None:
+    on = np.zeros((60, 200), np.uint8)
+    cols = np.arange(200)
+    for row in range(0, 60):
+        centre = 50.0 if row % 2 == 0 else 150.0  # alternating: no coherent run
+        on[row] = np.clip(100 * np.exp(-0.5 * ((cols - centre) / 1.5) ** 2), 0, 255)
+    assert len(extract_line(on, np.zeros_like(on))) == 0

@@ -39,14 +39,14 @@ def test_scan_meets_accuracy_against_ground_truth(vase_scan) -> None:
 
 
 def test_scan_covers_every_stripe(vase_scan) -> None:
-    rig, result, truths = vase_scan
+    _, result, truths = vase_scan
     truth = np.concatenate(truths)
     # At the scanned angles, almost every point a perfect scanner reports is found.
     assert stripe_coverage(truth, result.cloud.points, 0.5) >= 0.95
 
 
 def test_both_lasers_and_colours(vase_scan) -> None:
-    rig, result, _ = vase_scan
+    _, result, _ = vase_scan
     cloud = result.cloud
     assert set(np.unique(cloud.laser)) == {0, 1}
     # Colours come from the laser-off frame: the object's bands, not laser red.

@@ -1,0 +1,106 @@
+"""The command line as a user meets it: real subprocesses, exit codes, one-line errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+SMALL = ["--resolution", "320x240", "--steps", "4", "--no-progress"]
+
+
+def triscan(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "scanner", *args], cwd=cwd, capture_output=True, text=True,
+        timeout=timeout,
+    )
+
+
+def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("triscan: error:")]
+    assert len(errors) == 1, proc.stderr
+    for needle in needles:
+        assert needle in errors[0], errors[0]
+
+
+def test_sim_scan_writes_cloud_preview_and_calibration(tmp_path: Path) -> None:
+    proc = triscan("scan", "--sim", *SMALL, "--out", "small.ply", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    cloud = o3d.io.read_point_cloud(str(tmp_path / "small.ply"))
+    assert len(cloud.points) > 200
+    assert cloud.has_colors() and cloud.has_normals()
+    assert (tmp_path / "small.png").stat().st_size > 1000
+    doc = json.loads((tmp_path / "small.calibration.json").read_text())
+    assert doc["camera"]["image_size"] == [320, 240]
+    # Points are in the turntable frame: above the table, around the axis.
+    pts = np.asarray(cloud.points)
+    assert pts[:, 2].min() >= 0.4 and np.hypot(pts[:, 0], pts[:, 1]).max() < 100
+
+
+def test_unknown_object_file(tmp_path: Path) -> None:
+    proc = triscan("scan", "--sim", *SMALL, "--object", "missing.stl", cwd=tmp_path)
+    assert_one_line_error(proc, "missing.stl", "does not exist")
+    proc = triscan("scan", "--sim", *SMALL, "--object", "teapot", cwd=tmp_path)
+    assert_one_line_error(proc, "teapot", "built-in")
+
+
+def test_not_a_mesh(tmp_path: Path) -> None:
+    (tmp_path / "junk.stl").write_bytes(b"this is not a mesh")
+    proc = triscan("scan", "--sim", *SMALL, "--object", "junk.stl", cwd=tmp_path)
+    assert_one_line_error(proc, "junk.stl")
+
+
+def test_unreadable_calibration(tmp_path: Path) -> None:
+    (tmp_path / "cal.json").write_text('{"format": "triscan-calibration", "version": 1}')
+    proc = triscan("scan", "--sim", *SMALL, "--calibration", "cal.json", cwd=tmp_path)
+    assert_one_line_error(proc, "cal.json", "units")
+    proc = triscan("scan", "--sim", *SMALL, "--calibration", "nope.json", cwd=tmp_path)
+    assert_one_line_error(proc, "nope.json", "does not exist")
+
+
+def test_calibration_for_another_camera(tmp_path: Path) -> None:
+    proc = triscan("scan", "--sim", *SMALL, "--out", "a.ply", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    proc = triscan("scan", "--sim", "--resolution", "640x480", "--steps", "2", "--no-progress",
+                   "--calibration", "a.calibration.json", cwd=tmp_path)
+    assert_one_line_error(proc, "320x240", "640x480")
+
+
+def test_port_that_does_not_exist(tmp_path: Path) -> None:
+    proc = triscan("scan", "--port", "/dev/ttyDOESNOTEXIST", cwd=tmp_path)
+    assert_one_line_error(proc, "/dev/ttyDOESNOTEXIST")
+
+
+def test_reply_that_never_comes_keeps_the_points(tmp_path: Path) -> None:
+    # The board hangs after 20 lines: the scan stops with a named timeout, and the steps
+    # already scanned are written.
+    proc = triscan("scan", "--sim", "--resolution", "320x240", "--steps", "10",
+                   "--no-progress", "--sim-faults", "stall_after=20", "--timeout", "0.3",
+                   "--out", "s.ply", cwd=tmp_path, timeout=60)
+    assert_one_line_error(proc, "no reply to", "sim://", "s")
+    partial = tmp_path / "s.partial.ply"
+    assert partial.exists()
+    assert len(o3d.io.read_point_cloud(str(partial)).points) > 0
+    assert not (tmp_path / "s.ply").exists()
+
+
+def test_bad_arguments_are_usage_errors(tmp_path: Path) -> None:
+    proc = triscan("scan", "--sim", "--steps", "0", cwd=tmp_path)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    proc = triscan("scan", "--sim", *SMALL, "--lasers", "left,middle", cwd=tmp_path)
+    assert_one_line_error(proc, "middle")
+    proc = triscan("scan", "--sim", *SMALL, "--sim-faults", "bogus=1", cwd=tmp_path)
+    assert_one_line_error(proc, "bogus")
+
+
+@pytest.mark.parametrize("name", ["cube", "star"])
+def test_other_builtins_scan(tmp_path: Path, name: str) -> None:
+    proc = triscan("scan", "--sim", *SMALL, "--object", name, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr

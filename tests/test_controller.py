@@ -1,0 +1,383 @@
+"""The host driver `scanner.controller.Controller` against the virtual firmware.
+
+Through ``sim://`` URLs and through an injected `VirtualSerial`, with faults:
+garbage before replies, lost replies, a hung board, a pulled cable, a board
+that restarts, a firmware of another protocol version.  Timeouts are small
+so that every failure case ends in well under a second or two.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from scanner.controller import ArgumentError, Controller, FirmwareInfo
+from scanner.errors import (
+    DeviceTimeout,
+    FirmwareError,
+    InputError,
+    PortError,
+    ProtocolError,
+)
+from sim.firmware import VirtualFirmware
+from sim.transport import VirtualSerial
+from sim.urlhandler import register
+
+FAST = {"timeout": 0.2, "move_timeout": 2.0, "retries": 2}
+
+
+@pytest.fixture(autouse=True)
+def _sim_urls() -> None:
+    register()
+
+
+@pytest.fixture
+def board() -> Iterator[tuple[VirtualFirmware, VirtualSerial]]:
+    fw = VirtualFirmware()
+    port = VirtualSerial(fw, timeout=3.0)
+    yield fw, port
+    port.close()
+    fw.close()
+
+
+def firmware_of(ctl: Controller) -> VirtualFirmware:
+    fw = ctl.transport.firmware
+    assert isinstance(fw, VirtualFirmware)
+    return fw
+
+
+def test_connects_through_a_sim_url() -> None:
+    with Controller("sim://?seed=1", **FAST) as ctl:
+        assert ctl.info == FirmwareInfo("triscan-virtual", "0.1.0", 1, 2)
+        assert ctl.identify() == ctl.info
+        assert ctl.lasers == 2
+        ctl.ping()
+    assert not ctl.is_open
+    assert not ctl.transport.is_open  # the controller opened it, so it closed it
+
+
+def test_moves_return_quantised_positions() -> None:
+    with Controller("sim://", **FAST) as ctl:
+        assert ctl.move_to(10) == 10.0125  # 88.89 microsteps rounded to 89
+        assert ctl.move_by(-20) == -10.0125
+        assert ctl.move_to(5, wait=False) == 4.95  # the rounded target
+        ctl.wait_moves()
+        assert ctl.position() == 4.95
+        assert ctl.move_by(0.06, wait=False) == 5.0625
+        ctl.wait_moves(timeout=1.0)
+        assert firmware_of(ctl).state_at().angle_deg == pytest.approx(5.0625)
+        assert ctl.status() == {"pos": 5.0625, "moving": False, "motor": True,
+                                "lasers": (False, False)}
+
+
+def test_injected_transport_is_used_as_is(board: tuple[VirtualFirmware, VirtualSerial]) -> None:
+    fw, port = board
+    with Controller(port, **FAST) as ctl:
+        assert ctl.port == "sim://"
+        assert ctl.move_to(90) == 90.0
+        assert fw.state_at().angle_deg == pytest.approx(90.0)
+    assert port.is_open  # not ours to close
+    assert port.timeout == 3.0  # restored
+
+
+def test_lasers_on_and_off() -> None:
+    with Controller("sim://", **FAST) as ctl:
+        fw = firmware_of(ctl)
+        ctl.set_laser(0, True)
+        assert fw.state_at().lasers == (True, False)
+        ctl.set_laser(1, True)
+        assert ctl.status()["lasers"] == (True, True)
+        ctl.set_laser(0, False)
+        assert fw.state_at().lasers == (False, True)
+        ctl.lasers_off()
+        assert fw.state_at().lasers == (False, False)
+
+
+def test_bad_arguments_are_refused_before_anything_is_sent() -> None:
+    with Controller("sim://", **FAST) as ctl:
+        fw = firmware_of(ctl)
+        before = fw.lines_received
+        bad_calls = [
+            lambda: ctl.set_laser(2, True),
+            lambda: ctl.set_laser(-1, True),
+            lambda: ctl.set_laser(True, True),
+            lambda: ctl.set_laser(0.5, True),  # type: ignore[arg-type]
+            lambda: ctl.move_to(math.nan),
+            lambda: ctl.move_to(math.inf),
+            lambda: ctl.move_by("x"),  # type: ignore[arg-type]
+            lambda: ctl.command("PING*16"),
+            lambda: ctl.command("MOVE 1\nSTOP"),
+            lambda: ctl.command("GET " + "a" * 60),
+            lambda: ctl.command("  "),
+            lambda: ctl.set_setting("speed", math.nan),
+            lambda: ctl.set_setting("speed", "1 2"),
+            lambda: ctl.get_setting("a b"),
+            lambda: ctl.wait_moves(timeout=-1),
+        ]
+        for call in bad_calls:
+            with pytest.raises(ValueError) as info:
+                call()
+            assert isinstance(info.value, InputError) and isinstance(info.value, ArgumentError)
+        assert fw.lines_received == before
+
+
+def test_laser_index_message_names_the_range() -> None:
+    with Controller("sim://?lasers=3", **FAST) as ctl, \
+            pytest.raises(ValueError, match=r"laser 3 does not exist.*3 lasers.*0 to 2"):
+        ctl.set_laser(3, True)
+
+
+def test_settings_round_trip_and_laser_count_follows() -> None:
+    with Controller("sim://", **FAST) as ctl:
+        ctl.set_setting("speed", 360.0)
+        assert ctl.get_setting("speed") == "360"
+        ctl.set_setting("watchdog_ms", 2500)
+        assert ctl.get_setting("watchdog_ms") == "2500"
+        with pytest.raises(FirmwareError) as info:
+            ctl.set_setting("speed", -1)
+        assert info.value.reason == "value out of range speed"
+        with pytest.raises(FirmwareError, match="unknown setting foo"):
+            ctl.get_setting("foo")
+        ctl.set_setting("lasers", 3)
+        assert ctl.lasers == 3
+        ctl.set_laser(2, True)
+        assert firmware_of(ctl).state_at().lasers == (False, False, True)
+
+
+def test_reply_parsing_skips_noise_and_comments() -> None:
+    parse = Controller._parse_reply
+    assert parse(b"ok") == (True, "")
+    assert parse(b"ok 12.5000\r") == (True, "12.5000")
+    assert parse(b"\xff\x00\x93Zok 12.5000") == (True, "12.5000")
+    assert parse(b"xyzokok pos=1") == (True, "pos=1")  # 'ok' glued to noise is not a reply
+    assert parse(b"\x81okerror: bad number x") == (False, "bad number x")
+    assert parse(b"error: unknown command LOOK") == (False, "unknown command LOOK")
+    assert parse(b"\xfe\xfferror: checksum") == (False, "checksum")
+    assert parse(b"# watchdog: lasers off, ok") is None
+    assert parse(b"okay") is None
+    assert parse(b"\xff\xfe") is None
+    assert parse(b"") is None
+
+
+def test_garbage_before_replies_is_ignored() -> None:
+    with Controller("sim://?seed=5&garbage=1.0", **FAST) as ctl:
+        assert firmware_of(ctl).garbage == 1.0
+        assert ctl.info.lasers == 2
+        assert ctl.move_to(10) == 10.0125
+        assert ctl.move_by(10) == 20.025
+        ctl.set_laser(1, True)
+        assert ctl.status() == {"pos": 20.025, "moving": False, "motor": True,
+                                "lasers": (False, True)}
+        assert ctl.get_setting("steps_per_deg") == "8.888889"
+
+
+def test_lost_reply_is_resent_and_executed_once(
+        board: tuple[VirtualFirmware, VirtualSerial]) -> None:
+    fw, port = board
+    with Controller(port, timeout=0.2, move_timeout=0.5) as ctl:
+        lines = fw.lines_received
+        fw.drop_next = 1  # the reply to MOVEBY
+        assert ctl.move_by(10) == 10.0125  # moved once, not twice
+        assert fw.lines_received == lines + 4  # MOVEBY twice, WAIT, POS
+        ctl.move_by(10, wait=False)
+        fw.drop_next = 1  # the reply to WAIT
+        t0 = time.monotonic()
+        ctl.wait_moves()
+        assert 0.45 < time.monotonic() - t0 < 1.5  # one move_timeout, then the resend
+        assert ctl.position() == 20.025
+
+
+def test_random_reply_loss_is_recovered() -> None:
+    with Controller("sim://?seed=2&drop=0.3", timeout=0.1, move_timeout=0.3,
+                    retries=6) as ctl:
+        assert [ctl.move_by(d) for d in (10, 20, -30)] == [10.0125, 30.0375, 0.0]
+        ctl.set_laser(0, True)
+        assert firmware_of(ctl).state_at().lasers == (True, False)
+
+
+def test_hung_board_gives_device_timeout_naming_command_port_and_time() -> None:
+    url = "sim://?stall_after=5"  # PING, ID and two LASER lines at connect, then one more
+    ctl = Controller(url, timeout=0.2, retries=1)
+    ctl.ping()
+    t0 = time.monotonic()
+    with pytest.raises(DeviceTimeout) as info:
+        ctl.move_to(5)
+    elapsed = time.monotonic() - t0
+    message = str(info.value)
+    assert "'MOVE 5'" in message and url in message
+    assert re.search(r"after 0\.[3-5]\d s", message), message
+    assert info.value.command == "MOVE 5" and info.value.port == url
+    assert 0.35 < info.value.waited_s < 0.6
+    assert elapsed < 1.5  # including the attempt to switch the lasers off
+    t0 = time.monotonic()
+    ctl.close()
+    assert time.monotonic() - t0 < 1.0
+
+
+def test_board_that_never_answers_fails_to_connect_in_bounded_time() -> None:
+    t0 = time.monotonic()
+    with pytest.raises(DeviceTimeout, match=r"'PING' from sim://\?stall_after=0 after"):
+        Controller("sim://?stall_after=0", timeout=0.2, retries=1)
+    assert time.monotonic() - t0 < 1.5
+
+
+def test_missing_port_gives_one_line_port_error() -> None:
+    with pytest.raises(PortError) as info:
+        Controller("/dev/ttyDOESNOTEXIST", timeout=0.2)
+    message = str(info.value)
+    assert message.startswith("cannot open serial port /dev/ttyDOESNOTEXIST: ")
+    assert "\n" not in message
+
+
+def test_bad_sim_url_gives_port_error() -> None:
+    with pytest.raises(PortError, match="unknown option 'frob'"):
+        Controller("sim://?frob=1", timeout=0.2)
+
+
+def test_lasers_go_off_when_a_command_fails() -> None:
+    with Controller("sim://", **FAST) as ctl:
+        fw = firmware_of(ctl)
+        ctl.set_laser(0, True)
+        ctl.set_laser(1, True)
+        ctl.set_motor(False)
+        with pytest.raises(FirmwareError) as info:
+            ctl.move_to(10)
+        assert info.value.reason == "motor disabled"
+        assert "MOVE 10" in str(info.value)
+        assert fw.state_at().lasers == (False, False)
+
+
+def test_lasers_go_off_even_when_replies_are_lost(caplog: pytest.LogCaptureFixture) -> None:
+    with Controller("sim://", timeout=0.1, retries=1) as ctl:
+        fw = firmware_of(ctl)
+        ctl.set_laser(1, True)
+        fw.drop_reply = 1.0  # the board executes commands but every reply is lost
+        with caplog.at_level(logging.WARNING, logger="scanner.controller"), \
+                pytest.raises(DeviceTimeout):
+            ctl.position()
+        assert fw.state_at().lasers == (False, False)
+        assert "could not switch laser" in caplog.text
+        fw.drop_reply = 0.0
+
+
+def test_close_switches_lasers_off() -> None:
+    ctl = Controller("sim://", **FAST)
+    fw = firmware_of(ctl)
+    ctl.set_laser(1, True)
+    ctl.close()
+    ctl.close()  # twice is fine
+    assert fw.state_at().lasers == (False, False)
+    with pytest.raises(PortError, match="closed"):
+        ctl.ping()
+
+
+def test_emergency_stop(board: tuple[VirtualFirmware, VirtualSerial]) -> None:
+    fw, port = board
+    with Controller(port, **FAST) as ctl:
+        ctl.set_laser(0, True)
+        ctl.set_setting("speed", 10)
+        ctl.move_to(90, wait=False)
+        ctl.emergency_stop()
+        state = ctl.status()
+        assert state["moving"] is False and state["motor"] is False
+        assert state["lasers"] == (False, False)
+        assert 0 <= float(state["pos"]) < 90  # type: ignore[arg-type]
+        with pytest.raises(FirmwareError, match="motor disabled"):
+            ctl.move_to(1)
+        ctl.set_motor(True)
+        ctl.set_setting("speed", 720)
+        assert ctl.move_to(1) == 1.0125
+        # a WAIT cut short by STOP is an error for whoever waited
+        ctl.set_setting("speed", 10)
+        ctl.move_to(90, wait=False)
+
+        def panic_button() -> None:  # another sender on the line, once WAIT is pending
+            end = time.monotonic() + 2.0
+            while not fw.waiting and time.monotonic() < end:
+                time.sleep(0.001)
+            fw.receive(b"STOP\n")
+
+        threading.Thread(target=panic_button).start()
+        with pytest.raises(FirmwareError, match="stopped"):
+            ctl.wait_moves()
+        assert fw.state_at().angle_deg < 90
+
+
+def test_protocol_version_mismatch() -> None:
+    fw = VirtualFirmware(protocol=2)
+    port = VirtualSerial(fw, timeout=1.0)
+    try:
+        with pytest.raises(ProtocolError) as info:
+            Controller(port, **FAST)
+        message = str(info.value)
+        assert "protocol 2" in message and "protocol 1" in message
+    finally:
+        port.close()
+        fw.close()
+    with pytest.raises(ProtocolError, match="protocol 7"):
+        Controller("sim://?protocol=7", **FAST)
+
+
+def test_pulled_cable_gives_port_error(board: tuple[VirtualFirmware, VirtualSerial]) -> None:
+    _, port = board
+    ctl = Controller(port, **FAST)
+    ctl.set_laser(0, True)
+    port.disconnect()
+    with pytest.raises(PortError, match=r"lost serial port sim://"):
+        ctl.ping()
+    ctl.close()  # best effort, no exception
+
+
+def test_board_restart_is_resynchronised(
+        board: tuple[VirtualFirmware, VirtualSerial], caplog: pytest.LogCaptureFixture) -> None:
+    fw, port = board
+    with Controller(port, **FAST) as ctl:
+        assert ctl.move_to(10) == 10.0125
+        fw.restart()  # e.g. a brown-out: line numbers start again at 1
+        with caplog.at_level(logging.WARNING, logger="scanner.controller"):
+            assert ctl.position() == 0.0
+        assert "restart" in caplog.text
+        assert ctl.move_by(10) == 10.0125
+        ctl.set_setting("speed", 100)
+        ctl.command("SAVE")
+        ctl.set_setting("speed", 50)
+        assert ctl.reset() == ctl.info
+        assert ctl.get_setting("speed") == "100"
+
+
+def test_partial_line_and_banner_before_connecting(
+        board: tuple[VirtualFirmware, VirtualSerial]) -> None:
+    fw, port = board
+    fw.restart()  # prints its banner
+    port.write(b"MOV")  # a previous program died in the middle of a line
+    with Controller(port, **FAST) as ctl:
+        assert ctl.move_to(1) == 1.0125
+
+
+def test_without_line_numbers() -> None:
+    with Controller("sim://", line_numbers=False, **FAST) as ctl:
+        assert ctl.move_to(10) == 10.0125
+        ctl.set_laser(0, True)
+        assert ctl.status()["lasers"] == (True, False)
+        with pytest.raises(FirmwareError, match="unknown command FOO"):
+            ctl.command("FOO")
+
+
+def test_raw_command_returns_reply_data() -> None:
+    with Controller("sim://", **FAST) as ctl:
+        assert ctl.command("ID").startswith("name=triscan-virtual ")
+        assert ctl.command("PING") == ""
+        assert ctl.command("laser 0") == "0"
+
+
+@pytest.mark.parametrize("kwargs", [{"timeout": 0}, {"move_timeout": -1}, {"retries": -1},
+                                    {"timeout": math.nan}])
+def test_bad_constructor_arguments(kwargs: dict[str, float]) -> None:
+    with pytest.raises(ValueError):
+        Controller("sim://", **kwargs)
