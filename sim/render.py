@@ -21,17 +21,19 @@ from sim.rig import Rig
 
 __all__ = ["Renderer"]
 
-_LUT_LEVELS = 16384
 
 
 @dataclass
 class _Geometry:
+    """The view at one angle, one row per pixel (flat index ``v * width + u``)."""
+
     angle: float
-    pixel: np.ndarray  # (M,) flat indices of pixels whose ray hit something
-    points: np.ndarray  # (M, 3) hit points, turntable (world) frame at this angle, mm
-    normals: np.ndarray  # (M, 3) unit normals facing the camera, world frame
-    albedo: np.ndarray  # (M, 3) linear RGB
-    base: np.ndarray  # (M, 3) linear radiance under ambient and room light
+    points: np.ndarray  # (H*W, 3) hit points, turntable (world) frame at this angle, mm
+    normals: np.ndarray  # (H*W, 3) unit normals facing the camera, world frame
+    albedo: np.ndarray  # (H*W, 3) linear RGB
+    base: np.ndarray  # (H*W, 3) linear radiance under ambient and room light
+    electrons: np.ndarray | None = None  # (H, W, 3) BGR blurred signal of ``base``, electrons
+    noise_sd: np.ndarray | None = None  # (H, W, 3) its shot + read noise sigma, electrons
 
 
 class Renderer:
@@ -72,10 +74,6 @@ class Renderer:
         self.rays_cast = 0
         self._init_table(table_t)
         self._init_object_region()
-        gamma = rig.optics.gamma
-        self._lut = np.round(
-            255.0 * np.linspace(0.0, 1.0, _LUT_LEVELS) ** (1.0 / gamma)
-        ).astype(np.uint8)
         # A bank of standard normals read at random offsets: as good as fresh noise for a
         # camera model and 10x cheaper than drawing 3.7 million numbers per frame.
         n = h * w * 3
@@ -96,11 +94,29 @@ class Renderer:
         scene.add_triangles(table_t)
         ans = self._cast(scene, self._eye, self._dirs)
         t = ans["t_hit"].numpy()
-        self._table_t = np.where(np.isfinite(t), t, np.inf).astype(np.float32)
+        hit = np.isfinite(t)
+        self._table_t = np.where(hit, t, np.inf).astype(np.float32)
         normals = ans["primitive_normals"].numpy()
         flip = np.einsum("ij,ij->i", normals, self._dirs) > 0
         normals[flip] *= -1
-        self._table_normals = normals
+        normals[~hit] = 0.0
+        # Pixels that see nothing get a point far away, so no laser plane comes near them.
+        points = np.full(self._dirs.shape, 1e6, np.float32)
+        points[hit] = self._eye + self._dirs[hit] * t[hit, None]
+        ring = 0.22 + 0.04 * np.cos(np.hypot(points[:, 0], points[:, 1]) * (2 * np.pi / 12.0))
+        # The table: dark grey with faint rings, so it reads as a turntable in a picture.
+        alb = np.where(hit, ring, 0.0).astype(np.float32)[:, None].repeat(3, axis=1)
+        base = self._shade(alb, normals)
+        base[~hit] = 0.01  # a dim backdrop
+        self._table = _Geometry(float("nan"), points, normals, alb, base)
+
+    def _shade(self, alb: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """Radiance (N, 3) of albedo (N, 3) under ambient and room light, world normals (N, 3)."""
+        optics = self.rig.optics
+        light = np.array([0.35, -0.45, 0.82], np.float32)
+        light /= np.linalg.norm(light)
+        shade = optics.ambient + optics.room_light * np.clip(normals @ light, 0.0, None)
+        return (alb * shade[:, None]).astype(np.float32)
 
     def _init_object_region(self) -> None:
         # Pixels whose rays can meet the object at some angle: those that cross the
@@ -128,31 +144,21 @@ class Renderer:
         ans = self._cast(self._object_scene, rot.T @ self._eye, dirs_obj)
         t_obj = ans["t_hit"].numpy()
         in_front = np.isfinite(t_obj) & (t_obj < self._table_t[cand])
-        obj_pix = cand[in_front]
-        t_all = self._table_t.copy()
-        t_all[obj_pix] = t_obj[in_front]
-        pixel = np.flatnonzero(np.isfinite(t_all))
-        is_obj = np.zeros(t_all.shape, bool)
-        is_obj[obj_pix] = True
-        is_obj = is_obj[pixel]
-        points = self._eye + self._dirs[pixel] * t_all[pixel, None]
-        normals = self._table_normals[pixel]
+        pix = cand[in_front]
+        points = self._table.points.copy()
+        normals = self._table.normals.copy()
+        alb = self._table.albedo.copy()
+        base = self._table.base.copy()
+        p_obj = self._eye + self._dirs[pix] * t_obj[in_front, None]
         n_obj = ans["primitive_normals"].numpy()[in_front] @ rot.T
-        flip = np.einsum("ij,ij->i", n_obj, self._dirs[obj_pix]) > 0
+        flip = np.einsum("ij,ij->i", n_obj, self._dirs[pix]) > 0
         n_obj[flip] *= -1  # face the camera whatever the mesh's winding
-        normals[is_obj] = n_obj
-        alb = np.empty((pixel.size, 3), np.float32)
-        alb[is_obj] = albedo(points[is_obj] @ rot)  # texture is fixed to the object
-        tp = points[~is_obj]
-        # The table: dark grey with faint rings, so it reads as a turntable in a picture.
-        ring = 0.22 + 0.04 * np.cos(np.hypot(tp[:, 0], tp[:, 1]) * (2 * np.pi / 12.0))
-        alb[~is_obj] = ring[:, None].astype(np.float32)
-        optics = self.rig.optics
-        light = np.array([0.35, -0.45, 0.82], np.float32)
-        light /= np.linalg.norm(light)
-        shade = optics.ambient + optics.room_light * np.clip(normals @ light, 0.0, None)
-        base = alb * shade[:, None]
-        self._geom = _Geometry(angle_deg, pixel, points, normals, alb, base)
+        a_obj = albedo(p_obj @ rot)  # the texture is fixed to the object
+        points[pix] = p_obj
+        normals[pix] = n_obj
+        alb[pix] = a_obj
+        base[pix] = self._shade(a_obj, n_obj)
+        self._geom = _Geometry(angle_deg, points, normals, alb, base)
         return self._geom
 
     # -- images -------------------------------------------------------------------------------
@@ -163,7 +169,7 @@ class Renderer:
         Returns
         -------
         sel : (K,) int array
-            Indices into ``geom`` of the points the laser reaches.
+            Flat pixel indices of the points the laser reaches.
         irradiance : (K,) float32 array
             Linear irradiance at those points.
         """
@@ -224,30 +230,64 @@ class Renderer:
         """
         geom = self.geometry(angle_deg)
         h, w = self._shape
-        radiance = np.zeros((h * w, 3), np.float32)
-        radiance[:] = 0.01  # a dim backdrop
-        radiance[geom.pixel] = geom.base
+        optics = self.rig.optics
+        gain = optics.exposure * optics.full_well
+        if geom.electrons is None:
+            # The ambient image is shared by every frame at this angle; blur is linear, so
+            # the lasers' light is blurred and added separately, only where it falls.
+            img = cv2.cvtColor(geom.base.reshape(h, w, 3), cv2.COLOR_RGB2BGR)
+            if optics.blur_sigma_px > 0:
+                img = cv2.GaussianBlur(img, (0, 0), optics.blur_sigma_px)
+            geom.electrons = cv2.multiply(img, gain)
+            geom.noise_sd = cv2.sqrt(cv2.add(cv2.max(geom.electrons, 0.0),
+                                             optics.read_noise ** 2))
+        electrons = geom.electrons
+        noise_sd = geom.noise_sd
+        sels, lights = [], []
         for i, las in enumerate(self.rig.lasers):
             if las.output < len(lasers_on) and lasers_on[las.output]:
                 sel, irr = self.laser_irradiance(geom, i)
-                color = las.color.astype(np.float32)
-                radiance[geom.pixel[sel]] += geom.albedo[sel] * irr[:, None] * color
-        return self.expose(radiance.reshape(h, w, 3))
+                sels.append(sel)
+                lights.append(geom.albedo[sel] * irr[:, None] * las.color.astype(np.float32))
+        if sels and sum(len(x) for x in sels):
+            sel = np.concatenate(sels)
+            light = np.concatenate(lights)
+            pad = int(np.ceil(4 * optics.blur_sigma_px)) + 1
+            v, u = np.divmod(sel, w)
+            v0, v1 = max(v.min() - pad, 0), min(v.max() + pad + 1, h)
+            u0, u1 = max(u.min() - pad, 0), min(u.max() + pad + 1, w)
+            patch = np.zeros((v1 - v0, u1 - u0, 3), np.float32)
+            np.add.at(patch, (v - v0, u - u0), light[:, ::-1])  # RGB -> BGR
+            if optics.blur_sigma_px > 0:
+                patch = cv2.GaussianBlur(patch, (0, 0), optics.blur_sigma_px)
+            electrons = electrons.copy()
+            noise_sd = noise_sd.copy()
+            roi = electrons[v0:v1, u0:u1]
+            roi += patch * np.float32(gain)
+            noise_sd[v0:v1, u0:u1] = cv2.sqrt(cv2.add(cv2.max(roi, 0.0),
+                                                      optics.read_noise ** 2))
+        return self._encode(electrons, noise_sd)
 
     def expose(self, radiance: np.ndarray) -> np.ndarray:
         """Turn linear radiance (H, W, 3) RGB into an 8-bit BGR frame (blur, noise, gamma)."""
         optics = self.rig.optics
-        img = radiance
+        img = cv2.cvtColor(radiance, cv2.COLOR_RGB2BGR)
         if optics.blur_sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), optics.blur_sigma_px)
-        electrons = img * np.float32(optics.exposure * optics.full_well)
+        electrons = cv2.multiply(img, optics.exposure * optics.full_well)
+        sd = cv2.sqrt(cv2.add(cv2.max(electrons, 0.0), optics.read_noise ** 2))
+        return self._encode(electrons, sd)
+
+    def _encode(self, electrons: np.ndarray, noise_sd: np.ndarray) -> np.ndarray:
+        """Add noise to a BGR signal (H, W, 3) in electrons, saturate, gamma-encode to uint8."""
+        optics = self.rig.optics
         if optics.noise:
             # Shot noise (variance = signal) and read noise, as one Gaussian.
-            sd = np.sqrt(np.maximum(electrons, 0.0) + np.float32(optics.read_noise ** 2))
             n = electrons.size
             start = int(self._rng.integers(0, self._noise_bank.size - n))
-            electrons += sd * self._noise_bank[start:start + n].reshape(electrons.shape)
-        scale = np.float32((_LUT_LEVELS - 1) / optics.full_well)
-        idx = np.clip(electrons * scale + 0.5, 0, _LUT_LEVELS - 1).astype(np.uint16)
-        out = self._lut[idx]
-        return np.ascontiguousarray(out[:, :, ::-1])
+            noise = self._noise_bank[start:start + n].reshape(electrons.shape)
+            electrons = cv2.add(electrons, cv2.multiply(noise_sd, noise))
+        level = cv2.max(cv2.multiply(electrons, 1.0 / optics.full_well), 0.0)
+        encoded = cv2.pow(level, 1.0 / optics.gamma)
+        # Saturates at 255 like a sensor at full well; rounds to the nearest level.
+        return cv2.convertScaleAbs(encoded, alpha=255.0)
