@@ -68,6 +68,10 @@ class ArgumentError(InputError, ValueError):
     """
 
 
+# Commands after which the table's target is no longer the last MOVE's.
+_FORGETS_TARGET = frozenset({"STOP", "ZERO", "RESET", "SET", "MOTOR"})
+
+
 @dataclass(frozen=True)
 class FirmwareInfo:
     """What the firmware says about itself in reply to ``ID``.
@@ -203,6 +207,10 @@ class Controller:
         self._answering = True  # False after a timeout, until the board answers again
         self._closed = False
         self._info: FirmwareInfo | None = None
+        # For deadlines of WAIT: the last target and when the move to it should end.
+        self._motion: tuple[float, float] | None = None  # (speed deg/s, accel deg/s^2)
+        self._target: float | None = None
+        self._move_end: float | None = None
 
         if isinstance(port, str):
             self.port = port
@@ -221,6 +229,7 @@ class Controller:
             self._sync()
             self.identify()
             self.lasers_off()
+            self._read_motion()
         except BaseException:
             self._release_port()
             self._closed = True
@@ -294,6 +303,8 @@ class Controller:
         wait = self.timeout if timeout is None else timeout
         if not (math.isfinite(wait) and wait > 0):
             raise ArgumentError(f"timeout must be a positive number of seconds, got {timeout!r}")
+        if cmd.split()[0].upper() in _FORGETS_TARGET:
+            self._target = self._move_end = None  # position no longer follows from our moves
         with self._lock:
             self._check_open()
             try:
@@ -569,9 +580,11 @@ class Controller:
             rounded ``deg`` to.
         """
         target = _finite(deg, "deg")
+        start = self._target if self._target is not None else self.position()
         data = self.command(f"MOVE {_format_number(target)}")
+        self._expect_move(start, self._float_reply("MOVE", data))
         if not wait:
-            return self._float_reply("MOVE", data)
+            return self._target
         self.wait_moves()
         return self.position()
 
@@ -593,11 +606,33 @@ class Controller:
             without, the new absolute target as rounded by the firmware.
         """
         delta = _finite(deg, "deg")
+        start = self._target if self._target is not None else self.position()
         data = self.command(f"MOVEBY {_format_number(delta)}")
+        self._expect_move(start, self._float_reply("MOVEBY", data))
         if not wait:
-            return self._float_reply("MOVEBY", data)
+            return self._target
         self.wait_moves()
         return self.position()
+
+    def _read_motion(self) -> None:
+        """Read speed, acceleration and position, which give each move's expected duration."""
+        self._motion = (float(self.get_setting("speed")), float(self.get_setting("accel")))
+        self._target = self.position()
+
+    def _expect_move(self, start: float, target: float) -> None:
+        """Note when a move from ``start`` to ``target`` (degrees) should be over."""
+        if self._motion is None:
+            self._read_motion()
+        assert self._motion is not None
+        speed, accel = self._motion
+        dist = abs(target - start)
+        # Trapezoidal profile from rest to rest (a triangle when it never reaches speed).
+        if dist >= speed * speed / accel:
+            duration = dist / speed + speed / accel
+        else:
+            duration = 2.0 * math.sqrt(dist / accel)
+        self._move_end = time.monotonic() + duration
+        self._target = target
 
     def wait_moves(self, timeout: float | None = None) -> None:
         """Wait until the table stands still (``WAIT``).
@@ -605,7 +640,10 @@ class Controller:
         Parameters
         ----------
         timeout : float or None, optional
-            Seconds to wait per attempt; None uses ``move_timeout``.
+            Seconds to wait per attempt.  None waits for the expected end of
+            the last move (from its distance and the board's speed and
+            acceleration) plus the reply timeout, at most ``move_timeout``;
+            so a lost reply costs about one move, not ``move_timeout``.
 
         Raises
         ------
@@ -614,7 +652,12 @@ class Controller:
         DeviceTimeout
             If the move does not end in time.
         """
-        self.command("WAIT", timeout=self.move_timeout if timeout is None else timeout)
+        if timeout is None:
+            timeout = self.move_timeout
+            if self._move_end is not None:
+                left = max(0.0, self._move_end - time.monotonic())
+                timeout = min(self.move_timeout, 1.2 * left + self.timeout)
+        self.command("WAIT", timeout=timeout)
 
     def position(self) -> float:
         """Return the table's current angle in degrees (``POS``), quantised to microsteps."""
@@ -737,6 +780,8 @@ class Controller:
         else:
             raise ArgumentError(f"invalid value {value!r} for setting {name}")
         self.command(f"SET {name} {text}")
+        if name.lower() in ("speed", "accel"):
+            self._motion = None
         if name.lower() == "lasers":
             self.identify()  # the laser count bounds set_laser and lasers_off
 

@@ -189,7 +189,9 @@ def test_lost_reply_is_resent_and_executed_once(
         fw.drop_next = 1  # the reply to WAIT
         t0 = time.monotonic()
         ctl.wait_moves()
-        assert 0.45 < time.monotonic() - t0 < 1.5  # one move_timeout, then the resend
+        # The resend goes out when the move should be over (plus the reply timeout),
+        # not after the whole move_timeout.
+        assert time.monotonic() - t0 < 0.45
         assert ctl.position() == 20.025
 
 
@@ -202,7 +204,7 @@ def test_random_reply_loss_is_recovered() -> None:
 
 
 def test_hung_board_gives_device_timeout_naming_command_port_and_time() -> None:
-    url = "sim://?stall_after=5"  # PING, ID and two LASER lines at connect, then one more
+    url = "sim://?stall_after=8"  # PING, ID, two LASER, GET speed/accel, POS; then one more
     ctl = Controller(url, timeout=0.2, retries=1)
     ctl.ping()
     t0 = time.monotonic()
