@@ -39,18 +39,23 @@ def bench_object(name: str, steps: int, seed: int) -> dict[str, float]:
     settings = ScanSettings(steps=steps)
     pinhole = CameraModel(cal.camera.matrix, np.zeros(5), cal.camera.size)
     baseline_pts: list[np.ndarray] = []
+    diff_baseline_pts: list[np.ndarray] = []
     kept_frames: list[tuple[np.ndarray, np.ndarray]] = []
 
     def hook(step, angle, off, ons):
         for las, on in ons:
-            line = extract_line_baseline(on.image)
-            if len(line):
-                # No undistortion: the pinhole model with the same intrinsics.
-                pts = camera_to_object(triangulate_laser(line.pixels, pinhole, las.plane),
-                                       cal.table_to_camera, angle)
-                ok = (np.isfinite(pts).all(axis=1) & (pts[:, 2] >= settings.min_z_mm)
-                      & (np.hypot(pts[:, 0], pts[:, 1]) <= settings.max_radius_mm))
-                baseline_pts.append(pts[ok])
+            # The plain baseline on the raw frame, and (to show where the gain comes from)
+            # the same on the laser-on minus laser-off difference.
+            for image, sink in ((on.image, baseline_pts),
+                                (cv2.subtract(on.image, off.image), diff_baseline_pts)):
+                line = extract_line_baseline(image)
+                if len(line):
+                    # No undistortion: the pinhole model with the same intrinsics.
+                    pts = camera_to_object(triangulate_laser(line.pixels, pinhole, las.plane),
+                                           cal.table_to_camera, angle)
+                    ok = (np.isfinite(pts).all(axis=1) & (pts[:, 2] >= settings.min_z_mm)
+                          & (np.hypot(pts[:, 0], pts[:, 1]) <= settings.max_radius_mm))
+                    sink.append(pts[ok])
             if len(kept_frames) < 16 and step % max(1, steps // 16) == 0:
                 kept_frames.append((on.image, off.image))
 
@@ -60,10 +65,8 @@ def bench_object(name: str, steps: int, seed: int) -> dict[str, float]:
     wall = time.perf_counter() - t0
     render = rig.camera.render_seconds
     acc = evaluate(rig.rig, rig.obj, result.cloud.points, samples=30000, seed=seed)
-    base = np.concatenate(baseline_pts) if baseline_pts else np.zeros((0, 3))
-    base_err = surface_distances(rig.obj, base)
-    base_rms = float(np.sqrt(np.mean(base_err ** 2))) if len(base_err) else float("inf")
-    base_p95 = float(np.percentile(base_err, 95)) if len(base_err) else float("inf")
+    base, base_rms, base_p95 = _errors(rig, baseline_pts)
+    dbase, dbase_rms, dbase_p95 = _errors(rig, diff_baseline_pts)
 
     cv2.setNumThreads(1)
     times = []
@@ -83,6 +86,9 @@ def bench_object(name: str, steps: int, seed: int) -> dict[str, float]:
           "(threshold + centre of mass, no undistortion)")
     print(f"ratio baseline/triscan: RMS {base_rms / acc.rms_mm:.1f}x, p95 "
           f"{base_p95 / acc.p95_mm:.1f}x")
+    print(f"baseline on on-off difference: {len(dbase)} points: RMS {dbase_rms:.4f} mm, p95 "
+          f"{dbase_p95:.4f} mm; ratio to triscan RMS {dbase_rms / acc.rms_mm:.1f}x, "
+          f"p95 {dbase_p95 / acc.p95_mm:.1f}x")
     print(f"line extraction: {fps:.1f} frames/s on one core (median of 3 x "
           f"{len(kept_frames)} scan frames)")
     print(f"scan wall time {wall:.1f} s = rendering {render:.1f} s + triscan {wall - render:.1f} s "
@@ -91,6 +97,14 @@ def bench_object(name: str, steps: int, seed: int) -> dict[str, float]:
     ok = acc.rms_mm <= 0.10 and acc.p95_mm <= 0.25 and acc.coverage >= 0.90
     print("targets (RMS <= 0.10, p95 <= 0.25, coverage >= 90 %):", "met" if ok else "NOT met")
     return {"rms": acc.rms_mm, "p95": acc.p95_mm, "coverage": acc.coverage, "ok": ok}
+
+
+def _errors(rig, parts: list[np.ndarray]) -> tuple[np.ndarray, float, float]:
+    pts = np.concatenate(parts) if parts else np.zeros((0, 3))
+    err = surface_distances(rig.obj, pts)
+    if len(err) == 0:
+        return pts, float("inf"), float("inf")
+    return pts, float(np.sqrt(np.mean(err ** 2))), float(np.percentile(err, 95))
 
 
 def main() -> int:

@@ -44,7 +44,10 @@ def _positive_int(text: str) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
-    parser = argparse.ArgumentParser(prog="triscan", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="triscan",
+        description="Drive a laser-turntable 3D scanner (or its simulator) and write point clouds.",
+    )
     parser.add_argument("-v", "--verbose", action="count", default=0,
                         help="more log output (-vv for serial traffic)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

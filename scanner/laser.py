@@ -151,12 +151,15 @@ class LineParams:
         ``[0, 0.5)``.
     min_run : int
         A stripe is a continuous line: points are kept only in runs of at
-        least this many consecutive rows whose centres move by at most
-        ``max_jump`` pixels from row to row.  This removes isolated noise
-        peaks, which in dark, gamma-encoded regions reach 5 sigma somewhere in
-        almost every frame.  1 disables it.
+        least this many consecutive rows whose centres join up (see
+        ``max_jump``).  This removes isolated noise peaks, which in dark,
+        gamma-encoded regions reach 5 sigma somewhere in almost every frame.
+        1 disables it.
     max_jump : float
-        Largest column change, pixels, between consecutive rows of one run.
+        Two consecutive rows join up when their centres are at most
+        ``max_jump`` plus their mean width apart, pixels: a stripe slanting
+        across the rows (on a face seen edge-on, such as the top of a box)
+        is wide in each row by about as much as it moves from row to row.
     """
 
     min_contrast: float = 12.0
@@ -531,7 +534,7 @@ def extract_line(
     )
     rows = r[ok] + y0
     cols = j[ok] + offset[ok] + x0
-    keep = _in_runs(rows, cols, params.min_run, params.max_jump)
+    keep = _in_runs(rows, cols, width[ok], params.min_run, params.max_jump)
     return LaserLine(
         rows=rows[keep],
         cols=cols[keep],
@@ -540,11 +543,14 @@ def extract_line(
     )
 
 
-def _in_runs(rows: np.ndarray, cols: np.ndarray, min_run: int, max_jump: float) -> np.ndarray:
+def _in_runs(
+    rows: np.ndarray, cols: np.ndarray, width: np.ndarray, min_run: int, max_jump: float
+) -> np.ndarray:
     """Mask of points (rows ascending) lying in runs of >= min_run coherent consecutive rows."""
     if min_run <= 1 or rows.size == 0:
         return np.ones(rows.size, bool)
-    linked = (np.diff(rows) == 1) & (np.abs(np.diff(cols)) <= max_jump)
+    reach = max_jump + 0.5 * (width[1:] + width[:-1])
+    linked = (np.diff(rows) == 1) & (np.abs(np.diff(cols)) <= reach)
     run_id = np.concatenate([[0], np.cumsum(~linked)])
     return np.bincount(run_id)[run_id] >= min_run
 

@@ -104,3 +104,28 @@ def test_bad_arguments_are_usage_errors(tmp_path: Path) -> None:
 def test_other_builtins_scan(tmp_path: Path, name: str) -> None:
     proc = triscan("scan", "--sim", *SMALL, "--object", name, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_ctrl_c_writes_points_so_far(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "scanner", "scan", "--sim", "--resolution", "320x240",
+         "--steps", "2000", "--no-progress", "--out", "c.ply"],
+        cwd=tmp_path, stderr=subprocess.PIPE, text=True,
+    )
+    assert proc.stderr is not None
+    # Wait until scanning has begun (the calibration line comes just before it).
+    deadline = time.monotonic() + 60
+    for line in proc.stderr:
+        if "calibration written" in line or time.monotonic() > deadline:
+            break
+    time.sleep(1.5)
+    proc.send_signal(signal.SIGINT)
+    rest = proc.stderr.read()
+    assert proc.wait(timeout=30) == 130
+    assert "Traceback" not in rest
+    assert "interrupted by the user" in rest
+    cloud = o3d.io.read_point_cloud(str(tmp_path / "c.partial.ply"))
+    assert len(cloud.points) > 0

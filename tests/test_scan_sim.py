@@ -90,3 +90,27 @@ def test_wrong_calibration_is_visible_in_accuracy() -> None:
     assert np.median(surface_distances(rig.obj, good_pts)) < 0.05
     assert np.median(surface_distances(rig.obj, bad_pts)) > 0.5
     rig.close()
+
+
+def test_user_mesh_file_scans_accurately(tmp_path) -> None:
+    """Any STL in millimetres: a standing torus (a through hole, saddle-shaped inner wall)."""
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh.create_torus(torus_radius=32.0, tube_radius=11.0,
+                                                  radial_resolution=120, tubular_resolution=60)
+    mesh.rotate(mesh.get_rotation_matrix_from_xyz((np.pi / 2, 0.0, 0.0)), center=(0, 0, 0))
+    mesh.translate((5.0, -3.0, 40.0))  # placement must not depend on where the file puts it
+    mesh.compute_triangle_normals()
+    path = tmp_path / "torus.stl"
+    assert o3d.io.write_triangle_mesh(str(path), mesh)
+    rig = create_rig(object=str(path), seed=9)
+    assert abs(rig.obj.vertices[:, 2].min()) < 1e-9
+    assert np.abs(rig.obj.vertices[:, :2].max(axis=0) + rig.obj.vertices[:, :2].min(axis=0)).max() \
+        < 1e-6
+    with Controller(rig.port) as ctl:
+        result = run_scan(ctl, rig.camera, rig.ground_truth, ScanSettings(steps=6))
+    err = surface_distances(rig.obj, result.cloud.points)
+    rig.close()
+    assert len(err) > 2000
+    assert np.sqrt(np.mean(err ** 2)) <= 0.10
+    assert np.percentile(err, 95) <= 0.25
