@@ -714,19 +714,28 @@ class Controller:
             # a board that just timed out gets one attempt per laser, so that giving
             # up on a hung board takes seconds, not a minute
             retries = self.retries if self._answering else 0
+            # The off lines are written whatever happens; waiting long for the replies of a
+            # board that stopped answering only delays the user.
+            timeout = self.timeout if self._answering else min(self.timeout, 0.25)
+            failed: list[int] = []
             try:
                 for i in range(self.lasers):
                     try:
-                        self._transact(f"LASER {i} 0", self.timeout, retries)
+                        self._transact(f"LASER {i} 0", timeout, retries)
                     except Exception as exc:
                         if not quiet and not isinstance(exc, DeviceError):
                             raise
                         errors.append(exc)
+                        failed.append(i)
                         if isinstance(exc, DeviceTimeout):
                             retries = 0
-                        log.warning("could not switch laser %d off on %s: %s", i, self.port, exc)
+                            timeout = min(self.timeout, 0.25)
             finally:
                 self._in_safety = was_in_safety
+            if errors:
+                log.warning("could not confirm laser%s %s off on %s: %s",
+                            "s" if len(failed) > 1 else "", ", ".join(map(str, failed)),
+                            self.port, errors[0])
             if errors and not quiet:
                 raise errors[0]
 

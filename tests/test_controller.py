@@ -264,7 +264,7 @@ def test_lasers_go_off_even_when_replies_are_lost(caplog: pytest.LogCaptureFixtu
                 pytest.raises(DeviceTimeout):
             ctl.position()
         assert fw.state_at().lasers == (False, False)
-        assert "could not switch laser" in caplog.text
+        assert "could not confirm lasers 0, 1 off" in caplog.text
         fw.drop_reply = 0.0
 
 
