@@ -74,6 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     scan.add_argument("--resolution", type=_resolution, default=(1280, 960), metavar="WxH",
                       help="simulator camera resolution (default: 1280x960)")
     scan.add_argument("--no-noise", action="store_true", help="simulator: noise-free camera")
+    scan.add_argument("--firmware", choices=("virtual", "simavr"), default="virtual",
+                      help="simulator: the Python virtual firmware, or the real C firmware "
+                           "running in simavr (needs ./install.sh's AVR tools)")
     scan.add_argument("--sim-faults", default="", metavar="K=V,...",
                       help="simulator fault injection: drop=P (lost replies), garbage=P "
                            "(corrupt bytes), stall_after=N (board hangs), latency=S (camera)")
@@ -81,6 +84,18 @@ def build_parser() -> argparse.ArgumentParser:
                       help="seconds to wait for each reply from the board (default: 2)")
     scan.add_argument("--no-progress", action="store_true", help="no progress bar")
     scan.set_defaults(func=cmd_scan)
+
+    fw = sub.add_parser("firmware", help="build or flash the board's firmware")
+    fw_sub = fw.add_subparsers(dest="action", required=True, metavar="ACTION")
+    build = fw_sub.add_parser("build", help="compile firmware/ (make -C firmware)")
+    build.add_argument("--board", choices=("cnc_shield", "zum"), default="cnc_shield",
+                       help="pin map (firmware/BOARD.md; default cnc_shield)")
+    build.set_defaults(func=cmd_firmware_build)
+    flash = fw_sub.add_parser("flash", help="build and flash the firmware with avrdude")
+    flash.add_argument("--port", required=True, help="serial port of the Arduino Uno")
+    flash.add_argument("--board", choices=("cnc_shield", "zum"), default="cnc_shield",
+                       help="pin map (firmware/BOARD.md; default cnc_shield)")
+    flash.set_defaults(func=cmd_firmware_flash)
     return parser
 
 
@@ -114,7 +129,8 @@ def cmd_scan(args: argparse.Namespace) -> int:
         raise InputError("--port cannot be combined with --sim (the simulator has its own board)")
     rig = load_backend("sim")(
         object=args.object, seed=args.seed, width=args.resolution[0],
-        height=args.resolution[1], noise=not args.no_noise, **_sim_faults(args.sim_faults),
+        height=args.resolution[1], noise=not args.no_noise, firmware=args.firmware,
+        **_sim_faults(args.sim_faults),
     )
     try:
         print(rig.describe(), file=sys.stderr)
@@ -155,6 +171,43 @@ def cmd_scan(args: argparse.Namespace) -> int:
         return 0
     finally:
         rig.close()
+
+
+def _firmware_make(board: str, *targets: str) -> None:
+    """Run ``make -C firmware BOARD=board targets...``; InputError with make's last line."""
+    import shutil
+    import subprocess
+
+    folder = Path(__file__).resolve().parent.parent / "firmware"
+    if not (folder / "Makefile").is_file():
+        raise InputError(f"no firmware sources at {folder} (run triscan from a source checkout)")
+    for tool, package in (("make", "make"), ("avr-gcc", "gcc-avr avr-libc")):
+        if shutil.which(tool) is None:
+            raise InputError(f"{tool} is not installed: apt install {package}")
+    proc = subprocess.run(["make", "-C", str(folder), f"BOARD={board}", *targets],
+                          capture_output=True, text=True)
+    sys.stderr.write(proc.stdout)
+    if proc.returncode != 0:
+        lines = (proc.stderr.strip() or proc.stdout.strip() or "failed").splitlines()
+        raise InputError(f"make {' '.join(targets) or 'all'} in {folder} failed: {lines[-1]}")
+
+
+def cmd_firmware_build(args: argparse.Namespace) -> int:
+    """``triscan firmware build``."""
+    _firmware_make(args.board, "all")
+    return 0
+
+
+def cmd_firmware_flash(args: argparse.Namespace) -> int:
+    """``triscan firmware flash --port PORT``: build, then avrdude over the bootloader."""
+    import shutil
+
+    if shutil.which("avrdude") is None:
+        raise InputError("avrdude is not installed: apt install avrdude")
+    if not Path(args.port).exists():
+        raise InputError(f"serial port {args.port} does not exist (is the board plugged in?)")
+    _firmware_make(args.board, "all", "flash", f"PORT={args.port}")
+    return 0
 
 
 _FAULTS = {"drop": ("drop_reply", float), "garbage": ("garbage", float),

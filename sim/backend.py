@@ -11,11 +11,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from calibration.file import Calibration
+from scanner.errors import InputError
 from sim.camera import SimCamera
 from sim.firmware import VirtualFirmware
 from sim.objects import SimObject, load_object
 from sim.render import Renderer
 from sim.rig import Rig, default_rig
+from sim.simavr import SimavrBoard
 from sim.transport import VirtualSerial
 
 __all__ = ["SimRig", "create_rig"]
@@ -27,12 +29,13 @@ class SimRig:
 
     Attributes
     ----------
-    port : VirtualSerial
-        Open serial port to the virtual firmware (give it to ``Controller``).
+    port : VirtualSerial or str
+        Open serial port to the virtual firmware, or the pty path of the real
+        firmware under simavr (give either to ``Controller``).
     camera : SimCamera
         The camera.
-    firmware : VirtualFirmware
-        The virtual board (fault knobs live here).
+    firmware : VirtualFirmware or SimavrBoard
+        The board whose state the camera shows (fault knobs live on VirtualFirmware).
     rig : Rig
         Exact geometry and optics.
     obj : SimObject
@@ -41,9 +44,9 @@ class SimRig:
         The renderer behind the camera.
     """
 
-    port: VirtualSerial
+    port: VirtualSerial | str
     camera: SimCamera
-    firmware: VirtualFirmware
+    firmware: VirtualFirmware | SimavrBoard
     rig: Rig
     obj: SimObject
     renderer: Renderer
@@ -56,12 +59,14 @@ class SimRig:
     def describe(self) -> str:
         """One line saying what is simulated."""
         w, h = self.rig.camera.size
-        return f"simulated scanner: {w}x{h} camera, object {self.obj.name}"
+        board = "real firmware under simavr" if isinstance(self.port, str) else "virtual firmware"
+        return f"simulated scanner: {w}x{h} camera, object {self.obj.name}, {board}"
 
     def close(self) -> None:
         """Close camera, port and firmware."""
         self.camera.close()
-        self.port.close()
+        if not isinstance(self.port, str):
+            self.port.close()
         self.firmware.close()
 
 
@@ -74,6 +79,7 @@ def create_rig(
     noise: bool = True,
     rig: Rig | None = None,
     latency_s: float = 0.0,
+    firmware: str = "virtual",
     **firmware_faults: float,
 ) -> SimRig:
     """Build a simulated scanner.
@@ -92,6 +98,9 @@ def create_rig(
         A custom rig instead of :func:`sim.rig.default_rig`.
     latency_s : float
         Camera latency, seconds.
+    firmware : str
+        ``"virtual"`` (the Python firmware, behind a serial object) or
+        ``"simavr"`` (the real C firmware in simavr, behind a pty).
     **firmware_faults
         Passed to :class:`VirtualFirmware` (``drop_reply``, ``garbage``, ``stall_after``).
 
@@ -103,8 +112,17 @@ def create_rig(
     obj = load_object(object)
     if rig is None:
         rig = default_rig(width=width, height=height, noise=noise)
+    if firmware == "virtual":
+        board: VirtualFirmware | SimavrBoard = VirtualFirmware(lasers=2, seed=seed,
+                                                               **firmware_faults)
+        port: VirtualSerial | str = VirtualSerial(board, port_name="sim://")
+    elif firmware == "simavr":
+        if firmware_faults:
+            raise InputError("fault injection needs the virtual firmware, not simavr")
+        board = SimavrBoard()
+        port = board.port
+    else:
+        raise InputError(f"unknown simulated firmware {firmware!r} (use virtual or simavr)")
     renderer = Renderer(rig, obj, seed=seed)
-    firmware = VirtualFirmware(lasers=2, seed=seed, **firmware_faults)
-    port = VirtualSerial(firmware, port_name="sim://")
-    camera = SimCamera(renderer, firmware, latency_s=latency_s)
-    return SimRig(port, camera, firmware, rig, obj, renderer)
+    camera = SimCamera(renderer, board, latency_s=latency_s)
+    return SimRig(port, camera, board, rig, obj, renderer)

@@ -9,15 +9,22 @@ it was a moment ago), dropped frames, a disconnect after N frames.
 from __future__ import annotations
 
 import time
+from typing import Protocol
 
 import numpy as np
 
 from scanner.camera import Camera
 from scanner.errors import CameraError
-from sim.firmware import VirtualFirmware
+from sim.firmware import FirmwareState
 from sim.render import Renderer
 
-__all__ = ["SimCamera"]
+__all__ = ["BoardState", "SimCamera"]
+
+
+class BoardState(Protocol):
+    """Anything that says what the scanner board is doing at a ``time.monotonic`` time."""
+
+    def state_at(self, t: float | None = None) -> FirmwareState: ...
 
 
 class SimCamera(Camera):
@@ -27,8 +34,9 @@ class SimCamera(Camera):
     ----------
     renderer : Renderer
         Renders the scene at a table angle with lasers on or off.
-    firmware : VirtualFirmware
-        The virtual board whose table angle and laser outputs the frames show.
+    firmware : BoardState
+        The board (virtual firmware, or the real one under simavr) whose table
+        angle and laser outputs the frames show.
     latency_s : float
         Age of the scene a frame shows when it is delivered (a webcam's pipeline
         delay); frame timestamps are the true exposure time.
@@ -41,7 +49,7 @@ class SimCamera(Camera):
     def __init__(
         self,
         renderer: Renderer,
-        firmware: VirtualFirmware,
+        firmware: BoardState,
         *,
         latency_s: float = 0.0,
         drop_every: int | None = None,
