@@ -131,7 +131,12 @@ class SimavrBoard:
             # uart_pty would open an xterm on the pty if this were set.
             env={k: v for k, v in os.environ.items() if k != "SIMAVR_UART_XTERM"},
         )
-        first = self._proc.stdout.readline() if self._proc.stdout else ""
+        # simavr's loader talks on stdout too ("Loaded ... .text"): skip to the pty line.
+        first = ""
+        for _ in range(50):
+            first = self._proc.stdout.readline() if self._proc.stdout else ""
+            if first.startswith("pty ") or not first:
+                break
         if not first.startswith("pty "):
             err = self._proc.stderr.read() if self._proc.poll() is not None else ""
             self.close()
