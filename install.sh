@@ -11,8 +11,10 @@ if ! "$PY" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; th
 fi
 
 # System libraries: libusb, EGL and GL are loaded by Open3D even when it renders nothing;
-# libgomp is its OpenMP runtime.
-need=(libusb-1.0-0 libegl1 libgl1 libgomp1)
+# libgomp is its OpenMP runtime. The AVR toolchain builds the board's firmware; simavr runs
+# it for the tests and `triscan scan --sim --firmware simavr`; avrdude flashes a real board.
+need=(libusb-1.0-0 libegl1 libgl1 libgomp1 make gcc libc6-dev gcc-avr avr-libc avrdude
+      simavr libsimavr-dev libsimavrparts1 libelf-dev)
 "$PY" -c 'import ensurepip' 2>/dev/null || need+=(python3-venv)
 missing=()
 for p in "${need[@]}"; do
@@ -29,4 +31,5 @@ fi
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e '.[test]'
+make -s -C firmware >/dev/null && make -s -C firmware/harness >/dev/null
 echo "install.sh: ready (.venv/bin/triscan)" >&2
