@@ -69,6 +69,7 @@ flash: $(TARGET).hex
 	$(AVRDUDE) -p m328p -c arduino -b 115200 -P $(PORT) -U flash:w:$(TARGET).hex:i
 
 clean:
-	rm -rf $(BUILD)
+	rm -f $(OBJS) $(OBJS:.o=.d) $(TARGET).elf $(TARGET).hex $(BUILD)/.board-*
+	-rmdir $(BUILD) 2>/dev/null || true
 
 -include $(OBJS:.o=.d)

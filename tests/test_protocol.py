@@ -1,11 +1,18 @@
-"""Protocol tests: ``firmware/PROTOCOL.md`` as (sent, reply) tables run against VirtualFirmware.
+"""Protocol tests: ``firmware/PROTOCOL.md`` as (sent, reply) tables, run on every firmware.
 
-Each scenario is a list of steps run on a fresh firmware through a
-`VirtualSerial`.  A step is a ``(sent, expected)`` pair, or a tuple of lines
-sent at once with the tuple of replies expected (pipelining during ``WAIT``),
-or an action on the clock or the firmware.  A final test checks that the
+The contract scenarios run through the ``board`` fixture (``tests/conftest.py``)
+against each backend: the Python reference `VirtualFirmware`, the C firmware
+under simavr and, with ``--hardware PORT``, a real board.  Each starts from a
+board in its power-up state.  A step is a ``(sent, expected)`` pair, or a tuple
+of lines sent at once with the tuple of replies expected (pipelining during
+``WAIT``), or an action: let time pass on the firmware's clock, check what the
+outputs do, synchronise after ``RESET``.  A test checks that the contract
 tables together use every command the firmware implements and provoke every
 error reason the protocol lists.
+
+Scenarios and tests that need VirtualFirmware internals (a fake clock, fault
+knobs such as ``drop_next`` or ``stall_after``, the transport class) are in
+the sections marked "VirtualFirmware only" and never take ``board``.
 """
 
 from __future__ import annotations
@@ -17,14 +24,18 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 import serial
 
-from sim.firmware import VirtualFirmware
+from sim.firmware import DEFAULT_SETTINGS, FirmwareState, VirtualFirmware
 from sim.transport import VirtualSerial
 from sim.urlhandler import register
 from sim.urlhandler.protocol_sim import parse_url
+
+if TYPE_CHECKING:  # the classes come through fixtures; conftest is not imported at run time
+    from conftest import ProtocolBoard, VirtualBoard
 
 PROTOCOL_MD = Path(__file__).resolve().parents[1] / "firmware" / "PROTOCOL.md"
 
@@ -58,30 +69,30 @@ class FakeClock:
         self.now += seconds
 
 
-Expected = str | re.Pattern[str] | None  # None: no reply at all
+@dataclass(frozen=True)
+class PerBoard:
+    """An expected reply that depends on the backend (identity, factory defaults)."""
+
+    what: str
+    resolve: Callable[[ProtocolBoard], str | re.Pattern[str]]
+
+
+Expected = str | re.Pattern[str] | PerBoard | None  # None: no reply at all
 
 
 @dataclass(frozen=True)
-class Advance:
-    """Move the fake clock on."""
+class Elapse:
+    """Let time pass on the firmware's clock (a fake clock is advanced)."""
 
     seconds: float
 
 
 @dataclass(frozen=True)
 class Check:
-    """Assert something about the firmware's state."""
+    """Assert something about the outputs (skipped where the backend cannot see them)."""
 
     what: str
-    predicate: Callable[[VirtualFirmware], bool]
-
-
-@dataclass(frozen=True)
-class Until:
-    """Wait (real time, bounded) until a condition holds."""
-
-    what: str
-    predicate: Callable[[VirtualFirmware], bool]
+    predicate: Callable[[FirmwareState], bool]
 
 
 @dataclass(frozen=True)
@@ -99,82 +110,146 @@ class Reply:
 
 
 @dataclass(frozen=True)
+class Comment:
+    """Read the next line and expect it to be exactly this comment."""
+
+    text: str
+
+
+@dataclass(frozen=True)
+class Sync:
+    """Synchronise after ``RESET``: lone LF, then ``PING`` until answered."""
+
+
+@dataclass(frozen=True)
+class Until:
+    """VirtualFirmware only: wait (real time, bounded) until a condition holds."""
+
+    what: str
+    predicate: Callable[[VirtualFirmware], bool]
+
+
+@dataclass(frozen=True)
 class Do:
-    """Change the firmware (fault knobs)."""
+    """VirtualFirmware only: change the firmware (fault knobs)."""
 
     what: str
     action: Callable[[VirtualFirmware], None]
 
 
 Step = (tuple[str, Expected] | tuple[tuple[str, ...], tuple[Expected, ...]]
-        | Advance | Check | Until | Send | Reply | Do)
+        | Elapse | Check | Send | Reply | Comment | Sync | Until | Do)
 
 NO_REPLY_WAIT_S = 0.15
 
 
-def read_reply(port: VirtualSerial, timeout: float) -> str | None:
-    """The next line that is not a comment, without its newline; None on timeout."""
-    port.timeout = timeout
-    while True:
-        raw = port.readline()
-        if not raw.endswith(b"\n"):
-            return None
-        if not raw.startswith(b"#"):
-            return raw[:-1].decode("latin-1")
-
-
-def check_reply(sent: str, got: str | None, expected: Expected) -> None:
+def check_reply(board: ProtocolBoard, sent: str, got: str | None,
+                expected: Expected) -> str | None:
+    """Why ``got`` is not the ``expected`` reply to ``sent``; None if it is."""
+    if isinstance(expected, PerBoard):
+        expected = expected.resolve(board)
+    where = f"[{board.kind}] sent {sent!r}"
     if expected is None:
-        assert got is None, f"{sent!r}: expected no reply, got {got!r}"
-    elif isinstance(expected, re.Pattern):
-        assert got is not None and expected.fullmatch(got), \
-            f"{sent!r}: got {got!r}, expected /{expected.pattern}/"
-    else:
-        assert got == expected, f"{sent!r}: got {got!r}, expected {expected!r}"
+        return None if got is None else f"{where}: expected no reply, got {got!r}"
+    if isinstance(expected, re.Pattern):
+        if got is not None and expected.fullmatch(got):
+            return None
+        return f"{where}: got {got!r}, expected /{expected.pattern}/"
+    return None if got == expected else f"{where}: got {got!r}, expected {expected!r}"
 
 
-def expect_protocol(steps: list[Step], *, clock: FakeClock | None = None) -> VirtualFirmware:
-    """Run a scenario on a fresh firmware; return the firmware (closed) for further checks."""
-    fw = VirtualFirmware(clock=clock) if clock is not None else VirtualFirmware()
-    port = VirtualSerial(fw, timeout=2.0)
-    try:
-        for step in steps:
-            if isinstance(step, Advance):
-                assert clock is not None
-                clock.advance(step.seconds)
-            elif isinstance(step, Check):
-                assert step.predicate(fw), f"check failed: {step.what}"
-            elif isinstance(step, Until):
-                end = time.monotonic() + 2.0
-                while not step.predicate(fw):
-                    assert time.monotonic() < end, f"timed out waiting until {step.what}"
-                    time.sleep(0.002)
-            elif isinstance(step, Do):
-                step.action(fw)
-            elif isinstance(step, Send):
-                port.write(step.line.encode("latin-1") + b"\n")
-            elif isinstance(step, Reply):
-                wait = NO_REPLY_WAIT_S if step.expected is None else 5.0
-                check_reply("(earlier line)", read_reply(port, wait), step.expected)
-            else:
-                sent, expected = step
-                lines = sent if isinstance(sent, tuple) else (sent,)
-                replies = expected if isinstance(sent, tuple) else (expected,)
-                port.write(b"".join(line.encode("latin-1") + b"\n" for line in lines))
-                for exp in replies:
-                    wait = NO_REPLY_WAIT_S if exp is None else 5.0
-                    check_reply(" / ".join(lines), read_reply(port, wait), exp)
-    finally:
-        port.close()
-        fw.close()
-    return fw
+def run_steps(board: ProtocolBoard, steps: list[Step]) -> None:
+    """Run a scenario on ``board``; fail with every wrong reply and failed check.
+
+    A wrong reply does not stop the scenario (the exchange stays in step, and
+    one run then lists every difference); a missing reply does, since later
+    replies could no longer be matched to their lines.
+    """
+    failures: list[str] = []
+
+    def expect(sent: str, got: str | None, expected: Expected) -> None:
+        problem = check_reply(board, sent, got, expected)
+        if problem is not None:
+            failures.append(problem)
+            if got is None:
+                pytest.fail("\n".join(failures), pytrace=False)
+
+    last = "(start)"
+    for step in steps:
+        if isinstance(step, Elapse):
+            board.elapse(step.seconds)
+        elif isinstance(step, Check):
+            state = board.state()
+            if state is not None and not step.predicate(state):
+                failures.append(f"[{board.kind}] after {last!r}: check failed: {step.what} "
+                                f"({state})")
+        elif isinstance(step, Sync):
+            board.sync()
+        elif isinstance(step, Comment):
+            raw = board.read_line(2.0)
+            got = None if raw is None else raw.rstrip(b"\n").removesuffix(b"\r").decode("latin-1")
+            if got != step.text:
+                failures.append(f"[{board.kind}] after {last!r}: got {got!r}, "
+                                f"expected the comment {step.text!r}")
+        elif isinstance(step, Until | Do):
+            firmware = getattr(board, "firmware", None)
+            assert isinstance(firmware, VirtualFirmware), f"{step} needs the VirtualFirmware"
+            if isinstance(step, Do):
+                step.action(firmware)
+                continue
+            end = time.monotonic() + 2.0
+            while not step.predicate(firmware):
+                assert time.monotonic() < end, f"timed out waiting until {step.what}"
+                time.sleep(0.002)
+        elif isinstance(step, Send):
+            board.send(step.line)
+            last = step.line
+        elif isinstance(step, Reply):
+            wait = NO_REPLY_WAIT_S if step.expected is None else 5.0
+            expect(f"{last} (earlier line)", board.read_reply(wait), step.expected)
+        else:
+            sent, expected = step
+            lines = sent if isinstance(sent, tuple) else (sent,)
+            replies = expected if isinstance(sent, tuple) else (expected,)
+            board.write(b"".join(line.encode("latin-1") + b"\n" for line in lines))
+            last = " / ".join(lines)
+            for exp in replies:
+                wait = NO_REPLY_WAIT_S if exp is None else 5.0
+                expect(last, board.read_reply(wait), exp)
+    if failures:
+        pytest.fail("\n".join(failures), pytrace=False)
 
 
 def status(pos: str, moving: int, motor: int, lasers: str) -> str:
     return f"ok pos={pos} moving={moving} motor={motor} lasers={lasers}"
 
 
-# --------------------------------------------------------------------------- scenarios
+def _id_reply(lasers: int) -> PerBoard:
+    def resolve(board: ProtocolBoard) -> str | re.Pattern[str]:
+        if board.kind == "virtual":
+            return (f"ok name={VirtualFirmware.NAME} version={VirtualFirmware.VERSION} "
+                    f"protocol=1 lasers={lasers}")
+        # PROTOCOL.md: name=triscan, version major.minor.patch; later fields are allowed
+        return re.compile(rf"ok name=triscan version=\d+\.\d+\.\d+ protocol=1 lasers={lasers}"
+                          r"(?: \S+=\S*)*")
+    return PerBoard(f"ID with lasers={lasers}", resolve)
+
+
+def _factory(key: str) -> PerBoard:
+    """The factory value of a setting; the C firmware may choose its own speed and accel."""
+    def resolve(board: ProtocolBoard) -> str | re.Pattern[str]:
+        if board.kind == "virtual":
+            return f"ok {DEFAULT_SETTINGS[key]:g}"
+        return re.compile(r"ok (?:0|[1-9]\d*)(?:\.\d{0,5}[1-9])?")  # section 7's format
+    return PerBoard(f"factory {key}", resolve)
+
+
+def _stopped(state: FirmwareState, low: float, high: float) -> bool:
+    return (not state.moving and low < state.angle_deg < high and not any(state.lasers)
+            and not state.motor)
+
+
+# --------------------------------------------------------------------------- contract scenarios
 
 COMMANDS: list[Step] = [
     ("PING", "ok"),
@@ -184,11 +259,12 @@ COMMANDS: list[Step] = [
     ("PING 1", "error: too many arguments"),
     ("", None),
     ("  \t ", None),
-    ("ID", "ok name=triscan-virtual version=0.1.0 protocol=1 lasers=2"),
+    ("ID", _id_reply(2)),
     ("id x", "error: too many arguments"),
     ("FOO", "error: unknown command FOO"),
     ("ABCDEFGHIJKLMNOPQRSTUVWXYZ", "error: unknown command ABCDEFGHIJKLMNOP"),
     ("\xffPING", "error: unknown command ?PING"),
+    ("\x01B\x7fC", "error: unknown command ?B?C"),
     # moves: targets are rounded to whole microsteps (3200/360 per degree)
     ("POS", "ok 0.0000"),
     ("POS 1", "error: too many arguments"),
@@ -214,6 +290,8 @@ COMMANDS: list[Step] = [
     ("MOVE inf", "error: bad number inf"),
     ("MOVE 1e3", "error: bad number 1e3"),
     ("MOVE 1,5", "error: bad number 1,5"),
+    ("MOVE .", "error: bad number ."),
+    ("MOVE -", "error: bad number -"),
     ("MOVE 2000000", "error: value out of range target"),
     ("MOVEBY", "error: missing argument"),
     ("MOVEBY x", "error: bad number x"),
@@ -228,20 +306,24 @@ COMMANDS: list[Step] = [
     ("MOVE 5", "error: motor disabled"),
     ("MOVEBY 5", "error: motor disabled"),
     ("STATUS", status("0.0000", 0, 0, "00")),
+    Check("driver disabled", lambda s: not s.motor),
     ("MOTOR 2", "error: bad number 2"),
     ("MOTOR on", "error: bad number on"),
     ("MOTOR", "error: missing argument"),
     ("MOTOR 1 1", "error: too many arguments"),
     ("MOTOR 1", "ok"),
+    Check("driver enabled", lambda s: s.motor),
     # lasers
     ("LASER 0 1", "ok"),
     ("LASER 0", "ok 1"),
     ("LASER 1", "ok 0"),
     ("STATUS", status("0.0000", 0, 1, "10")),
+    Check("laser 0 on", lambda s: s.lasers[:2] == (True, False)),
     ("LASER 1 1", "ok"),
     ("STATUS", status("0.0000", 0, 1, "11")),
     ("laser 0 0", "ok"),
     ("STATUS", status("0.0000", 0, 1, "01")),
+    Check("laser 1 on", lambda s: s.lasers[:2] == (False, True)),
     ("LASER 2 1", "error: laser index out of range"),
     ("LASER 2", "error: laser index out of range"),
     ("LASER -1 0", "error: laser index out of range"),
@@ -252,18 +334,21 @@ COMMANDS: list[Step] = [
     # emergency stop: motion halts where it is, lasers off, motor disabled
     ("LASER 0 1", "ok"),
     ("SET speed 90", "ok"),
+    ("SET accel 900", "ok"),
     ("MOVE 90", "ok 90.0000"),
     ("STATUS", re.compile(r"ok pos=\d+\.\d{4} moving=1 motor=1 lasers=11")),
     ("STOP", "ok"),
-    ("STATUS", re.compile(r"ok pos=\d+\.\d{4} moving=0 motor=0 lasers=00")),
-    Check("the table stopped short of 90 degrees",
-          lambda fw: (s := fw.state_at()).angle_deg < 90 and not s.moving),
+    # stopped short of 90 degrees (the position is relative to the ZERO above)
+    ("STATUS", re.compile(r"ok pos=[1-8]?\d\.\d{4} moving=0 motor=0 lasers=00")),
+    Elapse(0.02),  # the pins show "moving" for a few ms after the last step
+    Check("the table stopped, lasers off, motor off", lambda s: _stopped(s, -1e9, 1e9)),
     ("LASER 0", "ok 0"),
     ("STOP 1", "error: too many arguments"),
     ("MOVE 0", "error: motor disabled"),
     ("MOTOR 1", "ok"),
-    ("MOVE 0", "ok 0.0000"),
     ("SET speed 720", "ok"),
+    ("SET accel 7200", "ok"),
+    ("MOVE 0", "ok 0.0000"),
     ("WAIT", "ok"),
     # settings
     ("GET steps_per_deg", "ok 8.888889"),
@@ -283,22 +368,28 @@ COMMANDS: list[Step] = [
     ("SET speed abc", "error: bad number abc"),
     ("SET speed 0", "error: value out of range speed"),
     ("SET speed -5", "error: value out of range speed"),
+    ("SET speed 36001", "error: value out of range speed"),
     ("SET accel 0", "error: value out of range accel"),
+    ("SET accel 1000001", "error: value out of range accel"),
     ("SET steps_per_deg 0", "error: value out of range steps_per_deg"),
+    ("SET steps_per_deg 10001", "error: value out of range steps_per_deg"),
     ("SET watchdog_ms -1", "error: value out of range watchdog_ms"),
+    ("SET watchdog_ms 3600001", "error: value out of range watchdog_ms"),
     ("SET watchdog_ms 1.5", "error: bad number 1.5"),
     ("SET lasers 0", "error: value out of range lasers"),
     ("SET lasers 5", "error: value out of range lasers"),
     ("SET Speed 360.5", "ok"),
     ("GET speed", "ok 360.5"),
     ("SET lasers 3", "ok"),
-    ("ID", "ok name=triscan-virtual version=0.1.0 protocol=1 lasers=3"),
+    ("ID", _id_reply(3)),
     ("LASER 2 1", "ok"),
     ("STATUS", status("0.0000", 0, 1, "001")),
+    Check("laser 2 on", lambda s: s.lasers[:3] == (False, False, True)),
     ("SET lasers 2", "ok"),
+    Check("lowering the count switched output 2 off", lambda s: not any(s.lasers)),
     ("LASER 2", "error: laser index out of range"),
     ("SET lasers 3", "ok"),
-    ("LASER 2", "ok 0"),  # lowering the count switched output 2 off
+    ("LASER 2", "ok 0"),
     ("SET lasers 2", "ok"),
     # SAVE and RESET: settings survive a reset only when saved
     ("SET speed 360", "ok"),
@@ -308,9 +399,12 @@ COMMANDS: list[Step] = [
     ("MOVE 10", "ok 10.0125"),
     ("WAIT", "ok"),
     ("LASER 1 1", "ok"),
+    ("MOTOR 0", "ok"),
     ("RESET", "ok"),
+    Sync(),
     ("GET speed", "ok 360"),
     ("STATUS", status("0.0000", 0, 1, "00")),
+    Check("reset: lasers off, motor on", lambda s: s.motor and not any(s.lasers)),
     ("RESET 1", "error: too many arguments"),
     # quantisation with another resolution; halves round away from zero
     ("SET steps_per_deg 10", "ok"),
@@ -323,6 +417,15 @@ COMMANDS: list[Step] = [
     ("POS", "ok 0.4000"),  # the step count is kept
 ]
 
+FACTORY: list[Step] = [
+    ("GET speed", _factory("speed")),
+    ("GET accel", _factory("accel")),
+    ("GET steps_per_deg", "ok 8.888889"),
+    ("GET watchdog_ms", "ok 10000"),
+    ("GET lasers", "ok 2"),
+    ("STATUS", status("0.0000", 0, 1, "00")),
+]
+
 FRAMING: list[Step] = [
     ("PING*16", "ok"),
     ("PING*16  ", "ok"),
@@ -331,6 +434,7 @@ FRAMING: list[Step] = [
     ("PING*", "error: checksum"),
     ("PING*abc", "error: checksum"),
     ("PING*0016", "error: checksum"),
+    ("PI\rNG*16", "ok"),  # ignored CRs are not part of the checksum
     ("*0", "error: missing command"),
     # line numbers
     ("N1 PING", "error: line number without checksum"),
@@ -350,6 +454,9 @@ FRAMING: list[Step] = [
     (cs("N0 PING"), "ok"),  # N0 restarts the sequence
     (cs("N0 PING"), "ok"),
     (cs("N1 POS"), "ok 0.0000"),
+    (cs("N2 RESET"), "ok"),
+    Sync(),
+    (cs("N2 RESET"), "error: line number expected 1"),  # numbering restarted
     # line length: 64 bytes are fine, 65 are not, and nothing overflows
     ("PING " + "x" * 59, "error: too many arguments"),
     ("PING " + "x" * 60, "error: line too long"),
@@ -369,11 +476,9 @@ RESEND: list[Step] = [
     ("POS", "ok 20.0250"),
     (cs("N3 MOVE x"), "error: bad number x"),
     (cs("N3 MOVE x"), "error: bad number x"),
-    Do("lose the next reply", lambda fw: setattr(fw, "drop_next", 1)),
-    (cs("N4 MOVEBY 10"), None),
-    (cs("N4 MOVEBY 10"), "ok 30.0375"),
-    (cs("N5 WAIT"), "ok"),
-    (cs("N6 POS"), "ok 30.0375"),
+    (cs("N4 LASER 5 1"), "error: laser index out of range"),
+    (cs("N4 LASER 5 1"), "error: laser index out of range"),
+    (cs("N5 POS"), "ok 20.0250"),
 ]
 
 WAITING: list[Step] = [
@@ -390,84 +495,121 @@ WAITING: list[Step] = [
     (cs("N5 LASER 1 1"), "ok"),
     ("ZERO", "error: moving"),
     ("SET steps_per_deg 10", "error: moving"),
+    Check("moving, laser 1 on", lambda s: s.moving and s.lasers[:2] == (False, True)),
     ((cs("N6 WAIT"), cs("N7 STOP")), ("error: stopped", "ok")),
     (cs("N7 STOP"), "ok"),
+    Elapse(0.02),
     Check("stopped between 20 and 90 degrees, lasers and motor off",
-          lambda fw: (s := fw.state_at()).moving is False and 20 < s.angle_deg < 90
-          and s.lasers == (False, False) and s.motor is False),
+          lambda s: _stopped(s, 20, 90)),
     ("MOTOR 1", "ok"),
     (("WAIT", "STOP"), ("ok", "ok")),  # nothing to wait for
 ]
 
-# With a fake clock: motion and the watchdog follow it, not real time.
+# Real time on the firmware's clock, with small values: the watchdog switches the lasers
+# off, lines restart it, blank lines do not, 0 disables it and WAIT suspends it.
 WATCHDOG: list[Step] = [
-    ("SET watchdog_ms 500", "ok"),
+    ("SET watchdog_ms 200", "ok"),
     ("LASER 0 1", "ok"),
     ("LASER 1 1", "ok"),
-    Advance(0.4),
-    ("LASER 0", "ok 1"),  # any line restarts the watchdog
-    Advance(0.4),
-    Check("lasers still on 0.4 s after the last line", lambda fw: fw.state_at().lasers
-          == (True, True)),
-    Advance(0.2),
-    Check("lasers off 0.6 s after the last line", lambda fw: fw.state_at().lasers
-          == (False, False)),
+    Elapse(0.12),
+    ("LASER 0", "ok 1"),
+    Elapse(0.12),
+    ("LASER 1", "ok 1"),  # 0.24 s after switching on, 0.12 s after the last line
+    Check("lasers on while lines come", lambda s: s.lasers[:2] == (True, True)),
+    Elapse(0.35),
+    Check("lasers off after 200 ms without a line", lambda s: not any(s.lasers)),
+    Comment("# watchdog: lasers off"),
     ("LASER 0", "ok 0"),
     ("LASER 1", "ok 0"),
+    # blank lines are no activity
+    ("LASER 0 1", "ok"),
+    Send(""),
+    Elapse(0.12),
+    Send(" \t"),
+    Elapse(0.23),
+    Check("lasers off despite blank lines", lambda s: not any(s.lasers)),
+    Comment("# watchdog: lasers off"),
+    ("LASER 0", "ok 0"),
+    # 0 disables it
     ("SET watchdog_ms 0", "ok"),
     ("LASER 0 1", "ok"),
-    Advance(3600),
-    ("LASER 0", "ok 1"),  # 0 disables it
-    ("SET watchdog_ms 500", "ok"),
-    # the watchdog leaves motion alone
-    ("MOVE 90", "ok 90.0000"),
-    Advance(0.05),
-    Check("moving", lambda fw: fw.state_at().moving),
-    Advance(5),
-    Check("move done, lasers off", lambda fw: (s := fw.state_at()).angle_deg
-          == pytest.approx(90) and not s.moving and s.lasers == (False, False)),
-    ("POS", "ok 90.0000"),
-    # it is suspended during WAIT and restarts when WAIT answers
-    ("SET speed 10", "ok"),
+    Elapse(0.5),
+    ("LASER 0", "ok 1"),
+    # it leaves motion alone, is suspended during WAIT and restarts when WAIT answers
+    ("SET watchdog_ms 200", "ok"),
+    ("SET speed 90", "ok"),
+    ("SET accel 900", "ok"),
+    ("MOVE 45", "ok 45.0000"),  # 0.6 s: 0.1 s accelerating, 0.4 s at 90 deg/s, 0.1 s braking
+    Send("WAIT"),
+    Elapse(0.4),
+    Check("lasers on during a WAIT longer than watchdog_ms",
+          lambda s: s.moving and s.lasers[:2] == (True, False)),
+    Reply("ok"),
+    ("LASER 0", "ok 1"),
+    ("POS", "ok 45.0000"),
+    Elapse(0.35),
+    Check("lasers off 0.35 s after WAIT", lambda s: not any(s.lasers)),
+    Comment("# watchdog: lasers off"),
+    ("LASER 0", "ok 0"),
+    # ... and a move goes on to its end when the watchdog runs out
     ("LASER 0 1", "ok"),
     ("MOVE 0", "ok 0.0000"),
-    Send("WAIT"),
-    Until("WAIT is pending", lambda fw: fw.waiting),
-    Advance(2),
-    Check("lasers on during a long WAIT", lambda fw: fw.state_at().lasers == (True, False)),
-    Advance(10),
-    Reply("ok"),
-    Check("lasers on right after WAIT", lambda fw: fw.state_at().lasers == (True, False)),
-    Advance(0.6),
-    Check("lasers off 0.6 s after WAIT", lambda fw: fw.state_at().lasers == (False, False)),
+    Elapse(0.35),
+    Check("still moving, lasers off", lambda s: s.moving and not any(s.lasers)),
+    Comment("# watchdog: lasers off"),
+    Elapse(0.35),
+    ("POS", "ok 0.0000"),
 ]
 
-STALL: list[Step] = [
-    Do("hang after 2 more lines", lambda fw: setattr(fw, "stall_after", 2)),
-    ("PING", "ok"),
-    ("PING", "ok"),
-    ("PING", None),
-    (cs("N1 PING"), None),
-]
-
-SCENARIOS: dict[str, tuple[list[Step], bool]] = {  # name -> (steps, fake clock)
-    "commands": (COMMANDS, False),
-    "framing": (FRAMING, False),
-    "resend": (RESEND, False),
-    "waiting": (WAITING, False),
-    "watchdog": (WATCHDOG, True),
-    "stall": (STALL, False),
+CONTRACT: dict[str, list[Step]] = {
+    "commands": COMMANDS,
+    "factory": FACTORY,
+    "framing": FRAMING,
+    "resend": RESEND,
+    "waiting": WAITING,
+    "watchdog": WATCHDOG,
 }
 
 
-@pytest.mark.parametrize("name", list(SCENARIOS))
-def test_protocol_scenario(name: str) -> None:
-    steps, fake = SCENARIOS[name]
-    expect_protocol(steps, clock=FakeClock() if fake else None)
+@pytest.mark.parametrize("name", list(CONTRACT))
+def test_contract(board: ProtocolBoard, name: str) -> None:
+    run_steps(board, CONTRACT[name])
+
+
+def test_wait_lasts_as_long_as_the_move(board: ProtocolBoard) -> None:
+    # 45 degrees at 90 deg/s and 900 deg/s²: 0.1 + 0.4 + 0.1 s
+    for line in ("SET speed 90", "SET accel 900"):
+        assert board.exchange(line) == "ok"
+    assert board.exchange("MOVE 45") == "ok 45.0000"
+    start = board.clock()
+    assert board.exchange("WAIT") == "ok"
+    took = board.clock() - start
+    assert 0.5 < took < 0.8, f"[{board.kind}] WAIT took {took:.3f} s, the move 0.6 s"
+    start = board.clock()
+    assert board.exchange("WAIT") == "ok"
+    assert board.clock() - start < 0.05, f"[{board.kind}] WAIT at rest was not immediate"
+
+
+def test_retarget_during_a_move(board: ProtocolBoard) -> None:
+    for line in ("SET speed 90", "SET accel 900"):
+        assert board.exchange(line) == "ok"
+    assert board.exchange("MOVE 90") == "ok 90.0000"
+    board.elapse(0.3)
+    assert board.exchange("MOVE -10") == "ok -10.0125"
+    # MOVEBY counts from the new target: -89 + 44.44 steps, rounded to -45
+    assert board.exchange("MOVEBY 5") == "ok -5.0625"
+    assert board.exchange("WAIT") == "ok"
+    assert board.exchange("POS") == "ok -5.0625"
+    state = board.state()
+    if state is not None:
+        assert round(state.angle_deg * 3200 / 360) == -45, f"[{board.kind}] {state}"
+
+
+# --------------------------------------------------------------------------- coverage
 
 
 def _exchanges() -> Iterator[tuple[str, Expected]]:
-    for steps, _ in SCENARIOS.values():
+    for steps in CONTRACT.values():
         for step in steps:
             if isinstance(step, tuple):
                 sent, expected = step
@@ -490,10 +632,10 @@ def _keyword(line: str) -> str | None:
     return tokens[0].upper() if tokens else None
 
 
-def test_tables_cover_every_command_and_error_reason() -> None:
+def test_contract_tables_cover_every_command_and_error_reason() -> None:
     keywords = {_keyword(line) for line, _ in _exchanges()}
     missing = set(VirtualFirmware.COMMANDS) - keywords
-    assert not missing, f"commands without a protocol test: {sorted(missing)}"
+    assert not missing, f"commands without a contract test: {sorted(missing)}"
 
     reasons = [r[len("error: "):] for _, r in _exchanges()
                if isinstance(r, str) and r.startswith("error: ")]
@@ -519,7 +661,83 @@ def test_protocol_md_example_checksums_are_right() -> None:
         assert cs(body) == f"{body}*{checksum}", f"wrong checksum in PROTOCOL.md: {body}*{checksum}"
 
 
-# --------------------------------------------------------------------------- motion profile
+# --------------------------------------------------------------------------- VirtualFirmware only
+# These need the simulator's internals: a fake clock, fault knobs, the transport class.
+
+RESEND_LOST: list[Step] = [
+    (cs("N1 MOVEBY 10"), "ok 10.0125"),
+    Do("lose the next reply", lambda fw: setattr(fw, "drop_next", 1)),
+    (cs("N2 MOVEBY 10"), None),
+    (cs("N2 MOVEBY 10"), "ok 20.0250"),
+    (cs("N3 WAIT"), "ok"),
+    (cs("N4 POS"), "ok 20.0250"),
+]
+
+# With a fake clock: motion and the watchdog follow it, not real time.
+FAKE_CLOCK_WATCHDOG: list[Step] = [
+    ("SET watchdog_ms 500", "ok"),
+    ("LASER 0 1", "ok"),
+    ("LASER 1 1", "ok"),
+    Elapse(0.4),
+    ("LASER 0", "ok 1"),  # any line restarts the watchdog
+    Elapse(0.4),
+    Check("lasers still on 0.4 s after the last line", lambda s: s.lasers == (True, True)),
+    Elapse(0.2),
+    Check("lasers off 0.6 s after the last line", lambda s: s.lasers == (False, False)),
+    ("LASER 0", "ok 0"),
+    ("LASER 1", "ok 0"),
+    ("SET watchdog_ms 0", "ok"),
+    ("LASER 0 1", "ok"),
+    Elapse(3600),
+    ("LASER 0", "ok 1"),  # 0 disables it
+    ("SET watchdog_ms 500", "ok"),
+    # the watchdog leaves motion alone
+    ("MOVE 90", "ok 90.0000"),
+    Elapse(0.05),
+    Check("moving", lambda s: s.moving),
+    Elapse(5),
+    Check("move done, lasers off", lambda s: s.angle_deg == pytest.approx(90)
+          and not s.moving and s.lasers == (False, False)),
+    ("POS", "ok 90.0000"),
+    # it is suspended during WAIT and restarts when WAIT answers
+    ("SET speed 10", "ok"),
+    ("LASER 0 1", "ok"),
+    ("MOVE 0", "ok 0.0000"),
+    Send("WAIT"),
+    Until("WAIT is pending", lambda fw: fw.waiting),
+    Elapse(2),
+    Check("lasers on during a long WAIT", lambda s: s.lasers == (True, False)),
+    Elapse(10),
+    Reply("ok"),
+    Check("lasers on right after WAIT", lambda s: s.lasers == (True, False)),
+    Elapse(0.6),
+    Check("lasers off 0.6 s after WAIT", lambda s: s.lasers == (False, False)),
+]
+
+STALL: list[Step] = [
+    Do("hang after 2 more lines", lambda fw: setattr(fw, "stall_after", 2)),
+    ("PING", "ok"),
+    ("PING", "ok"),
+    ("PING", None),
+    (cs("N1 PING"), None),
+]
+
+VIRTUAL_ONLY: dict[str, tuple[list[Step], bool]] = {  # name -> (steps, fake clock)
+    "resend_lost": (RESEND_LOST, False),
+    "watchdog_fake_clock": (FAKE_CLOCK_WATCHDOG, True),
+    "stall": (STALL, False),
+}
+
+
+@pytest.mark.parametrize("name", list(VIRTUAL_ONLY))
+def test_virtual_only_scenario(
+        name: str, make_virtual_board: Callable[..., VirtualBoard]) -> None:
+    steps, fake = VIRTUAL_ONLY[name]
+    run_steps(make_virtual_board(clock=FakeClock() if fake else None), steps)
+
+
+# --------------------------------------------------------------------------- VirtualFirmware only:
+# motion profile (fake clock)
 
 
 def _moving_firmware() -> tuple[VirtualFirmware, VirtualSerial, FakeClock]:
@@ -530,7 +748,9 @@ def _moving_firmware() -> tuple[VirtualFirmware, VirtualSerial, FakeClock]:
 
 def _send(port: VirtualSerial, line: str) -> str | None:
     port.write(line.encode() + b"\n")
-    return read_reply(port, 2.0)
+    port.timeout = 2.0
+    raw = port.readline()
+    return raw[:-1].decode() if raw.endswith(b"\n") else None
 
 
 def test_motion_follows_a_trapezoidal_profile() -> None:
@@ -599,7 +819,8 @@ def test_garbage_comes_before_a_reply_on_the_same_line() -> None:
         fw.close()
 
 
-# --------------------------------------------------------------------------- transport
+# --------------------------------------------------------------------------- VirtualFirmware only:
+# transport (VirtualSerial, sim:// URLs)
 
 
 @pytest.fixture

@@ -29,10 +29,6 @@ static uint32_t m_acc;        /* 2^-32 steps per tick^2 */
 static uint32_t m_k, m_kmax;
 static uint64_t m_brake;      /* B(k), 2^-32 steps */
 
-#ifdef ISR_PROFILE
-volatile uint16_t isr_max;
-#endif
-
 static inline void timer_start(void)
 {
     TCNT1 = 0;
@@ -71,9 +67,6 @@ static inline void set_dir(int8_t d)
 
 ISR(TIMER1_COMPA_vect)
 {
-#ifdef ISR_PROFILE
-    uint16_t t_in = TCNT1;
-#endif
     int32_t r = m_target - m_pos;
     uint32_t k = m_k, v = m_vel, a = m_acc, ph = m_phase;
     uint64_t b = m_brake;
@@ -130,13 +123,6 @@ ISR(TIMER1_COMPA_vect)
     m_k = k;
     m_vel = v;
     m_brake = b;
-#ifdef ISR_PROFILE
-    {
-        uint16_t t = TCNT1 - t_in;
-        if (t > isr_max)
-            isr_max = t;
-    }
-#endif
 }
 
 void motion_move(int32_t target, uint32_t a_q, uint32_t v_q)
