@@ -162,9 +162,9 @@ class SimavrBoard:
             kind = parts[1]
             with self._tick:
                 self.sim_us = t
-                if kind == "STEP":
-                    self.steps += 1 if parts[2] == "+1" else -1
-                    self.pulses += 1
+                if kind == "STEPS":
+                    self.steps += int(parts[2])
+                    self.pulses += int(parts[3])
                     self.last_step_us = t
                 elif kind == "LASER":
                     i, level = int(parts[2]), parts[3] == "1"
@@ -176,7 +176,7 @@ class SimavrBoard:
                 elif kind == "TICK":
                     self._ticks += 1
                     self._tick.notify_all()
-                if kind in ("STEP", "LASER"):
+                if kind in ("STEPS", "LASER"):
                     self._history.append((time.monotonic(), self.steps, tuple(self.lasers)))
         with self._tick:
             self._ticks = -1  # the harness ended
@@ -184,6 +184,7 @@ class SimavrBoard:
 
     def _catch_up(self, timeout: float = 1.0) -> None:
         """Wait for the next TICK: every pin change made before now has then been read."""
+        # (A TICK comes every 2 ms of simulated time, after that interval's STEPS line.)
         with self._tick:
             start = self._ticks
             deadline = time.monotonic() + timeout
@@ -200,7 +201,7 @@ class SimavrBoard:
             self._catch_up()
             with self._lock:
                 steps, lasers = self.steps, tuple(self.lasers)
-                moving = self.sim_us - self.last_step_us < 5000.0
+                moving = self.sim_us - self.last_step_us < 5000.0  # steps in the last tick
                 enabled = self.enabled
         else:
             with self._lock:

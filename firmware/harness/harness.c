@@ -6,11 +6,13 @@
  *
  * Usage:
  *   triscan-simavr [--step PD2] [--dir PD5] [--enable PB0]
- *                  [--laser PB4 --laser PB5 ...] [--tick-us 1000] firmware.elf
+ *                  [--laser PB4 --laser PB5 ...] [--tick-us 2000] firmware.elf
  *
  * Standard output, one event per line (times in microseconds of simulated time):
  *   pty /dev/pts/N          first line: the serial port to open
- *   <us> STEP <+1|-1>       a rising edge on STEP, signed by the DIR level
+ *   <us> STEPS <net> <n>    since the last TICK: n rising edges on STEP, net of them
+ *                           with DIR high minus those with DIR low (counted here, as
+ *                           a line per pulse would outrun the host's reader)
  *   <us> DIR <0|1>          DIR changed
  *   <us> ENABLE <0|1>       driver enabled (1) or disabled (0); the pin is active low
  *   <us> LASER <i> <0|1>    laser output i changed
@@ -51,7 +53,8 @@ static int dir_level;
 static int step_level;
 static int laser_level[MAX_LASERS];
 static int enable_level = -1;
-static uint32_t tick_us = 1000;
+static uint32_t tick_us = 2000;
+static long steps_net, steps_pulses;
 
 static double now_us(void)
 {
@@ -76,8 +79,10 @@ static void on_step(struct avr_irq_t *irq, uint32_t value, void *param)
     (void)irq;
     (void)param;
     int level = value ? 1 : 0;
-    if (level && !step_level)
-        emit("STEP %s", dir_level ? "+1" : "-1");
+    if (level && !step_level) {
+        steps_net += dir_level ? 1 : -1;
+        steps_pulses++;
+    }
     step_level = level;
 }
 
@@ -86,6 +91,10 @@ static void on_dir(struct avr_irq_t *irq, uint32_t value, void *param)
     (void)irq;
     (void)param;
     int level = value ? 1 : 0;
+    if (level != dir_level && steps_pulses) { /* keep the steps before a reversal apart */
+        emit("STEPS %ld %ld", steps_net, steps_pulses);
+        steps_net = steps_pulses = 0;
+    }
     if (level != dir_level)
         emit("DIR %d", level);
     dir_level = level;
@@ -114,6 +123,10 @@ static void on_laser(struct avr_irq_t *irq, uint32_t value, void *param)
 static avr_cycle_count_t on_tick(struct avr_t *a, avr_cycle_count_t when, void *param)
 {
     (void)param;
+    if (steps_pulses) {
+        emit("STEPS %ld %ld", steps_net, steps_pulses);
+        steps_net = steps_pulses = 0;
+    }
     emit("TICK");
     fflush(stdout);
     return when + avr_usec_to_cycles(a, tick_us);
