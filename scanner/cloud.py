@@ -301,6 +301,10 @@ def write_ply(cloud: PointCloud, path: PathLike) -> None:
                 )
             if not ok:
                 raise InputError(f"cannot write point cloud to {path}: Open3D failed to write it")
+        # mkstemp makes the file private (0600); give it the usual permissions.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except OSError as exc:
         raise InputError(

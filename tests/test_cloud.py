@@ -295,3 +295,15 @@ def test_preview_errors(sphere: tuple[PointCloud, np.ndarray], tmp_path: Path) -
         render_preview(sphere[0], tmp_path / "p.png", views=("front", "underneath"))
     with pytest.raises(InputError, match="at least 64 x 64"):
         render_preview(sphere[0], tmp_path / "p.png", size=(10, 10))
+
+
+def test_written_cloud_has_ordinary_permissions(tmp_path: Path) -> None:
+    import os
+    import stat
+
+    cloud, _ = sphere_cloud(100, seed=3)
+    write_ply(cloud, tmp_path / "c.ply")
+    umask = os.umask(0)
+    os.umask(umask)
+    mode = stat.S_IMODE((tmp_path / "c.ply").stat().st_mode)
+    assert mode == 0o666 & ~umask
