@@ -579,14 +579,7 @@ class Controller:
             quantised to whole microsteps).  Without, the target the firmware
             rounded ``deg`` to.
         """
-        target = _finite(deg, "deg")
-        start = self._target if self._target is not None else self.position()
-        data = self.command(f"MOVE {_format_number(target)}")
-        self._expect_move(start, self._float_reply("MOVE", data))
-        if not wait:
-            return self._target
-        self.wait_moves()
-        return self.position()
+        return self._move("MOVE", _finite(deg, "deg"), wait)
 
     def move_by(self, deg: float, *, wait: bool = True) -> float:
         """Turn the table by a relative angle.
@@ -605,12 +598,15 @@ class Controller:
             With ``wait``, the position read back after the move (degrees);
             without, the new absolute target as rounded by the firmware.
         """
-        delta = _finite(deg, "deg")
+        return self._move("MOVEBY", _finite(deg, "deg"), wait)
+
+    def _move(self, keyword: str, value: float, wait: bool) -> float:
+        """Send ``MOVE``/``MOVEBY``, note when it should end, optionally wait and read POS."""
         start = self._target if self._target is not None else self.position()
-        data = self.command(f"MOVEBY {_format_number(delta)}")
-        self._expect_move(start, self._float_reply("MOVEBY", data))
+        target = self._float_reply(keyword, self.command(f"{keyword} {_format_number(value)}"))
+        self._expect_move(start, target)
         if not wait:
-            return self._target
+            return target
         self.wait_moves()
         return self.position()
 
