@@ -5,15 +5,17 @@ millimetres: camera intrinsics, the camera's pose relative to the turntable,
 and each laser's plane.  It holds no user preferences (those live elsewhere),
 only calibration and its quality figures.
 
-Format (version 1)::
+Format (version 2; version 1, without ``board`` and ``quality``, is still read)::
 
     {
       "format": "triscan-calibration",
-      "version": 1,
+      "version": 2,
       "units": "mm",
       "created": "2026-12-13T20:00:00+00:00",
-      "source": "simulator ground truth",
+      "source": "triscan calibrate",
       "device": {"firmware": "...", "camera": "..."},
+      "board": {"spec": "chessboard:9x6:15mm", "origin_height_mm": 23.0},
+      "quality": {"reprojection_rms_px": 0.05, "axis_residual_px": 0.04, ...},
       "camera": {
         "image_size": [1280, 960],
         "matrix": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
@@ -51,7 +53,8 @@ from scanner.errors import CalibrationError
 from scanner.geometry import CameraModel, Plane, RigidTransform
 
 FORMAT_NAME = "triscan-calibration"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READ_VERSIONS = (1, 2)
 
 
 @dataclass(frozen=True)
@@ -95,7 +98,9 @@ class Calibration:
     device : dict
         Identity of the devices calibrated (firmware, camera).
     quality : dict
-        Further quality figures (reprojection RMS, axis residual).
+        Quality figures (reprojection RMS, axis residual...), numbers or None.
+    board : dict
+        The board used (``spec``, ``origin_height_mm``); empty when none was.
     """
 
     camera: CameraModel
@@ -105,6 +110,7 @@ class Calibration:
     created: str = field(default_factory=lambda: datetime.now(UTC).isoformat(timespec="seconds"))
     device: dict[str, Any] = field(default_factory=dict)
     quality: dict[str, Any] = field(default_factory=dict)
+    board: dict[str, Any] = field(default_factory=dict)
 
     def laser(self, name: str) -> LaserCalibration:
         """The laser called ``name``; :class:`CalibrationError` if there is none."""
@@ -129,6 +135,8 @@ class Calibration:
             "created": self.created,
             "source": self.source,
             "device": dict(self.device),
+            "board": dict(self.board) or None,
+            "quality": {k: _plain(v) for k, v in self.quality.items()},
             "camera": {
                 "image_size": [cam.width, cam.height],
                 "matrix": cam.matrix.tolist(),
@@ -177,9 +185,10 @@ class Calibration:
         v.require(fmt == FORMAT_NAME, "format", f"expected {FORMAT_NAME!r}, found {fmt!r}")
         version = v.get(doc, "version", int)
         v.require(
-            version == FORMAT_VERSION,
+            version in READ_VERSIONS,
             "version",
-            f"version {version} is not supported (this triscan reads version {FORMAT_VERSION})",
+            f"version {version} is not supported (this triscan reads versions "
+            f"{', '.join(map(str, READ_VERSIONS))})",
         )
         units = v.get(doc, "units", str)
         v.require(units == "mm", "units", f"expected 'mm', found {units!r}")
@@ -219,10 +228,26 @@ class Calibration:
             lasers.append(LaserCalibration(name, output, Plane(normal, distance), residual))
         names = [las.name for las in lasers]
         v.require(len(set(names)) == len(names), "lasers", f"duplicate laser names {names}")
-        quality = {
+        quality: dict[str, Any] = {
             "reprojection_rms_px": cam_doc.get("reprojection_rms_px"),
             "axis_residual_mm": tt_doc.get("axis_residual_mm"),
         }
+        board: dict[str, Any] = {}
+        if version >= 2:
+            q = doc.get("quality", {})
+            v.require(isinstance(q, dict), "quality", "must be an object")
+            for key, value in q.items():
+                v.require(value is None or (isinstance(value, int | float)
+                                            and not isinstance(value, bool)
+                                            and math.isfinite(value)),
+                          f"quality.{key}", "must be a finite number or null")
+            quality.update(q)
+            b = doc.get("board")
+            if b is not None:
+                v.require(isinstance(b, dict), "board", "must be an object or null")
+                v.get(b, "spec", str, "board.")
+                height = float(v.numbers(b, "origin_height_mm", (), "board."))
+                board = {"spec": b["spec"], "origin_height_mm": height}
         return cls(
             camera=camera,
             table_to_camera=RigidTransform(rot, trans),
@@ -231,6 +256,7 @@ class Calibration:
             created=str(doc.get("created", "")),
             device=dict(doc.get("device", {}) or {}),
             quality=quality,
+            board=board,
         )
 
     @classmethod
@@ -256,6 +282,54 @@ class Calibration:
                 f"calibration file {path} is not valid JSON (line {exc.lineno}: {exc.msg})"
             ) from None
         return cls.from_dict(doc, origin=f"calibration file {path}")
+
+
+    def export_opencv(self, path: str | Path) -> None:
+        """Write the camera intrinsics as OpenCV FileStorage YAML (or XML/JSON by suffix).
+
+        Keys: ``image_width``, ``image_height``, ``camera_matrix``,
+        ``distortion_coefficients`` (k1 k2 p1 p2 k3), ``reprojection_rms_px``,
+        and the turntable pose ``table_rotation``/``table_translation`` (mm).
+
+        Raises
+        ------
+        CalibrationError
+            If the file cannot be written.
+        """
+        import cv2
+
+        path = Path(path)
+        if not path.parent.is_dir():
+            raise CalibrationError(f"cannot write {path}: folder {path.parent} does not exist")
+        try:
+            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        except cv2.error as exc:
+            raise CalibrationError(f"cannot write {path}: {exc.err}") from None
+        if not fs.isOpened():
+            raise CalibrationError(f"cannot write {path}")
+        try:
+            fs.write("image_width", self.camera.width)
+            fs.write("image_height", self.camera.height)
+            fs.write("camera_matrix", self.camera.matrix)
+            fs.write("distortion_coefficients", self.camera.distortion.reshape(1, 5))
+            rms = self.quality.get("reprojection_rms_px")
+            if rms is not None:
+                fs.write("reprojection_rms_px", float(rms))
+            fs.write("table_rotation", self.table_to_camera.rotation)
+            fs.write("table_translation", self.table_to_camera.translation.reshape(3, 1))
+        finally:
+            fs.release()
+
+
+def _plain(value: Any) -> Any:
+    """A JSON-ready number (numpy scalars to Python; NaN to null)."""
+    if value is None:
+        return None
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 class _Validator:

@@ -42,6 +42,27 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _angles(text: str) -> tuple[float, ...]:
+    try:
+        start, stop, step = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:STOP:STEP in degrees, got {text!r}"
+                                         ) from None
+    if step <= 0 or stop <= start or (stop - start) / step > 720:
+        raise argparse.ArgumentTypeError(f"angles {text}: need START < STOP and 0 < STEP")
+    import numpy as np
+
+    return tuple(float(a) for a in np.arange(start, stop + step * 1e-6, step))
+
+
+def _pair(text: str) -> tuple[float, float]:
+    try:
+        a, b = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two numbers A,B, got {text!r}") from None
+    return a, b
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
     parser = argparse.ArgumentParser(
@@ -84,6 +105,56 @@ def build_parser() -> argparse.ArgumentParser:
                       help="seconds to wait for each reply from the board (default: 2)")
     scan.add_argument("--no-progress", action="store_true", help="no progress bar")
     scan.set_defaults(func=cmd_scan)
+
+    cal = sub.add_parser(
+        "calibrate", help="calibrate camera, turntable axis and laser planes",
+        description="Calibrate the scanner with a printed board: hand-held views for the camera, "
+                    "then the board standing on the turntable for the axis and the lasers.")
+    cal.add_argument("--sim", action="store_true",
+                     help="calibrate the rendered simulator (unattended)")
+    cal.add_argument("--board", metavar="SPEC",
+                     help="the printed board: chessboard:COLSxROWS:SIZEmm (inner corners) or "
+                          "charuco:COLSxROWS:SQUAREmm:MARKERmm[:DICT] (squares) "
+                          "(default: chessboard:9x6:15mm)")
+    cal.add_argument("--origin-height", type=float, metavar="MM",
+                     help="height of the board's lowest corner row above the table when it "
+                          "stands there, mm (required on hardware; --sim knows its board)")
+    cal.add_argument("--out", type=Path, default=Path("calibration.json"), metavar="FILE.json",
+                     help="calibration file to write (default: calibration.json)")
+    cal.add_argument("--report", type=Path, metavar="FILE.png",
+                     help="report picture (default: --out with .png)")
+    cal.add_argument("--opencv", type=Path, metavar="FILE.yaml",
+                     help="also export the camera intrinsics as OpenCV FileStorage YAML")
+    cal.add_argument("--from", dest="from_dir", type=Path, metavar="DIR",
+                     help="re-run on images saved with --save-images (no hardware)")
+    cal.add_argument("--save-images", type=Path, metavar="DIR",
+                     help="write every calibration frame and a manifest to DIR")
+    cal.add_argument("--camera", type=Path, metavar="FILE.json",
+                     help="take the camera intrinsics from this calibration file and skip the "
+                          "hand-held views")
+    cal.add_argument("--views", type=_positive_int, default=16,
+                     help="hand-held views for the camera intrinsics (default: 16)")
+    cal.add_argument("--angles", type=_angles, metavar="START:STOP:STEP",
+                     help="table angles of the turntable phase, degrees (default: -60:60:5)")
+    cal.add_argument("--lasers", metavar="NAME[:OUTPUT],...",
+                     help="lasers to calibrate and their firmware outputs "
+                          "(default: left,right = outputs 0 and 1)")
+    cal.add_argument("--port", metavar="PORT", help="serial port of the scanner board")
+    cal.add_argument("--timeout", type=float, default=2.0,
+                     help="seconds to wait for each reply from the board (default: 2)")
+    cal.add_argument("--seed", type=int, default=0, help="simulator random seed")
+    cal.add_argument("--resolution", type=_resolution, default=(1280, 960), metavar="WxH",
+                     help="simulator camera resolution (default: 1280x960)")
+    cal.add_argument("--no-noise", action="store_true", help="simulator: noise-free camera")
+    cal.add_argument("--firmware", choices=("virtual", "simavr"), default="virtual",
+                     help="simulator: virtual firmware or the real one in simavr")
+    cal.add_argument("--sim-light", type=float, default=1.0, metavar="F",
+                     help="simulator: room light as a fraction of normal (0.02: dark room)")
+    cal.add_argument("--sim-board-at", type=_pair, metavar="Y,X",
+                     help="simulator: where the board stands, face y and sideways x, mm "
+                          "(default -22,6)")
+    cal.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cal.set_defaults(func=cmd_calibrate)
 
     fw = sub.add_parser("firmware", help="build or flash the board's firmware")
     fw_sub = fw.add_subparsers(dest="action", required=True, metavar="ACTION")
@@ -173,6 +244,120 @@ def cmd_scan(args: argparse.Namespace) -> int:
         rig.close()
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """``triscan calibrate``: capture (or read saved images), solve, write file and report."""
+    from calibration.board import BoardSpec
+    from calibration.file import Calibration
+    from calibration.report import write_report
+    from calibration.routine import (
+        CalibrationSettings,
+        ImageStore,
+        capture,
+        default_angles,
+        observe_folder,
+        parse_lasers,
+        solve,
+    )
+    from scanner.controller import Controller
+    from scanner.plugins import load_backend, register_serial_url_handlers
+
+    out: Path = args.out
+    if not out.parent.exists():
+        raise InputError(f"--out {out}: folder {out.parent} does not exist")
+    report_path = args.report or out.with_suffix(".png")
+    board = BoardSpec.parse(args.board or "chessboard:9x6:15mm")
+    lasers = parse_lasers(args.lasers or "left,right")
+    camera = Calibration.load(args.camera).camera if args.camera else None
+    t0 = time.perf_counter()
+    if args.from_dir is not None:
+        if args.sim or args.port:
+            raise InputError("--from reads saved images: it cannot be combined with --sim/--port")
+        obs, settings = observe_folder(args.from_dir)
+        overrides: dict[str, object] = {}
+        if args.board:
+            overrides["board"] = board
+        if args.lasers:
+            overrides["lasers"] = lasers
+        if args.origin_height is not None:
+            overrides["origin_height_mm"] = args.origin_height
+        if overrides:
+            import dataclasses
+
+            obs, settings = observe_folder(args.from_dir,
+                                           dataclasses.replace(settings, **overrides))
+        print(f"read {len(obs.views)} hand-held views and {len(obs.table)} table views from "
+              f"{args.from_dir}", file=sys.stderr)
+    else:
+        register_serial_url_handlers()
+        if not args.sim:
+            if not args.port:
+                raise InputError("give --port PORT for a real scanner, --sim for the simulator, "
+                                 "or --from DIR for saved images")
+            if args.origin_height is None:
+                raise InputError("--origin-height MM is needed: measure the height of the "
+                                 "board's lowest corner row above the table")
+            with Controller(args.port, timeout=args.timeout) as controller:
+                controller.identify()
+            raise InputError("calibrating real hardware needs a camera backend, which this "
+                             "version does not have yet; use --sim or --from DIR")
+        if args.port:
+            raise InputError("--port cannot be combined with --sim (the simulator has its "
+                             "own board)")
+        rig = load_backend("sim")(seed=args.seed, width=args.resolution[0],
+                                  height=args.resolution[1], noise=not args.no_noise,
+                                  firmware=args.firmware, light=args.sim_light)
+        try:
+            placer = rig.board_placer(board, views=args.views, board_at=args.sim_board_at)
+            height = (args.origin_height if args.origin_height is not None
+                      else placer.origin_height_mm)
+            settings = CalibrationSettings(board, height, lasers,
+                                           angles_deg=args.angles or default_angles(),
+                                           views=args.views)
+            print(f"{rig.describe()}; board {board} (lowest corner row {height:.2f} mm above "
+                  "the table)", file=sys.stderr)
+            store = (ImageStore(args.save_images, settings, rig.camera.size)
+                     if args.save_images else None)
+            total = (0 if camera else settings.views) + len(settings.angles_deg)
+            bar = _progress_bar(total, disabled=args.no_progress, desc="calibrating",
+                                unit="frame")
+            with Controller(rig.port, timeout=args.timeout) as controller:
+                try:
+                    obs = capture(controller, rig.camera, placer, settings,
+                                  intrinsics=camera is None, store=store,
+                                  progress=lambda phase, done, n: bar.update(1))
+                finally:
+                    bar.close()
+        finally:
+            rig.close()
+    outcome = solve(obs, settings, camera=camera)
+    cal = outcome.calibration
+    cal.save(out)
+    write_report(outcome.report, report_path)
+    if args.opencv:
+        cal.export_opencv(args.opencv)
+    k = cal.camera.matrix
+    print(f"camera: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px, "
+          f"reprojection {_fmt(cal.quality.get('reprojection_rms_px'), 'px')}", file=sys.stderr)
+    print(f"turntable: axis model {outcome.turntable.residual_px:.3f} px RMS "
+          f"({outcome.turntable.residual_mm:.3f} mm) over {len(outcome.turntable.angles_deg)} "
+          "angles", file=sys.stderr)
+    for las in cal.lasers:
+        pf = outcome.planes[las.name]
+        print(f"laser {las.name}: plane residual {pf.rms_mm:.3f} mm RMS over "
+              f"{int(pf.inliers.sum())} points ({100 * pf.outlier_fraction:.1f} % outliers)",
+              file=sys.stderr)
+    for note in outcome.notes:
+        print(f"note: {note}", file=sys.stderr)
+    print(f"calibration written to {out}; report {report_path}"
+          + (f"; OpenCV intrinsics {args.opencv}" if args.opencv else "")
+          + f"; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return 0
+
+
+def _fmt(value: object, unit: str) -> str:
+    return "n/a (camera from file)" if value is None else f"{float(value):.3f} {unit} RMS"
+
+
 def _firmware_make(board: str, *targets: str) -> None:
     """Run ``make -C firmware BOARD=board targets...``; InputError with make's last line."""
     import shutil
@@ -239,12 +424,12 @@ class _NoBar:
         pass
 
 
-def _progress_bar(total: int, *, disabled: bool):
+def _progress_bar(total: int, *, disabled: bool, desc: str = "scanning", unit: str = "step"):
     if disabled:
         return _NoBar()
     from tqdm import tqdm
 
-    return tqdm(total=total, unit="step", desc="scanning", dynamic_ncols=True)
+    return tqdm(total=total, unit=unit, desc=desc, dynamic_ncols=True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -25,8 +25,10 @@ class InputError(TriscanError):
 
 class CalibrationError(TriscanError):
     """Raised when a calibration file is missing, unreadable, of an unknown
-    version, or has a missing or wrong field.  The message names the file and
-    the field."""
+    version, or has a missing or wrong field (the message names the file and
+    the field), and when a calibration cannot be done: the board not found in
+    enough views, a laser not seen, a fit whose residual is too large (the
+    message names the step and says why)."""
 
 
 class DeviceError(TriscanError):

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from calibration.board import BoardSpec
 from calibration.file import Calibration
 from scanner.errors import InputError
+from sim.board import SimBoardPlacer
 from sim.camera import SimCamera
 from sim.firmware import VirtualFirmware
 from sim.objects import SimObject, load_object
@@ -62,6 +64,24 @@ class SimRig:
         board = "real firmware under simavr" if isinstance(self.port, str) else "virtual firmware"
         return f"simulated scanner: {w}x{h} camera, object {self.obj.name}, {board}"
 
+    def board_placer(self, spec: BoardSpec, *, views: int = 16,
+                     board_at: tuple[float, float] | None = None) -> SimBoardPlacer:
+        """The simulated person who moves a calibration board for ``triscan calibrate``.
+
+        Parameters
+        ----------
+        spec : BoardSpec
+            The printed board.
+        views : int
+            Hand-held views for the camera intrinsics.
+        board_at : (float, float) or None
+            ``(face_y_mm, x_mm)``: where the board stands on the table (default
+            22 mm in front of the axis, 6 mm to the side).
+        """
+        kw = {} if board_at is None else {"face_y_mm": board_at[0], "x_mm": board_at[1]}
+        return SimBoardPlacer(self.renderer, self.firmware, spec,
+                              table_to_camera=self.rig.table_to_camera, views=views, **kw)
+
     def close(self) -> None:
         """Close camera, port and firmware."""
         self.camera.close()
@@ -80,6 +100,7 @@ def create_rig(
     rig: Rig | None = None,
     latency_s: float = 0.0,
     firmware: str = "virtual",
+    light: float = 1.0,
     **firmware_faults: float,
 ) -> SimRig:
     """Build a simulated scanner.
@@ -101,6 +122,8 @@ def create_rig(
     firmware : str
         ``"virtual"`` (the Python firmware, behind a serial object) or
         ``"simavr"`` (the real C firmware in simavr, behind a pty).
+    light : float
+        Room light as a fraction of normal (0.05: a dark room).
     **firmware_faults
         Passed to :class:`VirtualFirmware` (``drop_reply``, ``garbage``, ``stall_after``).
 
@@ -112,6 +135,11 @@ def create_rig(
     obj = load_object(object)
     if rig is None:
         rig = default_rig(width=width, height=height, noise=noise)
+    if light != 1.0:
+        if not 0.0 <= light <= 10.0:
+            raise InputError(f"simulated room light {light} out of range (0 to 10)")
+        rig = rig.with_optics(ambient=rig.optics.ambient * light,
+                              room_light=rig.optics.room_light * light)
     if firmware == "virtual":
         board: VirtualFirmware | SimavrBoard = VirtualFirmware(lasers=2, seed=seed,
                                                                **firmware_faults)

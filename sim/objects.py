@@ -31,11 +31,23 @@ class SimObject:
         Millimetres, turntable frame at angle 0.
     triangles : (T, 3) int32 array
         Vertex indices, counterclockwise seen from outside.
+    texture : callable or None
+        Surface colour ``texture(points, footprint_mm) -> (N, 3)`` linear RGB, for
+        points (N, 3) in this frame and the size (N,) in mm of the patch of
+        surface one pixel sees there (so a texture can be filtered, not aliased);
+        ``None`` for the procedural :func:`albedo`.
     """
 
     name: str
     vertices: np.ndarray
     triangles: np.ndarray
+    texture: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+
+    def colour(self, points: np.ndarray, footprint_mm: np.ndarray) -> np.ndarray:
+        """Linear RGB albedo (N, 3) at surface points (N, 3) seen with pixel footprints (N,) mm."""
+        if self.texture is None:
+            return albedo(points)
+        return self.texture(points, footprint_mm)
 
     def legacy_mesh(self) -> o3d.geometry.TriangleMesh:
         """The mesh as an Open3D legacy ``TriangleMesh`` (with vertex normals)."""

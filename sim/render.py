@@ -16,7 +16,7 @@ import numpy as np
 import open3d as o3d
 
 from scanner.geometry import rotation_z
-from sim.objects import SimObject, albedo
+from sim.objects import SimObject
 from sim.rig import Rig
 
 __all__ = ["Renderer"]
@@ -51,7 +51,6 @@ class Renderer:
 
     def __init__(self, rig: Rig, obj: SimObject, *, seed: int = 0) -> None:
         self.rig = rig
-        self.obj = obj
         self._rng = np.random.default_rng(seed)
         w, h = rig.camera.size
         self._shape = (h, w)
@@ -64,20 +63,44 @@ class Renderer:
             radius=rig.table_radius_mm, height=rig.table_thickness_mm, resolution=240, split=1
         )
         table.translate((0.0, 0.0, -rig.table_thickness_mm / 2))
-        table_t = o3d.t.geometry.TriangleMesh.from_legacy(table)
-        # Shadow rays need the whole scene; the object alone is cast per angle.
-        self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(obj.tensor_mesh())
-        self.scene.add_triangles(table_t)
-        self._object_scene = o3d.t.geometry.RaycastingScene()
-        self._object_scene.add_triangles(obj.tensor_mesh())
+        self._table_mesh = o3d.t.geometry.TriangleMesh.from_legacy(table)
         self.rays_cast = 0
-        self._init_table(table_t)
-        self._init_object_region()
+        self._init_table(self._table_mesh)
+        self._table_shown = self._table
+        self._table_hidden = _Geometry(float("nan"), np.full(self._dirs.shape, 1e6, np.float32),
+                                       np.zeros(self._dirs.shape, np.float32),
+                                       np.zeros(self._dirs.shape, np.float32),
+                                       np.full(self._dirs.shape, 0.01, np.float32))
+        self._table_t_shown = self._table_t
+        self.set_object(obj)
         # A bank of standard normals read at random offsets: as good as fresh noise for a
         # camera model and 10x cheaper than drawing 3.7 million numbers per frame.
         n = h * w * 3
         self._noise_bank = self._rng.standard_normal(2 * n + 1, dtype=np.float32)
+
+    def set_object(self, obj: SimObject, *, table: bool = True) -> None:
+        """Put ``obj`` in the scene in place of the current object.
+
+        Parameters
+        ----------
+        obj : SimObject
+            The new object, in the object frame (turntable frame at angle 0); it
+            may be anywhere, not only on the table (a board held up to the camera).
+        table : bool
+            Whether the turntable is in view (hidden: a dim backdrop instead).
+        """
+        self.obj = obj
+        self._table = self._table_shown if table else self._table_hidden
+        self._table_t = (self._table_t_shown if table
+                         else np.full_like(self._table_t_shown, np.inf))
+        # Shadow rays need the whole scene; the object alone is cast per angle.
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(obj.tensor_mesh())
+        if table:
+            self.scene.add_triangles(self._table_mesh)
+        self._object_scene = o3d.t.geometry.RaycastingScene()
+        self._object_scene.add_triangles(obj.tensor_mesh())
+        self._init_object_region()
         self._geom: _Geometry | None = None
 
     def _cast(self, scene: o3d.t.geometry.RaycastingScene, eye: np.ndarray, dirs: np.ndarray):
@@ -124,9 +147,15 @@ class Renderer:
         v = self.obj.vertices
         radius = float(np.hypot(v[:, 0], v[:, 1]).max()) + 1.0
         top = float(v[:, 2].max()) + 1.0
-        cyl = o3d.geometry.TriangleMesh.create_cylinder(radius=radius, height=top + 2.0,
+        bottom = min(float(v[:, 2].min()) - 1.0, -1.0)
+        eye = self._eye.astype(np.float64)
+        if np.hypot(eye[0], eye[1]) < radius + 1.0 and bottom - 1.0 < eye[2] < top + 1.0:
+            # The camera is inside the swept cylinder (an object held up to it): cast all.
+            self._object_pixels = np.arange(self._dirs.shape[0])
+            return
+        cyl = o3d.geometry.TriangleMesh.create_cylinder(radius=radius, height=top - bottom + 2.0,
                                                         resolution=180, split=1)
-        cyl.translate((0.0, 0.0, top / 2.0))
+        cyl.translate((0.0, 0.0, (top + bottom) / 2.0))
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(cyl))
         t = self._cast(scene, self._eye, self._dirs)["t_hit"].numpy()
@@ -153,7 +182,10 @@ class Renderer:
         n_obj = ans["primitive_normals"].numpy()[in_front] @ rot.T
         flip = np.einsum("ij,ij->i", n_obj, self._dirs[pix]) > 0
         n_obj[flip] *= -1  # face the camera whatever the mesh's winding
-        a_obj = albedo(p_obj @ rot)  # the texture is fixed to the object
+        # The pixel's footprint on the surface, mm: lets a texture filter instead of alias.
+        cos_view = np.abs(np.einsum("ij,ij->i", n_obj, self._dirs[pix]))
+        footprint = t_obj[in_front] / (self.rig.camera.matrix[0, 0] * np.maximum(cos_view, 0.05))
+        a_obj = self.obj.colour(p_obj @ rot, footprint)  # the texture is fixed to the object
         points[pix] = p_obj
         normals[pix] = n_obj
         alb[pix] = a_obj

@@ -17,6 +17,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
+from scanner.cloud import PointCloud, estimate_normals
 from scanner.geometry import rotation_z
 from sim.objects import SimObject
 from sim.render import Renderer
@@ -233,3 +234,41 @@ def stripe_coverage(truth: np.ndarray, points: np.ndarray, radius_mm: float = 0.
         return 0.0
     dist, _ = cKDTree(points).query(truth, k=1, distance_upper_bound=radius_mm)
     return float(np.mean(np.isfinite(dist)))
+
+
+def laser_agreement(
+    cloud: PointCloud, first: int = 0, second: int = 1, *, max_gap_mm: float = 1.0
+) -> tuple[float, float]:
+    """How well two lasers' points of one scan agree where they overlap.
+
+    For each point of laser ``first``, the nearest point of laser ``second``
+    within ``max_gap_mm`` is found, and their separation is measured along that
+    point's surface normal (estimated from laser ``second``'s points alone), so
+    the stripe spacing along the surface does not count as disagreement.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        A scan with both lasers' points (``cloud.laser`` holds firmware outputs).
+    first, second : int
+        Firmware laser outputs to compare.
+    max_gap_mm : float
+        Points farther than this from the other cloud are outside the overlap.
+
+    Returns
+    -------
+    rms_mm : float
+        RMS normal separation over the overlap, mm (NaN without overlap).
+    overlap : float
+        Fraction of ``first``'s points in the overlap.
+    """
+    a = cloud.select(cloud.laser == first)
+    b = estimate_normals(cloud.select(cloud.laser == second), radius_mm=2.5, max_nn=40)
+    if len(a) == 0 or len(b) == 0:
+        return float("nan"), 0.0
+    dist, idx = cKDTree(b.points).query(a.points, k=1, distance_upper_bound=max_gap_mm)
+    ok = np.isfinite(dist)
+    if not ok.any():
+        return float("nan"), 0.0
+    sep = np.einsum("ij,ij->i", a.points[ok] - b.points[idx[ok]], b.normals[idx[ok]])
+    return float(np.sqrt(np.mean(sep ** 2))), float(ok.mean())

@@ -32,7 +32,7 @@ def test_round_trip_is_exact(cal_file: Path) -> None:
         np.testing.assert_allclose(a.plane.normal, b.plane.normal, atol=1e-15)
         assert a.plane.distance == pytest.approx(b.plane.distance, abs=1e-12)
     doc = json.loads(cal_file.read_text())
-    assert doc["format"] == "triscan-calibration" and doc["version"] == 1 and doc["units"] == "mm"
+    assert doc["format"] == "triscan-calibration" and doc["version"] == 2 and doc["units"] == "mm"
 
 
 def _damage(path: Path, edit) -> Path:
