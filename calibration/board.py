@@ -25,10 +25,10 @@ calibration using `BoardSpec.detect` agree on every corner id):
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import re
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -41,6 +41,9 @@ DEFAULT_DICTIONARY = "DICT_5X5_100"
 
 # Fewest ChArUco corners for a pose (and a homography with some redundancy).
 MIN_CHARUCO_CORNERS = 6
+
+# An image whose 99th percentile grey level is below this is too dark to use.
+DARK_LEVEL = 60
 
 # Bits of black border around each ArUco marker's code (OpenCV's default).
 _MARKER_BORDER_BITS = 1
@@ -63,7 +66,7 @@ def _fmt_mm(value: float) -> str:
     return text[:-2] if text.endswith(".0") else text
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class Detection:
     """The corners of a board found in one image.
 
@@ -109,7 +112,7 @@ def _empty(reason: str, required: int) -> Detection:
     )
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class BoardSpec:
     """A calibration board: its kind, layout and printed size.
 
@@ -382,8 +385,19 @@ class BoardSpec:
         """
         grey = _to_grey(image)
         if self.kind == CHESSBOARD:
-            return self._detect_chessboard(grey)
-        return self._detect_charuco(grey)
+            det = self._detect_chessboard(grey)
+        else:
+            det = self._detect_charuco(grey)
+        white = float(np.percentile(grey, 99))
+        if len(det) and not det.reason and white < DARK_LEVEL:
+            # Found (ArUco thresholds adapt), but with the whites this dim the noise
+            # share of each corner's contrast is several times that of a good exposure.
+            det = dataclasses.replace(
+                det,
+                reason=f"image too dark (99th percentile level {white:.0f} of 255, need "
+                f"{DARK_LEVEL}): board found but not measured reliably",
+            )
+        return det
 
     def _detect_chessboard(self, grey: np.ndarray) -> Detection:
         n = self.n_corners
@@ -467,7 +481,17 @@ class BoardSpec:
         corners, ids, _, marker_ids = detector.detectBoard(grey)
         if ids is None or corners is None or len(ids) == 0:
             n_markers = 0 if marker_ids is None else len(marker_ids)
-            hint = _exposure_hint(grey) if n_markers == 0 else f"{n_markers} markers seen"
+            if n_markers == 0:
+                hint = _exposure_hint(grey)
+            elif n_markers == 1:
+                hint = "only 1 marker seen; a corner needs the markers beside it"
+            else:
+                # Markers but no corners: they are not placed as this spec says (size,
+                # dictionary, or a board drawn with the pre-4.6 "legacy" layout).
+                hint = (
+                    f"{n_markers} markers seen but none beside a corner of this layout: "
+                    f"is the spec right?"
+                )
             return _empty(
                 f"no {self.cols}x{self.rows} ChArUco corners found ({hint})", MIN_CHARUCO_CORNERS
             )
@@ -491,7 +515,8 @@ class BoardSpec:
         )
         reason = ""
         if len(ids) < MIN_CHARUCO_CORNERS:
-            reason = f"only {len(ids)} ChArUco corners found (need {MIN_CHARUCO_CORNERS})"
+            plural = "s" if len(ids) > 1 else ""
+            reason = f"only {len(ids)} ChArUco corner{plural} found (need {MIN_CHARUCO_CORNERS})"
         elif board.checkCharucoCornersCollinear(ids.astype(np.int32).reshape(-1, 1)):
             reason = f"the {len(ids)} ChArUco corners found are on one line (need a 2-D spread)"
         return Detection(
@@ -601,7 +626,7 @@ def _to_grey(image: np.ndarray) -> np.ndarray:
 def _exposure_hint(grey: np.ndarray) -> str:
     """Why a board might not be visible, judged from the grey levels, as a phrase."""
     median = int(np.median(grey))
-    if np.percentile(grey, 99) < 60:
+    if np.percentile(grey, 99) < DARK_LEVEL:
         return f"image median level {median} of 255: too dark?"
     if np.mean(grey >= 250) > 0.5:
         return f"image median level {median} of 255: overexposed?"
@@ -658,9 +683,14 @@ def _subpix_adaptive(grey: np.ndarray, pts: np.ndarray, grid_shape: tuple[int, i
     return out
 
 
+_PRE_BLUR = 0.0
+
+
 def _gradients(grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(H, W) float64 image gradients (grey levels per pixel), central differences."""
     f = grey.astype(np.float32)
+    if _PRE_BLUR:
+        f = cv2.GaussianBlur(f, (0, 0), _PRE_BLUR)
     gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3) / 8.0
     gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3) / 8.0
     return gx, gy

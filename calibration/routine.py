@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -496,11 +497,15 @@ class CalibrationOutcome:
 
 
 def _reasons(detections: Sequence[Detection]) -> str:
+    """The distinct reasons views failed, each once (alike up to numbers), with counts."""
+    first: dict[str, str] = {}
     counts: dict[str, int] = {}
     for d in detections:
         if not d.ok:
-            counts[d.reason] = counts.get(d.reason, 0) + 1
-    return "; ".join(f"{r} ({n}x)" if n > 1 else r for r, n in counts.items())
+            key = re.sub(r"\d+", "#", d.reason)
+            first.setdefault(key, d.reason)
+            counts[key] = counts.get(key, 0) + 1
+    return "; ".join(f"{first[k]} ({n} views)" if n > 1 else first[k] for k, n in counts.items())
 
 
 def solve(obs: Observations, settings: CalibrationSettings, *,

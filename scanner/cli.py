@@ -134,8 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "hand-held views")
     cal.add_argument("--views", type=_positive_int, default=16,
                      help="hand-held views for the camera intrinsics (default: 16)")
-    cal.add_argument("--angles", type=_angles, metavar="START:STOP:STEP",
-                     help="table angles of the turntable phase, degrees (default: -60:60:5)")
+    cal.add_argument("--angles", type=_angles, metavar="=START:STOP:STEP",
+                     help="table angles of the turntable phase, degrees, e.g. --angles=-60:60:5 "
+                          "(the default)")
     cal.add_argument("--lasers", metavar="NAME[:OUTPUT],...",
                      help="lasers to calibrate and their firmware outputs "
                           "(default: left,right = outputs 0 and 1)")
@@ -153,6 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--sim-board-at", type=_pair, metavar="Y,X",
                      help="simulator: where the board stands, face y and sideways x, mm "
                           "(default -22,6)")
+    cal.add_argument("--sim-laser-turn", type=float, default=0.0, metavar="DEG",
+                     help="simulator: misalign the lasers, turning their fans by DEG")
+    cal.add_argument("--sim-board", metavar="SPEC",
+                     help="simulator: the board actually printed, if not --board's")
     cal.add_argument("--no-progress", action="store_true", help="no progress bar")
     cal.set_defaults(func=cmd_calibrate)
 
@@ -305,9 +310,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                              "own board)")
         rig = load_backend("sim")(seed=args.seed, width=args.resolution[0],
                                   height=args.resolution[1], noise=not args.no_noise,
-                                  firmware=args.firmware, light=args.sim_light)
+                                  firmware=args.firmware, light=args.sim_light,
+                                  laser_turn_deg=args.sim_laser_turn)
         try:
-            placer = rig.board_placer(board, views=args.views, board_at=args.sim_board_at)
+            printed = BoardSpec.parse(args.sim_board) if args.sim_board else None
+            placer = rig.board_placer(board, views=args.views, board_at=args.sim_board_at,
+                                      printed=printed)
             height = (args.origin_height if args.origin_height is not None
                       else placer.origin_height_mm)
             settings = CalibrationSettings(board, height, lasers,

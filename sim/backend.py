@@ -8,11 +8,12 @@ exposed for tests and benchmarks.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from calibration.board import BoardSpec
 from calibration.file import Calibration
 from scanner.errors import InputError
+from scanner.geometry import Plane, rotation_z
 from sim.board import SimBoardPlacer
 from sim.camera import SimCamera
 from sim.firmware import VirtualFirmware
@@ -65,7 +66,8 @@ class SimRig:
         return f"simulated scanner: {w}x{h} camera, object {self.obj.name}, {board}"
 
     def board_placer(self, spec: BoardSpec, *, views: int = 16,
-                     board_at: tuple[float, float] | None = None) -> SimBoardPlacer:
+                     board_at: tuple[float, float] | None = None,
+                     printed: BoardSpec | None = None) -> SimBoardPlacer:
         """The simulated person who moves a calibration board for ``triscan calibrate``.
 
         Parameters
@@ -77,9 +79,12 @@ class SimRig:
         board_at : (float, float) or None
             ``(face_y_mm, x_mm)``: where the board stands on the table (default
             22 mm in front of the axis, 6 mm to the side).
+        printed : BoardSpec or None
+            The board actually held, when it is not the one the user named (a
+            wrong ``--board``).
         """
         kw = {} if board_at is None else {"face_y_mm": board_at[0], "x_mm": board_at[1]}
-        return SimBoardPlacer(self.renderer, self.firmware, spec,
+        return SimBoardPlacer(self.renderer, self.firmware, printed or spec,
                               table_to_camera=self.rig.table_to_camera, views=views, **kw)
 
     def close(self) -> None:
@@ -101,6 +106,7 @@ def create_rig(
     latency_s: float = 0.0,
     firmware: str = "virtual",
     light: float = 1.0,
+    laser_turn_deg: float = 0.0,
     **firmware_faults: float,
 ) -> SimRig:
     """Build a simulated scanner.
@@ -124,6 +130,9 @@ def create_rig(
         ``"simavr"`` (the real C firmware in simavr, behind a pty).
     light : float
         Room light as a fraction of normal (0.05: a dark room).
+    laser_turn_deg : float
+        Turn every laser's fan about the vertical through its emitter, degrees
+        (a misaligned laser that misses the middle of the table).
     **firmware_faults
         Passed to :class:`VirtualFirmware` (``drop_reply``, ``garbage``, ``stall_after``).
 
@@ -135,6 +144,12 @@ def create_rig(
     obj = load_object(object)
     if rig is None:
         rig = default_rig(width=width, height=height, noise=noise)
+    if laser_turn_deg:
+        turned = []
+        for las in rig.lasers:
+            normal = rotation_z(laser_turn_deg) @ las.plane.normal
+            turned.append(replace(las, plane=Plane.from_point_normal(las.origin, normal)))
+        rig = replace(rig, lasers=tuple(turned))
     if light != 1.0:
         if not 0.0 <= light <= 10.0:
             raise InputError(f"simulated room light {light} out of range (0 to 10)")

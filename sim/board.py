@@ -209,8 +209,9 @@ def hand_held_poses(
     w, h = camera.size
     x0, y0, x1, y1 = board.spec.extent_mm()
     centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])
+    x0, y0, x1, y1 = board.plate_mm  # the whole plate in view, margin and all
     outline = np.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]])
-    spots = [(fx, fy) for fy in (0.25, 0.5, 0.75) for fx in (0.22, 0.5, 0.78)]
+    spots = [(fx, fy) for fy in (0.2, 0.5, 0.8) for fx in (0.15, 0.5, 0.85)]
     spots += [(0.5, 0.5), (0.35, 0.4), (0.65, 0.6), (0.4, 0.65), (0.6, 0.35), (0.3, 0.5),
               (0.7, 0.5)]
     poses = []
