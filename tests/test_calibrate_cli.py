@@ -1,0 +1,116 @@
+"""``triscan calibrate`` as a user meets it: small simulated runs, saved images, clear errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim.rig import default_rig
+
+# Small but complete: 640x480, 8 hand-held views, 9 table angles.
+SMALL = ["--sim", "--resolution", "640x480", "--views", "8", "--angles=-40:40:10",
+         "--no-progress"]
+
+
+def triscan(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "scanner", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("triscan: error:")]
+    assert len(errors) == 1, proc.stderr
+    for needle in needles:
+        assert needle in errors[0], errors[0]
+
+
+def test_calibrate_save_images_rerun_from_them_and_scan(tmp_path: Path) -> None:
+    proc = triscan("calibrate", *SMALL, "--save-images", "imgs", "--opencv", "camera.yaml",
+                   "--out", "cal.json", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    for name in ("cal.json", "cal.png", "camera.yaml", "imgs/manifest.json"):
+        assert (tmp_path / name).stat().st_size > 100, name
+    manifest = json.loads((tmp_path / "imgs/manifest.json").read_text())
+    assert len(manifest["views"]) == 8 and len(manifest["table"]) == 9
+    first = json.loads((tmp_path / "cal.json").read_text())
+    assert first["version"] == 2 and first["board"]["spec"] == "chessboard:9x6:15mm"
+    assert first["quality"]["reprojection_rms_px"] < 0.2
+
+    again = triscan("calibrate", "--from", "imgs", "--out", "again.json", "--no-progress",
+                    cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    second = json.loads((tmp_path / "again.json").read_text())
+    # The same frames give the same calibration, offline.
+    np.testing.assert_allclose(second["camera"]["matrix"], first["camera"]["matrix"],
+                               rtol=1e-9)
+    for a, b in zip(first["lasers"], second["lasers"], strict=True):
+        np.testing.assert_allclose(a["normal"], b["normal"], atol=1e-9)
+
+    # Reusing the camera skips the hand-held views.
+    reuse = triscan("calibrate", *SMALL, "--camera", "cal.json", "--out", "reuse.json",
+                    cwd=tmp_path)
+    assert reuse.returncode == 0, reuse.stderr
+    third = json.loads((tmp_path / "reuse.json").read_text())
+    assert third["camera"]["matrix"] == first["camera"]["matrix"]
+    assert third["quality"]["reprojection_rms_px"] is None
+
+    scan = triscan("scan", "--sim", "--resolution", "640x480", "--steps", "4", "--no-progress",
+                   "--calibration", "cal.json", "--out", "s.ply", cwd=tmp_path)
+    assert scan.returncode == 0, scan.stderr
+
+
+@pytest.mark.parametrize(("args", "needles"), [
+    (["--board", "chessboard:9x"], ["board 'chessboard:9x'"]),
+    (["--board", "charuco:5x4:20mm:25mm"], ["charuco:5x4:20mm:25mm", "marker"]),
+    (["--sim-light", "0.01"], ["found in 0 of 8", "too dark"]),
+    (["--sim-board", "chessboard:8x6:15mm"], ["board chessboard:9x6:15mm found in 0 of 8"]),
+    (["--sim-laser-turn", "16"], ["laser left", "where the laser line crosses it"]),
+    (["--sim-laser-turn", "25"], ["laser left", "not seen at any of 9 table angles"]),
+    (["--angles=10:0:5"], ["--angles"]),
+])
+def test_calibrate_errors_are_one_line(tmp_path: Path, args: list[str],
+                                       needles: list[str]) -> None:
+    proc = triscan("calibrate", *SMALL, *args, "--out", "c.json", cwd=tmp_path)
+    if "--angles" in needles:  # an argparse usage error
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr
+        assert "--angles" in proc.stderr
+        return
+    assert_one_line_error(proc, *needles)
+    assert not (tmp_path / "c.json").exists()
+
+
+def test_calibrate_from_a_folder_without_manifest(tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    proc = triscan("calibrate", "--from", "empty", cwd=tmp_path)
+    assert_one_line_error(proc, "--from empty", "manifest.json")
+
+
+def test_calibrate_hardware_needs_a_port(tmp_path: Path) -> None:
+    proc = triscan("calibrate", cwd=tmp_path)
+    assert_one_line_error(proc, "--port")
+
+
+@pytest.mark.parametrize(("edit", "needle"), [
+    (lambda d: d["lasers"][0].pop("normal"), "lasers[0].normal: missing"),
+    (lambda d: d["camera"].__setitem__("matrix", [[1, 0], [0, 1]]), "camera.matrix"),
+    (lambda d: d["turntable"].pop("rotation"), "turntable.rotation: missing"),
+    (lambda d: d.__setitem__("version", 9), "version 9 is not supported"),
+    (lambda d: d["quality"].__setitem__("axis_residual_px", "small"),
+     "quality.axis_residual_px"),
+])
+def test_scan_with_a_broken_calibration_file(tmp_path: Path, edit, needle: str) -> None:
+    path = tmp_path / "bad.json"
+    default_rig(width=320, height=240).calibration().save(path)
+    doc = json.loads(path.read_text())
+    edit(doc)
+    path.write_text(json.dumps(doc))
+    proc = triscan("scan", "--sim", "--resolution", "320x240", "--steps", "2", "--no-progress",
+                   "--calibration", "bad.json", "--out", "s.ply", cwd=tmp_path)
+    assert_one_line_error(proc, "bad.json", needle)
