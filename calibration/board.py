@@ -683,17 +683,33 @@ def _subpix_adaptive(grey: np.ndarray, pts: np.ndarray, grid_shape: tuple[int, i
     return out
 
 
-_PRE_BLUR = 0.0
+class _Gradients:
+    """Image gradients (grey levels per pixel) after a Gaussian pre-blur, made on demand.
 
+    Sobel gradients of sharp edges are undersampled: cornerSubPix-style solutions
+    then lean towards or away from pixel centres by up to 0.04 px depending on the
+    corner's sub-pixel phase.  A pre-blur of about 1 px removes most of that (measured
+    RMS 0.040 -> 0.023 px on a frontal chessboard view) but also spreads the ChArUco
+    markers' edges towards the corner, so the blur used is chosen per corner.
+    """
 
-def _gradients(grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W) float64 image gradients (grey levels per pixel), central differences."""
-    f = grey.astype(np.float32)
-    if _PRE_BLUR:
-        f = cv2.GaussianBlur(f, (0, 0), _PRE_BLUR)
-    gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3) / 8.0
-    gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-    return gx, gy
+    LEVELS = (0.0, 0.5, 1.0)  # pre-blur sigmas, pixels
+
+    def __init__(self, grey: np.ndarray) -> None:
+        self._grey = grey.astype(np.float32)
+        self._cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self.shape = grey.shape
+
+    def at(self, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+        """(gx, gy), each (H, W) float32, for the largest level not above ``sigma``."""
+        level = max(lv for lv in self.LEVELS if lv <= max(sigma, 0.0))
+        if level not in self._cache:
+            f = cv2.GaussianBlur(self._grey, (0, 0), level) if level else self._grey
+            self._cache[level] = (
+                cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3) / 8.0,
+                cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3) / 8.0,
+            )
+        return self._cache[level]
 
 
 def _local_homography(obj: np.ndarray, pts: np.ndarray, k: int, square: float) -> np.ndarray | None:
@@ -753,10 +769,10 @@ def _refine_corners(
         (N, 2) refined corners, pixels.  A corner that cannot be refined (too few
         neighbours, strips too thin, a degenerate or far-off solution) keeps its estimate.
     """
-    gx, gy = _gradients(grey)
+    grads = _Gradients(grey)
     for _ in range(rounds):
         pts = np.array(
-            [_refine_one(gx, gy, obj, pts, k, square_mm, arm_mm, tau_px) for k in range(len(pts))]
+            [_refine_one(grads, obj, pts, k, square_mm, arm_mm, tau_px) for k in range(len(pts))]
         ).reshape(-1, 2)
     return pts
 
@@ -764,13 +780,14 @@ def _refine_corners(
 # Blur allowance, pixels: how far an edge's blur reaches.  Measured choices (see
 # _refine_corners' callers): window edges stay this far from the neighbours' edges;
 # ChArUco strips stay 1 px clear of the markers.
+_RF = 0.8
+_CAP = 1e9
 _WINDOW_CLEARANCE_PX = 4.0
 _STRIP_CLEARANCE_PX = 1.0
 
 
 def _refine_one(
-    gx: np.ndarray,
-    gy: np.ndarray,
+    grads: _Gradients,
     obj: np.ndarray,
     pts: np.ndarray,
     k: int,
@@ -789,7 +806,7 @@ def _refine_one(
     scale = float(np.linalg.svd(J, compute_uv=False)[-1])
     if not scale > 0:
         return start
-    half = min(0.8 * square, square - _WINDOW_CLEARANCE_PX / scale)
+    half = min(_RF * square, square - _WINDOW_CLEARANCE_PX / scale, _CAP / scale)
     arm = math.inf
     if arm_mm is not None:
         # Keep the strips clear of the markers, but no thinner than 1 px; down-weighting
@@ -799,7 +816,13 @@ def _refine_one(
         return start  # too small in the image to improve on the estimate
     box = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
     box_px = cv2.perspectiveTransform(box.reshape(-1, 1, 2), H).reshape(-1, 2)
-    h, w = gx.shape
+    h, w = grads.shape
+    if arm_mm is None:
+        gx, gy = grads.at(1.0)
+    else:
+        # Pre-blur only where the gap between square edge and marker leaves room
+        # for it: none below 2 px, 1 px from 4 px up (measured best of a few rules).
+        gx, gy = grads.at(min(1.0, (arm_mm * scale - 2.0) / 2.0))
     u0, v0 = np.maximum(np.floor(box_px.min(axis=0)).astype(int), 1)
     u1, v1 = np.minimum(np.ceil(box_px.max(axis=0)).astype(int), [w - 2, h - 2])
     if u1 - u0 < 2 or v1 - v0 < 2:

@@ -263,14 +263,19 @@ class TableView:
         Board corners in the laser-off frame.
     stripes : dict of str to (N, 2) array
         Per laser: stripe centres (pixels) where the background is even.
-    raw_counts : dict of str to int
-        Per laser: stripe rows found before the background test.
+    raw_stripes : dict of str to (M, 2) array
+        Per laser: every stripe centre found, before the background test.
     """
 
     angle_deg: float
     detection: Detection
     stripes: dict[str, np.ndarray]
-    raw_counts: dict[str, int]
+    raw_stripes: dict[str, np.ndarray]
+
+    @property
+    def raw_counts(self) -> dict[str, int]:
+        """Per laser: stripe rows found before the background test."""
+        return {n: len(p) for n, p in self.raw_stripes.items()}
 
 
 @dataclass
@@ -316,7 +321,7 @@ def observe_table_view(angle_deg: float, off: np.ndarray, ons: dict[str, np.ndar
     for name, on in ons.items():
         line = extract_line(on, off, settings.line)
         pix = line.pixels
-        raw[name] = len(pix)
+        raw[name] = pix
         stripes[name] = pix[uniform_background(background, pix)]
     return TableView(float(angle_deg), detection, stripes, raw)
 

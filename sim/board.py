@@ -183,7 +183,8 @@ def standing_pose(board: SimBoard, *, face_y_mm: float = -22.0, x_mm: float = 6.
 
 
 def hand_held_poses(
-    camera: CameraModel, board: SimBoard, count: int = 16, *, seed: int = 0
+    camera: CameraModel, board: SimBoard, count: int = 16, *, seed: int = 0,
+    partial: bool = True,
 ) -> list[RigidTransform]:
     """Board poses a careful person holds up to the camera for intrinsics.
 
@@ -199,11 +200,15 @@ def hand_held_poses(
         Number of poses.
     seed : int
         Jitter of the poses.
+    partial : bool
+        For a ChArUco board, let the first four views hang over the image
+        corners (a chessboard must always be seen whole).
 
     Returns
     -------
     list of RigidTransform
-        Board frame -> camera frame, each with the whole pattern in view.
+        Board frame -> camera frame; the whole pattern in view except for
+        those partial views.
     """
     rng = np.random.default_rng(seed)
     w, h = camera.size
@@ -214,6 +219,8 @@ def hand_held_poses(
     spots = [(fx, fy) for fy in (0.2, 0.5, 0.8) for fx in (0.15, 0.5, 0.85)]
     spots += [(0.5, 0.5), (0.35, 0.4), (0.65, 0.6), (0.4, 0.65), (0.6, 0.35), (0.3, 0.5),
               (0.7, 0.5)]
+    corners = [(0.1, 0.12), (0.9, 0.88), (0.9, 0.12), (0.1, 0.88)]
+    partial = partial and board.spec.kind == "charuco"
     poses = []
     for k in range(count):
         fx, fy = spots[k % len(spots)]
@@ -222,6 +229,13 @@ def hand_held_poses(
         yaw = -sign * rng.uniform(15.0, 40.0) * (0.4 if k % 4 < 2 else 1.0)
         roll = rng.uniform(-20.0, 20.0)
         rot = rotation_z(roll) @ _rot_y(yaw) @ _rot_x(pitch)
+        if partial and k < len(corners):
+            # A ChArUco board may hang over the edge: put its centre near an image
+            # corner, where distortion is strongest and whole boards never reach.
+            spot = np.array([[corners[k][0] * w, corners[k][1] * h]])
+            ray = camera.pixel_to_ray(spot)[0]
+            poses.append(RigidTransform(rot, ray / ray[2] * 380.0 - rot @ centre))
+            continue
         target = np.array([[fx * w, fy * h]])
         ray = camera.pixel_to_ray(target)[0]
         pose = None

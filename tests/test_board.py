@@ -480,9 +480,10 @@ def test_too_dark_image_is_not_ok_and_says_dark(text: str) -> None:
     H = camera_homography(spec, distance=350.0, tilt_x=20.0)
     det = spec.detect(render(spec, H, levels=(0.0, 20.0), noise=1.0))
     assert not det.ok
-    assert len(det) == 0
     assert "dark" in det.reason and "\n" not in det.reason
-    assert det.ids.shape == (0,) and det.image_points.shape == (0, 2)
+    # The chessboard detector gives up; ArUco's adaptive thresholds still find the
+    # markers, and those corners come back, flagged.
+    assert len(det.image_points) == len(det.object_points) == len(det.ids)
 
 
 @pytest.mark.parametrize("text", [CHESS, CHARUCO])

@@ -66,6 +66,21 @@ def test_calibrate_save_images_rerun_from_them_and_scan(tmp_path: Path) -> None:
     assert scan.returncode == 0, scan.stderr
 
 
+def test_calibrate_with_a_charuco_board_partly_out_of_view(tmp_path: Path) -> None:
+    proc = triscan("calibrate", *SMALL, "--board", "charuco:11x8:15mm:11mm", "--out", "c.json",
+                   cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads((tmp_path / "c.json").read_text())
+    truth = default_rig(width=640, height=480).calibration()
+    k = np.array(doc["camera"]["matrix"])
+    assert abs(k[0, 0] / truth.camera.matrix[0, 0] - 1) < 0.005
+    assert np.abs(k[:2, 2] - truth.camera.matrix[:2, 2]).max() < 1.5
+    for las in doc["lasers"]:
+        true_normal = truth.laser(las["name"]).plane.normal
+        cos = abs(np.dot(las["normal"], true_normal))
+        assert np.degrees(np.arccos(min(cos, 1.0))) < 0.2, las["name"]
+
+
 @pytest.mark.parametrize(("args", "needles"), [
     (["--board", "chessboard:9x"], ["board 'chessboard:9x'"]),
     (["--board", "charuco:5x4:20mm:25mm"], ["charuco:5x4:20mm:25mm", "marker"]),
