@@ -777,13 +777,15 @@ def _refine_corners(
     return pts
 
 
-# Blur allowance, pixels: how far an edge's blur reaches.  Measured choices (see
-# _refine_corners' callers): window edges stay this far from the neighbours' edges;
-# ChArUco strips stay 1 px clear of the markers.
-_RF = 0.8
-_CAP = 1e9
+# Window limits, pixels.  The window's edges stay _WINDOW_CLEARANCE_PX clear of the
+# neighbouring corners' edges (their blur); ChArUco strips stay _STRIP_CLEARANCE_PX
+# clear of the markers; and the window reaches at most _WINDOW_MAX_PX from the corner,
+# because lens distortion bends the edges: with k1 = -0.3 a 0.8-square window on big
+# squares measured 0.05 px RMS, capped at 20 px 0.01-0.018 px (and no worse without
+# distortion).
 _WINDOW_CLEARANCE_PX = 4.0
 _STRIP_CLEARANCE_PX = 1.0
+_WINDOW_MAX_PX = 20.0
 
 
 def _refine_one(
@@ -806,7 +808,7 @@ def _refine_one(
     scale = float(np.linalg.svd(J, compute_uv=False)[-1])
     if not scale > 0:
         return start
-    half = min(_RF * square, square - _WINDOW_CLEARANCE_PX / scale, _CAP / scale)
+    half = min(0.8 * square, square - _WINDOW_CLEARANCE_PX / scale, _WINDOW_MAX_PX / scale)
     arm = math.inf
     if arm_mm is not None:
         # Keep the strips clear of the markers, but no thinner than 1 px; down-weighting

@@ -296,29 +296,44 @@ class Calibration:
         CalibrationError
             If the file cannot be written.
         """
-        import cv2
+        export_opencv(self.camera, path, self.quality.get("reprojection_rms_px"),
+                      self.table_to_camera)
 
-        path = Path(path)
-        if not path.parent.is_dir():
-            raise CalibrationError(f"cannot write {path}: folder {path.parent} does not exist")
-        try:
-            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-        except cv2.error as exc:
-            raise CalibrationError(f"cannot write {path}: {exc.err}") from None
-        if not fs.isOpened():
-            raise CalibrationError(f"cannot write {path}")
-        try:
-            fs.write("image_width", self.camera.width)
-            fs.write("image_height", self.camera.height)
-            fs.write("camera_matrix", self.camera.matrix)
-            fs.write("distortion_coefficients", self.camera.distortion.reshape(1, 5))
-            rms = self.quality.get("reprojection_rms_px")
-            if rms is not None:
-                fs.write("reprojection_rms_px", float(rms))
-            fs.write("table_rotation", self.table_to_camera.rotation)
-            fs.write("table_translation", self.table_to_camera.translation.reshape(3, 1))
-        finally:
-            fs.release()
+
+def export_opencv(camera: CameraModel, path: str | Path, reprojection_rms_px: float | None = None,
+                  table_to_camera: RigidTransform | None = None) -> None:
+    """Write camera intrinsics (and the turntable pose, if given) as OpenCV FileStorage.
+
+    See :meth:`Calibration.export_opencv` for the keys.
+
+    Raises
+    ------
+    CalibrationError
+        If the file cannot be written.
+    """
+    import cv2
+
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise CalibrationError(f"cannot write {path}: folder {path.parent} does not exist")
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    except cv2.error as exc:
+        raise CalibrationError(f"cannot write {path}: {exc.err}") from None
+    if not fs.isOpened():
+        raise CalibrationError(f"cannot write {path}")
+    try:
+        fs.write("image_width", camera.width)
+        fs.write("image_height", camera.height)
+        fs.write("camera_matrix", camera.matrix)
+        fs.write("distortion_coefficients", camera.distortion.reshape(1, 5))
+        if reprojection_rms_px is not None:
+            fs.write("reprojection_rms_px", float(reprojection_rms_px))
+        if table_to_camera is not None:
+            fs.write("table_rotation", table_to_camera.rotation)
+            fs.write("table_translation", table_to_camera.translation.reshape(3, 1))
+    finally:
+        fs.release()
 
 
 def _plain(value: Any) -> Any:

@@ -54,7 +54,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "BoardPlacer", "CalibrationOutcome", "CalibrationSettings", "ImageStore", "Observations",
     "PromptPlacer", "TableView", "capture", "observe_folder", "observe_table_view", "parse_lasers",
-    "solve",
+    "solve", "solve_camera",
 ]
 
 MANIFEST = "manifest.json"
@@ -426,10 +426,13 @@ def observe_folder(folder: str | Path, settings: CalibrationSettings | None = No
                    ) -> tuple[Observations, CalibrationSettings]:
     """Read a folder written by :class:`ImageStore` and extract its features.
 
+    A folder without a manifest is taken as hand-held views only: every image
+    in it (PNG, JPEG, BMP, TIFF, in name order), for the camera intrinsics.
+
     Parameters
     ----------
     folder : path
-        The folder with ``manifest.json`` and the frames.
+        The folder with ``manifest.json`` and the frames, or just images.
     settings : CalibrationSettings or None
         Overrides; by default the board, origin height and lasers of the manifest.
 
@@ -444,8 +447,10 @@ def observe_folder(folder: str | Path, settings: CalibrationSettings | None = No
     """
     folder = Path(folder)
     path = folder / MANIFEST
+    if not folder.is_dir():
+        raise InputError(f"--from {folder}: no such folder")
     if not path.is_file():
-        raise InputError(f"--from {folder}: no {MANIFEST} there (not a saved calibration)")
+        return _observe_plain_folder(folder, settings)
     try:
         doc = json.loads(path.read_text())
         if doc.get("format") != MANIFEST_FORMAT:
@@ -473,6 +478,56 @@ def observe_folder(folder: str | Path, settings: CalibrationSettings | None = No
                if n in {name for name, _ in settings.lasers}}
         obs.table.append(observe_table_view(angle, off, ons, settings))
     return obs, settings
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+def _observe_plain_folder(folder: Path, settings: CalibrationSettings | None,
+                          ) -> tuple[Observations, CalibrationSettings]:
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise InputError(f"--from {folder}: no {MANIFEST} and no images there")
+    if settings is None:
+        settings = CalibrationSettings(BoardSpec.parse("chessboard:9x6:15mm"), 0.0,
+                                       views=len(files))
+    obs: Observations | None = None
+    for f in files:
+        image = _read_image(f)
+        size = (image.shape[1], image.shape[0])
+        if obs is None:
+            obs = Observations(size, device={"camera": f"images in {folder}"})
+        elif size != obs.image_size:
+            raise InputError(f"calibration image {f} is {size[0]}x{size[1]}, the others "
+                             f"{obs.image_size[0]}x{obs.image_size[1]}")
+        obs.views.append(settings.board.detect(image))
+    assert obs is not None
+    return obs, settings
+
+
+def solve_camera(obs: Observations, settings: CalibrationSettings) -> IntrinsicsResult:
+    """Camera intrinsics from the hand-held views.
+
+    Raises
+    ------
+    CalibrationError
+        When the board is found in too few views or the fit is poor.
+    """
+    board = settings.board
+    good = [d for d in obs.views if d.ok]
+    if len(good) < 4:
+        why = _reasons(obs.views) or "no views captured"
+        raise CalibrationError(
+            f"camera: board {board} found in {len(good)} of {len(obs.views)} hand-held "
+            f"views (need 4): {why}")
+    # All views, found or not, so that view numbers in messages are capture order.
+    intr = calibrate_camera([d.image_points for d in obs.views],
+                            [d.object_points for d in obs.views], obs.image_size)
+    if intr.rms_px > settings.max_reprojection_px:
+        raise CalibrationError(
+            f"camera: reprojection RMS {intr.rms_px:.2f} px exceeds "
+            f"{settings.max_reprojection_px:g} px (blurred or moving board?)")
+    return intr
 
 
 @dataclass
@@ -541,20 +596,9 @@ def solve(obs: Observations, settings: CalibrationSettings, *,
     notes: list[str] = []
     intr: IntrinsicsResult | None = None
     if camera is None:
-        good = [d for d in obs.views if d.ok]
-        if len(good) < 4:
-            why = _reasons(obs.views) or "no views captured"
-            raise CalibrationError(
-                f"camera: board {board} found in {len(good)} of {len(obs.views)} hand-held "
-                f"views (need 4): {why}")
-        # All views, found or not, so that view numbers in messages are capture order.
-        intr = calibrate_camera([d.image_points for d in obs.views],
-                                [d.object_points for d in obs.views], obs.image_size)
+        intr = solve_camera(obs, settings)
         camera = intr.camera
-        if intr.rms_px > settings.max_reprojection_px:
-            raise CalibrationError(
-                f"camera: reprojection RMS {intr.rms_px:.2f} px exceeds "
-                f"{settings.max_reprojection_px:g} px (blurred or moving board?)")
+        good = [d for d in obs.views if d.ok]
         if len(good) < len(obs.views):
             notes.append(f"camera: board not found in {len(obs.views) - len(good)} of "
                          f"{len(obs.views)} views: {_reasons(obs.views)}")

@@ -337,6 +337,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                     bar.close()
         finally:
             rig.close()
+    if not obs.table:
+        return _camera_only(obs, settings, args, out, report_path, t0)
     outcome = solve(obs, settings, camera=camera)
     cal = outcome.calibration
     cal.save(out)
@@ -359,6 +361,37 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     print(f"calibration written to {out}; report {report_path}"
           + (f"; OpenCV intrinsics {args.opencv}" if args.opencv else "")
           + f"; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return 0
+
+
+def _camera_only(obs, settings, args: argparse.Namespace, out: Path, report_path: Path,
+                 t0: float) -> int:
+    """``calibrate --from DIR`` with hand-held views only: intrinsics, as OpenCV YAML."""
+    import numpy as np
+
+    from calibration.file import export_opencv
+    from calibration.report import ReportData, write_report
+    from calibration.routine import solve_camera
+
+    intr = solve_camera(obs, settings)
+    yaml = args.opencv or out.with_suffix(".yaml")
+    export_opencv(intr.camera, yaml, intr.rms_px)
+    empty = np.zeros((0, 3))
+    write_report(ReportData(
+        image_size=tuple(obs.image_size), corners=[d.image_points for d in obs.views],
+        view_rms_px=intr.view_rms_px, view_used=intr.used, rms_px=intr.rms_px,
+        coverage_hint=intr.coverage_hint, laser_residuals_mm={}, laser_rms_mm={},
+        laser_outlier_fraction={}, axis_point_mm=np.zeros(3), axis_direction=np.zeros(3),
+        board_origins_mm=empty, board_model_origins_mm=empty, angles_deg=np.zeros(0),
+        axis_residual_mm=float("nan"), notes=list(intr.rejected)), report_path)
+    k = intr.camera.matrix
+    print(f"camera: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px, "
+          f"reprojection {intr.rms_px:.3f} px RMS over {int(intr.used.sum())} of "
+          f"{len(obs.views)} views", file=sys.stderr)
+    if intr.coverage_hint:
+        print(f"note: {intr.coverage_hint}", file=sys.stderr)
+    print(f"no turntable views, so no calibration file: camera intrinsics written to {yaml}; "
+          f"report {report_path}; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     return 0
 
 

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -52,6 +53,19 @@ def test_calibrate_save_images_rerun_from_them_and_scan(tmp_path: Path) -> None:
                                rtol=1e-9)
     for a, b in zip(first["lasers"], second["lasers"], strict=True):
         np.testing.assert_allclose(a["normal"], b["normal"], atol=1e-9)
+
+    # A plain folder of board pictures (no manifest) gives the camera intrinsics alone.
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    for f in sorted((tmp_path / "imgs").glob("view_*.png")):
+        (plain / f.name).write_bytes(f.read_bytes())
+    camera_only = triscan("calibrate", "--from", "plain", "--out", "plain.json", cwd=tmp_path)
+    assert camera_only.returncode == 0, camera_only.stderr
+    assert not (tmp_path / "plain.json").exists()
+    fs = cv2.FileStorage(str(tmp_path / "plain.yaml"), cv2.FILE_STORAGE_READ)
+    np.testing.assert_allclose(fs.getNode("camera_matrix").mat(), first["camera"]["matrix"],
+                               rtol=1e-9)
+    fs.release()
 
     # Reusing the camera skips the hand-held views.
     reuse = triscan("calibrate", *SMALL, "--camera", "cal.json", "--out", "reuse.json",
