@@ -362,11 +362,8 @@ def capture(
     Lasers are off on every way out, including Ctrl-C and device errors.
     """
     obs = Observations(tuple(camera.size), device={"camera": camera.name})
-    try:
-        info = controller.identify()
-        obs.device["firmware"] = f"{info.name} {info.version}"
-    except AttributeError:  # a controller without identity (tests)
-        pass
+    info = controller.identify()
+    obs.device["firmware"] = f"{info.name} {info.version}"
     timeout = settings.capture_timeout_s
     try:
         controller.lasers_off()
