@@ -66,7 +66,7 @@ def _fmt_mm(value: float) -> str:
     return text[:-2] if text.endswith(".0") else text
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)  # arrays: no meaningful ==
 class Detection:
     """The corners of a board found in one image.
 
@@ -97,9 +97,6 @@ class Detection:
     def ok(self) -> bool:
         """True when enough corners were found for a pose and nothing is wrong."""
         return not self.reason and len(self.ids) >= self.required
-
-    def __len__(self) -> int:
-        return len(self.ids)
 
 
 def _empty(reason: str, required: int) -> Detection:
@@ -296,9 +293,11 @@ class BoardSpec:
             If ``px_per_mm`` is not positive or ``margin_mm`` is negative.
         """
         if not (math.isfinite(px_per_mm) and px_per_mm > 0):
-            raise InputError(f"board {self}: px_per_mm {px_per_mm!r} must be a positive number")
+            raise InputError(
+                f"board {str(self)!r}: px_per_mm {px_per_mm!r} must be a positive number"
+            )
         if not (math.isfinite(margin_mm) and margin_mm >= 0):
-            raise InputError(f"board {self}: margin_mm {margin_mm!r} must be >= 0")
+            raise InputError(f"board {str(self)!r}: margin_mm {margin_mm!r} must be >= 0 mm")
         x0, y0, x1, y1 = self.extent_mm()
         xo, yo = x0 - margin_mm, y0 - margin_mm
         # Tolerance so that an exact fit (e.g. 150 mm at 8 px/mm) is not one texel too big.
@@ -389,7 +388,7 @@ class BoardSpec:
         else:
             det = self._detect_charuco(grey)
         white = float(np.percentile(grey, 99))
-        if len(det) and not det.reason and white < DARK_LEVEL:
+        if len(det.ids) and not det.reason and white < DARK_LEVEL:
             # Found (ArUco thresholds adapt), but with the whites this dim the noise
             # share of each corner's contrast is several times that of a good exposure.
             det = dataclasses.replace(
@@ -401,14 +400,16 @@ class BoardSpec:
 
     def _detect_chessboard(self, grey: np.ndarray) -> Detection:
         n = self.n_corners
-        # Detection by findChessboardCornersSB (EXHAUSTIVE: more robust, no cost when the
-        # board is found).  Its positions are not the final ones: on the supersampled
-        # synthetic views of tests/test_board.py, SB alone measured 0.07-0.28 px RMS
-        # (up to 1.4 px max, worst for small or blurred squares), SB with ACCURACY
-        # 0.04-0.24 px RMS (1.2 px max), cornerSubPix with a window sized to the squares
-        # 0.017-0.029 px RMS (0.09 max), and that followed by _refine_corners
-        # 0.011-0.026 px RMS (0.08 max).  NORMALIZE_IMAGE is left out: it made SB find
-        # boards in images too dark to measure well.
+        # Found with findChessboardCornersSB (EXHAUSTIVE: more robust, no cost when the
+        # board is there), but its positions are not kept.  On supersampled synthetic
+        # views like those of tests/test_board.py (random poses up to 40° tilt, squares
+        # 15-45 px, blur sigma 0.6-2 px), measured corner error: SB alone 0.06-0.28 px
+        # RMS (1.4 px max, worst for small or blurred squares); SB with ACCURACY
+        # 0.04-0.24 px RMS (1.3 px max); findChessboardCorners or SB + cornerSubPix
+        # with the window sized to the squares 0.017-0.029 px RMS (0.09 px max); that
+        # followed by _refine_corners, kept here, 0.011-0.025 px RMS (0.10 px max).
+        # NORMALIZE_IMAGE is left out: it let SB "find" boards in images too dark to
+        # measure, and with ACCURACY it tripled the error.
         found, corners = cv2.findChessboardCornersSB(
             grey, (self.cols, self.rows), flags=cv2.CALIB_CB_EXHAUSTIVE
         )
@@ -500,10 +501,11 @@ class BoardSpec:
         order = np.argsort(ids, kind="stable")
         ids, pts = ids[order], pts[order]
         obj = self.object_points()[ids]
-        # OpenCV refines ChArUco corners with cornerSubPix in a window small enough to
-        # miss the markers; that measured 0.05-0.15 px RMS, up to 0.9 px, on tilted
-        # synthetic views.  Refining in a window that follows the board and leaves out the
-        # marker areas measured 0.017-0.034 px RMS (0.23 px max) on the same views.
+        # CharucoDetector already runs cornerSubPix, in a window small enough to miss
+        # the markers; on synthetic views (as for the chessboard above) its corners
+        # measured 0.05-0.15 px RMS, up to 1.8 px, worst when tilted.  Refining in a
+        # window that follows the board and leaves out the markers measured
+        # 0.013-0.022 px RMS (0.08 px max) on the same views.
         pts = _refine_corners(
             grey,
             obj[:, :2],
@@ -630,7 +632,7 @@ def _exposure_hint(grey: np.ndarray) -> str:
         return f"image median level {median} of 255: too dark?"
     if np.mean(grey >= 250) > 0.5:
         return f"image median level {median} of 255: overexposed?"
-    return "pattern not found (is the board fully in view and the spec right?)"
+    return "is the board fully in view and the spec right?"
 
 
 def _homography_rms(obj: np.ndarray, img: np.ndarray) -> float:

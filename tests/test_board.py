@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -27,10 +28,11 @@ FOCAL_PX = 1000.0
 TEXTURE_PX_PER_MM = 8.0
 SUPERSAMPLE = 4
 
-# Bounds on the corner error, pixels, about twice the worst of the measured
-# figures printed by the tests (frontal and +-40 degree views; see test_accuracy).
+# Bounds on the corner error, pixels: about twice the worst figures the tests print
+# (measured: RMS 0.004-0.027 px, max 0.012-0.045 px over the POSES views; distorted
+# and half-in-view views within the same ranges).
 RMS_BOUND_PX = 0.05
-MAX_BOUND_PX = 0.12
+MAX_BOUND_PX = 0.09
 
 
 # ---------------------------------------------------------------------- synthetic views
@@ -254,10 +256,9 @@ def test_charuco_object_points_and_extent() -> None:
     assert spec.extent_mm() == (0.0, 0.0, 165.0, 120.0)
 
 
-def _square_centre_level(spec: BoardSpec, image: np.ndarray, origin, ppm, x, y) -> int:
-    j = int((x - origin[0]) * ppm)
-    i = int((y - origin[1]) * ppm)
-    return int(image[i, j])
+def level_at(image: np.ndarray, origin: tuple[float, float], ppm: float, x: float, y: float) -> int:
+    """Grey level of the texel whose area holds board point (x, y) mm."""
+    return int(image[int((y - origin[1]) * ppm), int((x - origin[0]) * ppm)])
 
 
 def test_chessboard_pattern_colours_and_size() -> None:
@@ -270,7 +271,7 @@ def test_chessboard_pattern_colours_and_size() -> None:
     # Square (i, j) covers x in [(j - 1) s, j s], y in [(i - 1) s, i s] and is black
     # when i + j is even: square (0, 0), diagonally outside corner 0, is black, and
     # square (rows, cols) = (6, 9), outside the last corner, is white (6 + 9 odd).
-    centre = functools.partial(_square_centre_level, spec, image, origin, ppm)
+    centre = functools.partial(level_at, image, origin, ppm)
     assert centre(-s / 2, -s / 2) == 0
     assert centre(8 * s + s / 2, 5 * s + s / 2) == 255
     for i in range(7):
@@ -332,7 +333,7 @@ def test_corners_detected_in_own_pattern_image_sit_on_object_points(text: str) -
     image, origin = spec.pattern_image(ppm, margin_mm=12.0)
     det = spec.detect(cv2.GaussianBlur(image, (0, 0), 0.8))
     assert det.ok, det.reason
-    assert len(det) == spec.n_corners
+    assert len(det.ids) == spec.n_corners
     expected = cv2.perspectiveTransform(
         det.object_points[:, None, :2], texture_matrix(origin, ppm)
     ).reshape(-1, 2)
@@ -369,6 +370,35 @@ def test_accuracy_against_ground_truth(text: str, pose: str) -> None:
     assert err.max() < MAX_BOUND_PX
 
 
+@pytest.mark.parametrize("roll", [90.0, 270.0])
+def test_tall_chessboard_turned_keeps_its_ids(roll: float) -> None:
+    spec = BoardSpec.parse("chessboard:6x9:15mm")  # fewer columns than rows
+    H = camera_homography(spec, roll=roll, tilt_x=25.0, distance=380.0)
+    det = spec.detect(render(spec, H, seed=int(roll)))
+    assert det.ok, det.reason
+    assert corner_errors(spec, H, det).max() < MAX_BOUND_PX
+
+
+@pytest.mark.parametrize(
+    "scramble",
+    [
+        lambda g: g[::-1, ::-1],  # started from the last corner
+        lambda g: g[:, ::-1],  # mirrored
+        lambda g: g[::-1, :],  # mirrored the other way
+        lambda g: g.transpose(1, 0, 2),  # column-major
+        lambda g: g.transpose(1, 0, 2)[::-1],  # column-major from another corner
+    ],
+)
+def test_canonical_order_undoes_any_grid_order(
+    scramble: Callable[[np.ndarray], np.ndarray],
+) -> None:
+    """Orders OpenCV has not been seen to return here, but could: all are undone."""
+    spec, H, image = view(CHESS, "tilt_y-40")
+    truth = true_corners(spec, H, np.arange(spec.n_corners))
+    scrambled = np.ascontiguousarray(scramble(truth.reshape(6, 9, 2))).reshape(-1, 2)
+    np.testing.assert_array_equal(spec._canonical_order(image, scrambled), truth)
+
+
 def test_bgr_input_gives_the_same_corners() -> None:
     spec, _, image = view(CHESS, "tilt_x+40")
     grey = spec.detect(image)
@@ -386,56 +416,75 @@ def test_symmetric_chessboard_returns_one_of_the_two_orders() -> None:
     assert err < MAX_BOUND_PX
 
 
-def test_distorted_view_is_still_accurate() -> None:
-    """Lens distortion bends the edges; the refinement works in local frames."""
-    spec = BoardSpec.parse(CHARUCO)
-    H = camera_homography(spec, distance=230.0, tilt_y=25.0, roll=15.0)
+def camera_matrix() -> np.ndarray:
     w, h = IMAGE_SIZE
-    K = np.array([[FOCAL_PX, 0, (w - 1) / 2], [0, FOCAL_PX, (h - 1) / 2], [0, 0, 1]])
-    dist = np.array([-0.12, 0.03, 0.0, 0.0, 0.0])
-    # For every camera pixel, where it looks in the undistorted image; sub-pixels
-    # interpolate this smooth map.
+    return np.array([[FOCAL_PX, 0.0, (w - 1) / 2], [0.0, FOCAL_PX, (h - 1) / 2], [0.0, 0.0, 1.0]])
+
+
+@functools.cache
+def undistorted_subpixels(k1: float, k2: float) -> np.ndarray:
+    """(960 S, 1280 S, 2) float32: where each sub-pixel of a distorted view looks, in
+    the undistorted view's pixels.  Computed per pixel, interpolated for sub-pixels
+    (the map is smooth)."""
+    w, h = IMAGE_SIZE
+    K = camera_matrix()
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     grid = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+    dist = np.array([k1, k2, 0.0, 0.0, 0.0])
     und = cv2.undistortPoints(grid, K, dist, P=K, criteria=criteria).reshape(h, w, 2)
     S = SUPERSAMPLE
-    sub = (np.arange(w * S) + 0.5) / S - 0.5, (np.arange(h * S) + 0.5) / S - 0.5
-    su, sv = np.meshgrid(*sub)
-    fine_und = cv2.remap(
+    su, sv = np.meshgrid((np.arange(w * S) + 0.5) / S - 0.5, (np.arange(h * S) + 0.5) / S - 0.5)
+    return cv2.remap(
         und.astype(np.float32),
         su.astype(np.float32),
         sv.astype(np.float32),
         cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_REPLICATE,
     )
+
+
+def render_distorted(spec: BoardSpec, H: np.ndarray, k1: float, k2: float) -> np.ndarray:
+    """Like `render`, through a lens with radial distortion (k1, k2)."""
+    und = undistorted_subpixels(k1, k2)
     texture, origin = spec.pattern_image(TEXTURE_PX_PER_MM, margin_mm=10.0)
     to_texture = texture_matrix(origin, TEXTURE_PX_PER_MM) @ np.linalg.inv(H)
-    tex_xy = cv2.perspectiveTransform(fine_und.reshape(-1, 1, 2).astype(np.float64), to_texture)
-    tex_xy = tex_xy.reshape(h * S, w * S, 2).astype(np.float32)
+    tex = cv2.perspectiveTransform(und.reshape(-1, 1, 2).astype(np.float64), to_texture)
+    tex = tex.reshape(und.shape).astype(np.float32)
     fine = cv2.remap(
         texture.astype(np.float32),
-        tex_xy[..., 0],
-        tex_xy[..., 1],
+        tex[..., 0],
+        tex[..., 1],
         cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_CONSTANT,
         borderValue=90.0,
     )
-    image = cv2.GaussianBlur(
-        cv2.resize(fine, IMAGE_SIZE, interpolation=cv2.INTER_AREA), (0, 0), 0.6
-    )
+    image = cv2.resize(fine, IMAGE_SIZE, interpolation=cv2.INTER_AREA)
+    image = cv2.GaussianBlur(image, (0, 0), 0.6)
     image = image + np.random.default_rng(7).normal(0.0, 2.0, image.shape)
-    image = np.clip(np.rint(image), 0, 255).astype(np.uint8)
-    det = spec.detect(image)
+    return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("text", [CHESS, CHARUCO])
+def test_distorted_view_is_still_accurate(text: str) -> None:
+    """Lens distortion bends the edges; the refinement works in small local frames."""
+    spec = BoardSpec.parse(text)
+    k1, k2 = -0.25, 0.08  # a wide-angle webcam: 8 % barrel at the image's corners
+    H = camera_homography(spec, distance=220.0, tilt_y=25.0, roll=15.0)
+    det = spec.detect(render_distorted(spec, H, k1, k2))
     assert det.ok, det.reason
-    ideal = true_corners(spec, H, det.ids)
-    rays = cv2.undistortPoints(ideal.reshape(-1, 1, 2), K, None).reshape(-1, 2)
+    K = camera_matrix()
+    rays = cv2.undistortPoints(true_corners(spec, H, det.ids).reshape(-1, 1, 2), K, None)
     truth, _ = cv2.projectPoints(
-        np.column_stack([rays, np.ones(len(rays))]), np.zeros(3), np.zeros(3), K, dist
+        np.column_stack([rays.reshape(-1, 2), np.ones(len(det.ids))]),
+        np.zeros(3),
+        np.zeros(3),
+        K,
+        np.array([k1, k2, 0.0, 0.0, 0.0]),
     )
     err = np.linalg.norm(det.image_points - truth.reshape(-1, 2), axis=1)
     rms = float(np.sqrt(np.mean(err**2)))
-    print(f"{CHARUCO} distorted (k1 -0.12): rms {rms:.4f} px, max {err.max():.4f} px")
+    print(f"{text} distorted (k1 {k1}, k2 {k2}): rms {rms:.4f} px, max {err.max():.4f} px")
     assert rms < RMS_BOUND_PX
     assert err.max() < MAX_BOUND_PX
 
@@ -449,11 +498,12 @@ def test_charuco_half_out_of_view_gives_the_visible_corners() -> None:
     assert det.ok, det.reason
     truth = true_corners(spec, H, np.arange(spec.n_corners))
     inside = (truth[:, 0] > 10) & (truth[:, 0] < IMAGE_SIZE[0] - 10)
-    assert 20 <= len(det) < spec.n_corners
+    assert 20 <= len(det.ids) < spec.n_corners
     assert set(det.ids) <= set(np.flatnonzero(truth[:, 0] < IMAGE_SIZE[0]))
-    assert len(det) >= 0.8 * inside.sum()
+    assert len(det.ids) >= 0.8 * inside.sum()
     err = corner_errors(spec, H, det)
-    print(f"{CHARUCO} half in view: {len(det)} corners, rms {np.sqrt(np.mean(err**2)):.4f} px")
+    rms = float(np.sqrt(np.mean(err**2)))
+    print(f"{CHARUCO} half in view: {len(det.ids)} corners, rms {rms:.4f} px, max {err.max():.4f}")
     assert err.max() < MAX_BOUND_PX
 
 
@@ -462,13 +512,14 @@ def test_charuco_few_corners_is_not_ok_and_says_how_many() -> None:
     # Only a corner of the board in view.
     H = camera_homography(spec, distance=300.0, shift_px=(760.0, 560.0))
     det = spec.detect(render(spec, H, seed=6))
-    assert 0 < len(det) < MIN_CHARUCO_CORNERS
+    assert 0 < len(det.ids) < MIN_CHARUCO_CORNERS
     assert not det.ok
-    plural = "s" if len(det) > 1 else ""
+    plural = "s" if len(det.ids) > 1 else ""
     assert (
-        det.reason == f"only {len(det)} ChArUco corner{plural} found (need {MIN_CHARUCO_CORNERS})"
+        det.reason
+        == f"only {len(det.ids)} ChArUco corner{plural} found (need {MIN_CHARUCO_CORNERS})"
     )
-    assert len(det.image_points) == len(det.object_points) == len(det)
+    assert len(det.image_points) == len(det.object_points) == len(det.ids)
 
 
 # ---------------------------------------------------------------------- failures
@@ -487,7 +538,7 @@ def test_too_dark_image_is_not_ok_and_says_dark(text: str) -> None:
 
 
 @pytest.mark.parametrize("text", [CHESS, CHARUCO])
-@pytest.mark.parametrize(("level", "word"), [(128, "not found"), (255, "overexposed"), (3, "dark")])
+@pytest.mark.parametrize(("level", "word"), [(128, "in view"), (255, "overexposed"), (3, "dark")])
 def test_blank_image_is_not_ok_with_a_reason(text: str, level: int, word: str) -> None:
     spec = BoardSpec.parse(text)
     det = spec.detect(np.full((480, 640), level, np.uint8))
