@@ -30,8 +30,16 @@ Format (version 2; version 1, without ``board`` and ``quality``, is still read):
       "lasers": [
         {"name": "left", "output": 0, "normal": [nx, ny, nz], "distance": d,
          "residual_mm": null}
-      ]
+      ],
+      "projector": {
+        "image_size": [1024, 768], "matrix": [[...], ...], "distortion": [...],
+        "rotation": [[...], ...], "translation": [tx, ty, tz],
+        "reprojection_rms_px": 0.1
+      }
     }
+
+``projector`` (optional; a structured-light rig) maps camera-frame points to
+the projector frame (``p_proj = R p_cam + t``); ``lasers`` may then be empty.
 
 ``turntable.rotation``/``translation`` map turntable-frame points to the camera
 frame (``p_cam = R p_table + t``).  Laser planes are given in the camera frame
@@ -80,6 +88,26 @@ class LaserCalibration:
 
 
 @dataclass(frozen=True)
+class ProjectorCalibration:
+    """A projector of a structured-light rig.
+
+    Parameters
+    ----------
+    model : CameraModel
+        Projector intrinsics and distortion (an inverse camera), size in
+        projector pixels.
+    camera_to_projector : RigidTransform
+        Maps camera-frame points (mm) to the projector frame.
+    reprojection_rms_px : float or None
+        Projector-side reprojection RMS of its calibration, projector pixels.
+    """
+
+    model: CameraModel
+    camera_to_projector: RigidTransform
+    reprojection_rms_px: float | None = None
+
+
+@dataclass(frozen=True)
 class Calibration:
     """Everything needed to triangulate: camera, turntable pose, laser planes.
 
@@ -101,6 +129,8 @@ class Calibration:
         Quality figures (reprojection RMS, axis residual...), numbers or None.
     board : dict
         The board used (``spec``, ``origin_height_mm``); empty when none was.
+    projector : ProjectorCalibration or None
+        The projector of a structured-light rig.
     """
 
     camera: CameraModel
@@ -111,6 +141,7 @@ class Calibration:
     device: dict[str, Any] = field(default_factory=dict)
     quality: dict[str, Any] = field(default_factory=dict)
     board: dict[str, Any] = field(default_factory=dict)
+    projector: ProjectorCalibration | None = None
 
     def laser(self, name: str) -> LaserCalibration:
         """The laser called ``name``; :class:`CalibrationError` if there is none."""
@@ -158,7 +189,7 @@ class Calibration:
                 }
                 for las in self.lasers
             ],
-        }
+        } | ({} if self.projector is None else {"projector": _projector_doc(self.projector)})
 
     def save(self, path: str | Path) -> None:
         """Write the calibration as JSON; :class:`CalibrationError` if it cannot be written."""
@@ -212,7 +243,28 @@ class Calibration:
         )
         trans = v.numbers(tt_doc, "translation", (3,), "turntable.")
         lasers_doc = v.get(doc, "lasers", list)
-        v.require(len(lasers_doc) > 0, "lasers", "needs at least one laser")
+        projector = None
+        if doc.get("projector") is not None:
+            pd = v.get(doc, "projector", dict)
+            psize = v.numbers(pd, "image_size", (2,), "projector.")
+            v.require(all(s > 0 and s == int(s) for s in psize), "projector.image_size",
+                      "must be two positive integers")
+            pmat = v.numbers(pd, "matrix", (3, 3), "projector.")
+            v.require(pmat[0, 0] > 0 and pmat[1, 1] > 0 and np.allclose(pmat[2], [0, 0, 1]),
+                      "projector.matrix", "must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], f > 0")
+            pdist = v.numbers(pd, "distortion", (5,), "projector.")
+            prot = v.numbers(pd, "rotation", (3, 3), "projector.")
+            v.require(np.allclose(prot @ prot.T, np.eye(3), atol=1e-6) and np.linalg.det(prot) > 0,
+                      "projector.rotation", "is not a rotation matrix")
+            ptrans = v.numbers(pd, "translation", (3,), "projector.")
+            prms = pd.get("reprojection_rms_px")
+            v.require(prms is None or isinstance(prms, int | float),
+                      "projector.reprojection_rms_px", "must be a number or null")
+            projector = ProjectorCalibration(
+                CameraModel(pmat, pdist, (int(psize[0]), int(psize[1]))),
+                RigidTransform(prot, ptrans), prms)
+        v.require(len(lasers_doc) > 0 or projector is not None, "lasers",
+                  "needs at least one laser (or a projector)")
         lasers = []
         for i, ld in enumerate(lasers_doc):
             pre = f"lasers[{i}]."
@@ -257,6 +309,7 @@ class Calibration:
             device=dict(doc.get("device", {}) or {}),
             quality=quality,
             board=board,
+            projector=projector,
         )
 
     @classmethod
@@ -334,6 +387,17 @@ def export_opencv(camera: CameraModel, path: str | Path, reprojection_rms_px: fl
             fs.write("table_translation", table_to_camera.translation.reshape(3, 1))
     finally:
         fs.release()
+
+
+def _projector_doc(p: ProjectorCalibration) -> dict[str, Any]:
+    return {
+        "image_size": [p.model.width, p.model.height],
+        "matrix": p.model.matrix.tolist(),
+        "distortion": p.model.distortion.tolist(),
+        "rotation": p.camera_to_projector.rotation.tolist(),
+        "translation": p.camera_to_projector.translation.tolist(),
+        "reprojection_rms_px": _plain(p.reprojection_rms_px),
+    }
 
 
 def _plain(value: Any) -> Any:

@@ -78,3 +78,33 @@ def test_missing_and_unreadable_files(tmp_path: Path) -> None:
         Calibration.load(bad)
     with pytest.raises(CalibrationError, match="cannot write"):
         default_rig().calibration().save(tmp_path / "no" / "dir" / "c.json")
+
+
+def test_projector_block_round_trips_and_is_validated(tmp_path: Path) -> None:
+    import dataclasses
+
+    from calibration.file import ProjectorCalibration
+    from scanner.geometry import CameraModel, RigidTransform
+
+    base = default_rig().calibration()
+    model = CameraModel(np.array([[1500.0, 0, 512], [0, 1500.0, 690], [0, 0, 1]]),
+                        np.array([0.03, -0.05, 0, 0, 0]), (1024, 768))
+    pose = RigidTransform.look_at(np.array([140.0, 0, 10]), np.array([0, 0, 300.0]),
+                                  np.array([0, -1.0, 0]))
+    cal = dataclasses.replace(base, lasers=(), projector=ProjectorCalibration(model, pose, 0.12))
+    path = tmp_path / "procam.json"
+    cal.save(path)
+    back = Calibration.load(path)
+    assert back.lasers == ()
+    np.testing.assert_array_equal(back.projector.model.matrix, model.matrix)
+    np.testing.assert_allclose(back.projector.camera_to_projector.matrix, pose.matrix, atol=1e-15)
+    assert back.projector.reprojection_rms_px == 0.12 and back.projector.model.size == (1024, 768)
+    doc = json.loads(path.read_text())
+    doc["projector"]["rotation"] = [[1, 0, 0], [0, 1, 0], [0, 0, -1]]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(CalibrationError, match=r"projector\.rotation: is not a rotation"):
+        Calibration.load(path)
+    del doc["projector"]
+    path.write_text(json.dumps(doc))
+    with pytest.raises(CalibrationError, match="needs at least one laser"):
+        Calibration.load(path)
