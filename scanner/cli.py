@@ -78,8 +78,12 @@ def build_parser() -> argparse.ArgumentParser:
                       help="use the rendered simulator instead of hardware")
     scan.add_argument("--object", default="vase", metavar="NAME|FILE",
                       help="simulator: built-in object or STL/OBJ/PLY in mm (default: vase)")
-    scan.add_argument("--steps", type=_positive_int, default=200,
-                      help="table positions over a full turn (default: 200)")
+    scan.add_argument("--mode", choices=("laser", "structured"), default="laser",
+                      help="laser stripes, or projector patterns (Gray code; --sim simulates a "
+                           "1024x768 projector beside the camera)")
+    scan.add_argument("--steps", type=_positive_int,
+                      help="table positions over a full turn (default: 200 laser, 12 "
+                           "structured)")
     scan.add_argument("--lasers", default="left,right",
                       help="lasers to use, comma-separated (default: left,right)")
     scan.add_argument("--seed", type=int, default=0, help="simulator random seed")
@@ -203,30 +207,54 @@ def cmd_scan(args: argparse.Namespace) -> int:
         )
     if args.port:
         raise InputError("--port cannot be combined with --sim (the simulator has its own board)")
+    structured = args.mode == "structured"
     rig = load_backend("sim")(
         object=args.object, seed=args.seed, width=args.resolution[0],
         height=args.resolution[1], noise=not args.no_noise, firmware=args.firmware,
-        **_sim_faults(args.sim_faults),
+        **({"projector": True} if structured else {}), **_sim_faults(args.sim_faults),
     )
     try:
         print(rig.describe(), file=sys.stderr)
         cal_path: Path = args.calibration or out.with_suffix(".calibration.json")
         if args.calibration is None:
-            rig.ground_truth.save(cal_path)
+            truth = rig.ground_truth
+            if structured:
+                import dataclasses
+
+                from calibration.file import ProjectorCalibration
+
+                model, cam_to_proj = rig.rig.projector_truth()
+                truth = dataclasses.replace(
+                    truth, projector=ProjectorCalibration(model, cam_to_proj, 0.0))
+            truth.save(cal_path)
             print(f"simulator's exact calibration written to {cal_path}", file=sys.stderr)
         calibration = Calibration.load(cal_path)
-        settings = ScanSettings(
-            steps=args.steps,
-            lasers=laser_names(args.lasers, [las.name for las in calibration.lasers]),
-        )
+        if structured:
+            from scanner.scan_structured import StructuredSettings, run_structured_scan
+
+            sl_settings = StructuredSettings(steps=args.steps or 12)
+            total = sl_settings.steps
+
+            def scan(controller, progress):
+                return run_structured_scan(controller, rig.camera, rig.projector, calibration,
+                                           sl_settings, progress=progress)
+        else:
+            settings = ScanSettings(
+                steps=args.steps or 200,
+                lasers=laser_names(args.lasers, [las.name for las in calibration.lasers]),
+            )
+            total = settings.steps
+
+            def scan(controller, progress):
+                return run_scan(controller, rig.camera, calibration, settings,
+                                progress=progress)
         with Controller(rig.port, timeout=args.timeout) as controller:
             info = controller.identify()
             log.info("firmware %s %s, protocol %s", info.name, info.version, info.protocol)
-            bar = _progress_bar(settings.steps, disabled=args.no_progress)
+            bar = _progress_bar(total, disabled=args.no_progress)
             t0 = time.perf_counter()
             try:
-                result = run_scan(controller, rig.camera, calibration, settings,
-                                  progress=lambda done, total: bar.update(1))
+                result = scan(controller, lambda done, n: bar.update(1))
             finally:
                 bar.close()
             elapsed = time.perf_counter() - t0

@@ -1,0 +1,215 @@
+"""The structured-light scan loop: one Gray-code sequence per table angle.
+
+For each step: move the table, show each pattern and capture it (waiting for
+the projector's latency through ``not_before``, never a fixed guess), decode
+the sequence into projector coordinates per camera pixel, triangulate camera
+rays against projector rays, turn the points into the object frame by the
+table angle and colour them from the all-white frame.  The frames of one step
+are dropped once it is decoded, so memory does not grow with the steps.
+
+Every way out of the loop (done, Ctrl-C, a device error) blanks the projector
+and returns the points captured so far, like the laser scan.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from calibration.file import Calibration
+from scanner.camera import Camera
+from scanner.cloud import PointCloud
+from scanner.controller import Controller
+from scanner.errors import CalibrationError, DeviceError, InputError
+from scanner.geometry import rotation_z
+from scanner.procam import points_from_maps
+from scanner.projector import Projector
+from scanner.scan import ScanResult
+from scanner.structured import GrayCodeSpec, decode_gray
+from scanner.triangulate import camera_to_object, sample_bilinear
+
+log = logging.getLogger(__name__)
+
+__all__ = ["StructuredSettings", "run_structured_scan"]
+
+#: Marks projector points in ``PointCloud.laser`` (laser outputs are 0..3).
+PROJECTOR_SOURCE = -1
+
+
+@dataclass(frozen=True)
+class StructuredSettings:
+    """What to scan and how, with a projector.
+
+    Parameters
+    ----------
+    steps : int
+        Table positions over a full turn.
+    start_deg : float
+        Table angle of the first step, degrees.
+    centred : bool
+        Centred Gray code (for projector sizes that are not powers of two).
+    min_z_mm, max_radius_mm, max_height_mm : float
+        The working volume in the turntable frame, mm (the table top and
+        whatever is off the table are dropped).
+    max_gap_mm, max_error_px : float
+        Triangulation gate: rays that miss by more, or reproject worse, are
+        wrongly decoded pixels.
+    stride : int
+        Use every ``stride``-th camera pixel in each direction (1: all).
+    capture_timeout_s : float
+        Deadline for each frame, seconds.
+    """
+
+    steps: int = 12
+    start_deg: float = 0.0
+    centred: bool = False
+    min_z_mm: float = 0.5
+    max_radius_mm: float = 100.0
+    max_height_mm: float = 300.0
+    max_gap_mm: float = 0.5
+    max_error_px: float = 1.5
+    stride: int = 1
+    capture_timeout_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise InputError(f"steps must be at least 1, got {self.steps}")
+        if self.stride < 1:
+            raise InputError(f"stride must be at least 1, got {self.stride}")
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+
+
+def run_structured_scan(
+    controller: Controller,
+    camera: Camera,
+    projector: Projector,
+    calibration: Calibration,
+    settings: StructuredSettings,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+) -> ScanResult:
+    """Scan a full turn with the projector.
+
+    Parameters
+    ----------
+    controller : Controller
+        The turntable board.
+    camera : Camera
+        Its frame size must match the calibration.
+    projector : Projector
+        Its size must match the calibration's projector.
+    calibration : Calibration
+        Camera, turntable pose and projector.
+    settings : StructuredSettings
+    progress : callable or None
+        Called as ``progress(steps_done, steps_total)`` after each step.
+
+    Returns
+    -------
+    ScanResult
+        Always returned, also on Ctrl-C or a device error (``stopped_by`` says why).
+
+    Raises
+    ------
+    CalibrationError
+        If the calibration has no projector or does not fit the devices.
+    """
+    proj = calibration.projector
+    if proj is None:
+        raise CalibrationError("the calibration has no projector: calibrate one with "
+                               "'triscan calibrate projector'")
+    if tuple(camera.size) != calibration.camera.size:
+        raise CalibrationError(
+            f"calibration is for a {calibration.camera.width}x{calibration.camera.height} image "
+            f"but camera {camera.name} delivers {camera.size[0]}x{camera.size[1]}")
+    if tuple(projector.size) != proj.model.size:
+        raise CalibrationError(
+            f"calibration is for a {proj.model.width}x{proj.model.height} projector but "
+            f"projector {projector.name} is {projector.size[0]}x{projector.size[1]}")
+    spec = GrayCodeSpec(projector.size[0], projector.size[1], centred=settings.centred)
+    patterns = spec.patterns()
+    centre = calibration.camera_center_table
+    parts: list[PointCloud] = []
+    seconds = {"move": 0.0, "capture": 0.0, "process": 0.0}
+    done = 0
+    stopped_by: str | None = None
+    try:
+        controller.lasers_off()
+        for step in range(settings.steps):
+            t0 = time.perf_counter()
+            angle = controller.move_to(settings.start_deg + step * 360.0 / settings.steps)
+            t1 = time.perf_counter()
+            frames = []
+            colour = None
+            for k, pattern in enumerate(patterns):
+                on_screen = projector.show(pattern)
+                frame = camera.capture(timeout=settings.capture_timeout_s, not_before=on_screen)
+                if k == len(patterns) - 2:  # the all-white frame gives the colours
+                    colour = frame.image
+                frames.append(_grey(frame.image))
+            projector.blank()
+            t2 = time.perf_counter()
+            parts.append(_process_step(frames, colour, spec, calibration, angle, step, centre,
+                                       settings))
+            del frames
+            seconds["move"] += t1 - t0
+            seconds["capture"] += t2 - t1
+            seconds["process"] += time.perf_counter() - t2
+            done = step + 1
+            if progress is not None:
+                progress(done, settings.steps)
+    except KeyboardInterrupt:
+        stopped_by = f"interrupted by the user at step {done + 1} of {settings.steps}"
+    except DeviceError as exc:
+        stopped_by = f"{exc} (at step {done + 1} of {settings.steps})"
+    finally:
+        try:
+            projector.blank()
+        except DeviceError:
+            log.warning("could not blank projector %s", projector.name)
+        controller.lasers_off(quiet=True)
+    cloud = PointCloud.concatenate(parts) if parts else _empty()
+    return ScanResult(cloud, done, settings.steps, stopped_by, seconds)
+
+
+def _process_step(frames: list[np.ndarray], colour: np.ndarray | None, spec: GrayCodeSpec,
+                  calibration: Calibration, angle: float, step: int, centre: np.ndarray,
+                  settings: StructuredSettings) -> PointCloud:
+    """Decode one step's frames and triangulate them into object-frame points."""
+    dec = decode_gray(frames, spec)
+    mask = dec.mask
+    if settings.stride > 1:
+        keep = np.zeros_like(mask)
+        keep[::settings.stride, ::settings.stride] = True
+        mask = mask & keep
+    pix, pts_cam = points_from_maps(dec.proj_x, dec.proj_y, mask, calibration.camera,
+                                    calibration.projector, max_gap_mm=settings.max_gap_mm,
+                                    max_error_px=settings.max_error_px)
+    obj = camera_to_object(pts_cam, calibration.table_to_camera, angle)
+    radius = np.hypot(obj[:, 0], obj[:, 1])
+    ok = ((obj[:, 2] >= settings.min_z_mm) & (obj[:, 2] <= settings.max_height_mm)
+          & (radius <= settings.max_radius_mm))
+    pix, obj = pix[ok], obj[ok]
+    if colour is not None and len(pix):
+        bgr = sample_bilinear(colour, pix)
+        colors = np.clip(np.rint(bgr[:, ::-1]), 0, 255).astype(np.uint8)
+    else:
+        colors = np.zeros((len(pix), 3), np.uint8)
+    view = np.tile(rotation_z(-angle) @ centre, (len(obj), 1))
+    return PointCloud(points=obj, colors=colors, normals=None, viewpoints=view,
+                      laser=np.full(len(obj), PROJECTOR_SOURCE, np.int8),
+                      step=np.full(len(obj), step, np.int32))
+
+
+def _empty() -> PointCloud:
+    return PointCloud(points=np.zeros((0, 3)), colors=np.zeros((0, 3), np.uint8), normals=None,
+                      viewpoints=np.zeros((0, 3)), laser=np.zeros(0, np.int8),
+                      step=np.zeros(0, np.int32))
