@@ -114,8 +114,16 @@ def build_parser() -> argparse.ArgumentParser:
         "calibrate", help="calibrate camera, turntable axis and laser planes",
         description="Calibrate the scanner with a printed board: hand-held views for the camera, "
                     "then the board standing on the turntable for the axis and the lasers.")
+    cal.add_argument("target", nargs="*", metavar="projector [CAPTURE_DIR...]",
+                     help="'projector' calibrates a projector from Gray-code captures of the "
+                          "board (folders of frames, or --sim)")
     cal.add_argument("--sim", action="store_true",
                      help="calibrate the rendered simulator (unattended)")
+    cal.add_argument("--projector-size", type=_resolution, metavar="WxH",
+                     help="projector resolution, for 'calibrate projector' (--sim: 1024x768)")
+    cal.add_argument("--calibration", type=Path, metavar="FILE.json",
+                     help="'calibrate projector': keep this calibration's camera and turntable "
+                          "(and lasers) and add the projector")
     cal.add_argument("--board", metavar="SPEC",
                      help="the printed board: chessboard:COLSxROWS:SIZEmm (inner corners) or "
                           "charuco:COLSxROWS:SQUAREmm:MARKERmm[:DICT] (squares) "
@@ -164,6 +172,18 @@ def build_parser() -> argparse.ArgumentParser:
                      help="simulator: the board actually printed, if not --board's")
     cal.add_argument("--no-progress", action="store_true", help="no progress bar")
     cal.set_defaults(func=cmd_calibrate)
+
+    dec = sub.add_parser("decode", help="decode a Gray-code capture folder into projector maps")
+    dec.add_argument("folder", type=Path, metavar="CAPTURE_DIR",
+                     help="frames in OpenCV GrayCodePattern order, then white, then black")
+    dec.add_argument("--projector-size", type=_resolution, required=True, metavar="WxH",
+                     help="projector resolution, e.g. 1024x768")
+    dec.add_argument("--centred", action="store_true",
+                     help="the patterns used centred codes (not OpenCV's)")
+    dec.add_argument("--out", type=Path, default=Path("maps.npz"), metavar="FILE.npz",
+                     help="maps to write (proj_x, proj_y, mask); a PNG beside it "
+                          "(default: maps.npz)")
+    dec.set_defaults(func=cmd_decode)
 
     fw = sub.add_parser("firmware", help="build or flash the board's firmware")
     fw_sub = fw.add_subparsers(dest="action", required=True, metavar="ACTION")
@@ -277,8 +297,104 @@ def cmd_scan(args: argparse.Namespace) -> int:
         rig.close()
 
 
+def cmd_decode(args: argparse.Namespace) -> int:
+    """``triscan decode CAPTURE_DIR --projector-size WxH``."""
+    from scanner.structured import decode_folder
+
+    out: Path = args.out
+    if out.suffix.lower() != ".npz":
+        raise InputError(f"--out {out}: the maps are written as .npz; use a .npz name")
+    if not out.parent.exists():
+        raise InputError(f"--out {out}: folder {out.parent} does not exist")
+    t0 = time.perf_counter()
+    result = decode_folder(args.folder, args.projector_size, centred=args.centred, out=out)
+    print(f"{args.folder}: {result.summary()}; maps written to {out} and "
+          f"{out.with_suffix('.png')}; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return 0
+
+
+def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int:
+    """``triscan calibrate projector CAPTURE_DIR... | --sim``."""
+    import numpy as np
+
+    from calibration.board import BoardSpec
+    from calibration.file import Calibration
+    from calibration.procam_routine import capture_procam, observe_folders, solve_procam
+    from scanner.plugins import load_backend
+    from scanner.structured import GrayCodeSpec
+
+    out: Path = args.out
+    if not out.parent.exists():
+        raise InputError(f"--out {out}: folder {out.parent} does not exist")
+    board = BoardSpec.parse(args.board or "chessboard:9x6:15mm")
+    base = Calibration.load(args.calibration) if args.calibration else None
+    t0 = time.perf_counter()
+    if args.sim:
+        if folders:
+            raise InputError("calibrate projector: give capture folders or --sim, not both")
+        size = args.projector_size or (1024, 768)
+        rig = load_backend("sim")(seed=args.seed, width=args.resolution[0],
+                                  height=args.resolution[1], noise=not args.no_noise,
+                                  projector=True, projector_size=size)
+        try:
+            spec = GrayCodeSpec(*rig.projector.size)
+            placer = rig.board_placer(board, views=args.views)
+            print(f"{rig.describe()}; board {board}, {args.views} poses", file=sys.stderr)
+            bar = _progress_bar(args.views, disabled=args.no_progress, desc="calibrating",
+                                unit="pose")
+            try:
+                views = capture_procam(rig.camera, rig.projector, placer, spec, board,
+                                       args.views, store=args.save_images,
+                                       progress=lambda d, n: bar.update(1))
+            finally:
+                bar.close()
+            image_size = rig.camera.size
+        finally:
+            rig.close()
+    else:
+        if not folders:
+            raise InputError("calibrate projector: give the capture folders (one per board "
+                             "pose), or --sim")
+        if args.projector_size is None:
+            raise InputError("calibrate projector: --projector-size WxH is needed")
+        spec = GrayCodeSpec(*args.projector_size)
+        views = observe_folders(folders, spec, board)
+        import cv2
+
+        first = sorted(p for p in Path(folders[0]).iterdir() if p.suffix.lower() == ".png")
+        img = cv2.imread(str(first[0]), cv2.IMREAD_UNCHANGED) if first else None
+        if img is None:
+            raise InputError(f"capture folder {folders[0]}: cannot read its first image")
+        image_size = (img.shape[1], img.shape[0])
+    for v in views:
+        got = 0 if v.projection is None else int(v.projection.ok.sum())
+        print(f"{v.name}: {v.decoded_fraction * 100:.1f} % of pixels decoded; "
+              + (f"{got} of {len(v.detection.ids)} corners with projector coordinates"
+                 if v.detection.ok else f"board not found: {v.detection.reason}"),
+              file=sys.stderr)
+    cal, result, notes = solve_procam(views, board, (spec.width, spec.height), image_size,
+                                      base=base)
+    cal.save(out)
+    k = result.projector.matrix
+    t = result.camera_to_projector.translation
+    print(f"projector: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px; "
+          f"reprojection {result.rms_projector_px:.3f} px (camera {result.rms_camera_px:.3f} px)"
+          f"; baseline {np.linalg.norm(t):.2f} mm", file=sys.stderr)
+    for note in notes:
+        print(f"note: {note}", file=sys.stderr)
+    print(f"calibration written to {out}; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return 0
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """``triscan calibrate``: capture (or read saved images), solve, write file and report."""
+    if args.target:
+        if args.target[0] != "projector":
+            raise InputError(f"calibrate: unknown target {args.target[0]!r} (only 'projector'; "
+                             "without a target the laser scanner is calibrated)")
+        return cmd_calibrate_projector(args, args.target[1:])
+    if args.projector_size or args.calibration:
+        raise InputError("--projector-size and --calibration belong to 'calibrate projector'")
     from calibration.board import BoardSpec
     from calibration.file import Calibration
     from calibration.report import write_report
