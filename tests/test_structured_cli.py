@@ -1,0 +1,61 @@
+"""``triscan decode`` and ``triscan calibrate projector`` on the real captures in shared/."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "procam-graycode"
+needs_real = pytest.mark.skipif(not REAL.is_dir(), reason=f"real captures not present at {REAL}")
+
+
+def triscan(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "scanner", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
+    assert proc.returncode != 0
+    assert "Traceback" not in proc.stderr
+    errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("triscan: error:")]
+    assert len(errors) == 1, proc.stderr
+    for needle in needles:
+        assert needle in errors[0], errors[0]
+
+
+@needs_real
+def test_decode_a_real_capture(tmp_path: Path) -> None:
+    proc = triscan("decode", str(REAL / "capture_0"), "--projector-size", "1024x768",
+                   "--out", "maps.npz", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    maps = np.load(tmp_path / "maps.npz")
+    px, py, mask = maps["proj_x"], maps["proj_y"], maps["mask"]
+    assert px.shape == (1024, 1280) and px.dtype == np.float32 and mask.dtype == bool
+    assert 0.5 < mask.mean() < 0.95
+    assert np.isfinite(px[mask]).all() and np.isnan(px[~np.isfinite(px)]).all()
+    assert px[mask].min() >= 0 and px[mask].max() <= 1023 and py[mask].max() <= 767
+    assert (tmp_path / "maps.png").stat().st_size > 10000
+
+
+@needs_real
+def test_decode_errors(tmp_path: Path) -> None:
+    assert_one_line_error(triscan("decode", "nowhere", "--projector-size", "1024x768",
+                                  cwd=tmp_path), "nowhere")
+    # A 1920x1080 projector needs 46 frames; the capture has 42.
+    assert_one_line_error(triscan("decode", str(REAL / "capture_0"), "--projector-size",
+                                  "1920x1080", cwd=tmp_path), "42")
+
+
+@needs_real
+def test_calibrate_projector_from_two_real_captures_needs_a_camera(tmp_path: Path) -> None:
+    proc = triscan("calibrate", "projector", str(REAL / "capture_0"), str(REAL / "capture_1"),
+                   "--board", "chessboard:9x7:75mm", "--projector-size", "1024x768",
+                   "--out", "p.json", cwd=tmp_path)
+    assert_one_line_error(proc, "found in 2 of 2 captures", "need 4", "--calibration")
+    # Each capture's corners did get projector coordinates on the way.
+    for name in ("capture_0", "capture_1"):
+        assert f"{name}: " in proc.stderr and "63 of 63 corners" in proc.stderr
