@@ -332,11 +332,13 @@ def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int
     if args.sim:
         if folders:
             raise InputError("calibrate projector: give capture folders or --sim, not both")
-        size = args.projector_size or (1024, 768)
         rig = load_backend("sim")(seed=args.seed, width=args.resolution[0],
                                   height=args.resolution[1], noise=not args.no_noise,
-                                  projector=True, projector_size=size)
+                                  projector=True)
         try:
+            if args.projector_size and tuple(args.projector_size) != tuple(rig.projector.size):
+                raise InputError(f"--projector-size: the simulated projector is "
+                                 f"{rig.projector.size[0]}x{rig.projector.size[1]}")
             spec = GrayCodeSpec(*rig.projector.size)
             placer = rig.board_placer(board, views=args.views)
             print(f"{rig.describe()}; board {board}, {args.views} poses", file=sys.stderr)

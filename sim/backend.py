@@ -8,6 +8,7 @@ exposed for tests and benchmarks.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 from calibration.board import BoardSpec
@@ -18,6 +19,7 @@ from sim.board import SimBoardPlacer
 from sim.camera import SimCamera
 from sim.firmware import VirtualFirmware
 from sim.objects import SimObject, load_object
+from sim.projector import SimProjector, default_projector
 from sim.render import Renderer
 from sim.rig import Rig, default_rig
 from sim.simavr import SimavrBoard
@@ -45,6 +47,9 @@ class SimRig:
         The exact object mesh (turntable frame at angle 0).
     renderer : Renderer
         The renderer behind the camera.
+    projector : SimProjector or None
+        The projector lighting the scene (its ground truth is
+        ``rig.projector_truth()``), or None.
     """
 
     port: VirtualSerial | str
@@ -53,6 +58,7 @@ class SimRig:
     rig: Rig
     obj: SimObject
     renderer: Renderer
+    projector: SimProjector | None = None
 
     @property
     def ground_truth(self) -> Calibration:
@@ -63,7 +69,11 @@ class SimRig:
         """One line saying what is simulated."""
         w, h = self.rig.camera.size
         board = "real firmware under simavr" if isinstance(self.port, str) else "virtual firmware"
-        return f"simulated scanner: {w}x{h} camera, object {self.obj.name}, {board}"
+        text = f"simulated scanner: {w}x{h} camera, object {self.obj.name}, {board}"
+        if self.projector is not None:
+            pw, ph = self.projector.size
+            text += f", {pw}x{ph} projector"
+        return text
 
     def board_placer(self, spec: BoardSpec, *, views: int = 16,
                      board_at: tuple[float, float] | None = None,
@@ -88,8 +98,10 @@ class SimRig:
                               table_to_camera=self.rig.table_to_camera, views=views, **kw)
 
     def close(self) -> None:
-        """Close camera, port and firmware."""
+        """Close camera, projector, port and firmware."""
         self.camera.close()
+        if self.projector is not None:
+            self.projector.close()
         if not isinstance(self.port, str):
             self.port.close()
         self.firmware.close()
@@ -107,6 +119,8 @@ def create_rig(
     firmware: str = "virtual",
     light: float = 1.0,
     laser_turn_deg: float = 0.0,
+    projector: bool = False,
+    projector_latency_s: float = 0.0,
     **firmware_faults: float,
 ) -> SimRig:
     """Build a simulated scanner.
@@ -133,13 +147,18 @@ def create_rig(
     laser_turn_deg : float
         Turn every laser's fan about the vertical through its emitter, degrees
         (a misaligned laser that misses the middle of the table).
+    projector : bool
+        Add a projector (the rig's own, else :func:`sim.projector.default_projector`
+        beside the camera) for structured light.
+    projector_latency_s : float
+        Projector latency, seconds (from ``show`` until the pattern is on screen).
     **firmware_faults
         Passed to :class:`VirtualFirmware` (``drop_reply``, ``garbage``, ``stall_after``).
 
     Raises
     ------
     InputError
-        For an unknown object or unreadable mesh file.
+        For an unknown object or unreadable mesh file, or a bad setting.
     """
     obj = load_object(object)
     if rig is None:
@@ -155,6 +174,11 @@ def create_rig(
             raise InputError(f"simulated room light {light} out of range (0 to 10)")
         rig = rig.with_optics(ambient=rig.optics.ambient * light,
                               room_light=rig.optics.room_light * light)
+    if projector:
+        if not (math.isfinite(projector_latency_s) and projector_latency_s >= 0.0):
+            raise InputError(f"projector latency {projector_latency_s} s must be >= 0")
+        if rig.projector is None:
+            rig = replace(rig, projector=default_projector(rig.table_to_camera))
     if firmware == "virtual":
         board: VirtualFirmware | SimavrBoard = VirtualFirmware(lasers=2, seed=seed,
                                                                **firmware_faults)
@@ -167,5 +191,7 @@ def create_rig(
     else:
         raise InputError(f"unknown simulated firmware {firmware!r} (use virtual or simavr)")
     renderer = Renderer(rig, obj, seed=seed)
-    camera = SimCamera(renderer, board, latency_s=latency_s)
-    return SimRig(port, camera, board, rig, obj, renderer)
+    sim_projector = (SimProjector(rig.projector, latency_s=projector_latency_s)
+                     if projector and rig.projector is not None else None)
+    camera = SimCamera(renderer, board, latency_s=latency_s, projector=sim_projector)
+    return SimRig(port, camera, board, rig, obj, renderer, sim_projector)

@@ -1,7 +1,8 @@
 """A simulated camera that reads its sibling devices' state.
 
 At each capture it asks the virtual firmware where the table is and which
-lasers are on at the moment of exposure, and renders that.  Fault-injection
+lasers are on at the moment of exposure, and the simulated projector (if any)
+which pattern is on screen then, and renders that.  Fault-injection
 knobs reproduce what real webcams do: latency (frames that show the world as
 it was a moment ago), dropped frames, a disconnect after N frames.
 """
@@ -16,6 +17,7 @@ import numpy as np
 from scanner.camera import Camera
 from scanner.errors import CameraError
 from sim.firmware import FirmwareState
+from sim.projector import SimProjector
 from sim.render import Renderer
 
 __all__ = ["BoardState", "SimCamera"]
@@ -44,6 +46,9 @@ class SimCamera(Camera):
         Every n-th frame never arrives (the capture times out).
     disconnect_after : int or None
         After this many frames the camera is gone (``CameraError``).
+    projector : SimProjector or None
+        The projector whose pattern on screen at the exposure time the frames
+        show (the renderer must have its :class:`~sim.projector.ProjectorSpec`).
     """
 
     def __init__(
@@ -54,6 +59,7 @@ class SimCamera(Camera):
         latency_s: float = 0.0,
         drop_every: int | None = None,
         disconnect_after: int | None = None,
+        projector: SimProjector | None = None,
     ) -> None:
         super().__init__("sim", renderer.rig.camera.size)
         self.renderer = renderer
@@ -61,6 +67,7 @@ class SimCamera(Camera):
         self.latency_s = latency_s
         self.drop_every = drop_every
         self.disconnect_after = disconnect_after
+        self.projector = projector
         self.frames_rendered = 0
         self.render_seconds = 0.0
         self._attempts = 0
@@ -83,8 +90,9 @@ class SimCamera(Camera):
             now = time.monotonic()
         stamp = now - self.latency_s
         state = self.firmware.state_at(stamp)
+        pattern = None if self.projector is None else self.projector.pattern_at(stamp)
         t0 = time.perf_counter()
-        image = self.renderer.render(state.angle_deg, state.lasers)
+        image = self.renderer.render(state.angle_deg, state.lasers, pattern=pattern)
         self.render_seconds += time.perf_counter() - t0
         self.frames_rendered += 1
         return image, stamp

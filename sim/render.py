@@ -4,6 +4,14 @@ The table and object stay fixed in the object frame; a table angle is applied
 by rotating the camera rays and the lasers the other way, so the scene is
 built once.  Geometry (one ray per pixel centre) is cached per angle, so the
 laser-off frame and each laser frame at one step share a single cast.
+
+A projector (:class:`sim.projector.ProjectorSpec`) lights the scene with a
+pattern: each hit point is projected into the pattern (distortion included),
+shadow-tested toward the projector centre, and gets the defocused pattern's
+light there.  Everything but the pattern lookup is cached per angle too, so a
+whole structured-light sequence at one angle casts its shadow rays once.  The
+pattern is point-sampled at each pixel's centre ray (as the lasers' Gaussian
+is), then blurred with the camera's optics like every other light.
 """
 
 from __future__ import annotations
@@ -17,10 +25,23 @@ import open3d as o3d
 
 from scanner.geometry import rotation_z
 from sim.objects import SimObject
+from sim.projector import ProjectorSpec
 from sim.rig import Rig
 
 __all__ = ["Renderer"]
 
+_REMAP_COLS = 1024  # cv2.remap maps must be < 32767 on each side: K points as rows of this
+
+
+@dataclass
+class _ProjectorLight:
+    """The part of a projector's light that depends only on geometry, at one angle."""
+
+    spec: ProjectorSpec  # the projector it was computed for
+    sel: np.ndarray  # (K,) flat pixel indices of the hit points the projector reaches
+    uv: np.ndarray  # (K, 2) float64 their projector pixels (u, v), distortion included
+    maps: np.ndarray  # (ceil(K / 1024), 1024, 2) float32 the same as cv2.remap maps, padded
+    weight: np.ndarray  # (K, 3) BGR albedo * irradiance of a white pattern, linear
 
 
 @dataclass
@@ -34,10 +55,11 @@ class _Geometry:
     base: np.ndarray  # (H*W, 3) linear radiance under ambient and room light
     electrons: np.ndarray | None = None  # (H, W, 3) BGR blurred signal of ``base``, electrons
     noise_sd: np.ndarray | None = None  # (H, W, 3) its shot + read noise sigma, electrons
+    projector: _ProjectorLight | None = None  # filled on the first pattern at this angle
 
 
 class Renderer:
-    """Renders the camera's view of the rig at a table angle with lasers on or off.
+    """Renders the camera's view of the rig at a table angle, lasers on or off, a pattern shown.
 
     Parameters
     ----------
@@ -47,10 +69,15 @@ class Renderer:
         The object on the table (turntable frame at angle 0).
     seed : int
         Seed of the camera noise.
+    projector : ProjectorSpec or None
+        The projector whose patterns :meth:`render` shows (default ``rig.projector``).
     """
 
-    def __init__(self, rig: Rig, obj: SimObject, *, seed: int = 0) -> None:
+    def __init__(self, rig: Rig, obj: SimObject, *, seed: int = 0,
+                 projector: ProjectorSpec | None = None) -> None:
         self.rig = rig
+        self.projector = projector if projector is not None else rig.projector
+        self._field: tuple[ProjectorSpec, tuple[float, float, float, float]] | None = None
         self._rng = np.random.default_rng(seed)
         w, h = rig.camera.size
         self._shape = (h, w)
@@ -65,6 +92,7 @@ class Renderer:
         table.translate((0.0, 0.0, -rig.table_thickness_mm / 2))
         self._table_mesh = o3d.t.geometry.TriangleMesh.from_legacy(table)
         self.rays_cast = 0
+        self.shadow_rays_cast = 0  # the projector's (counted to check its per-angle cache)
         self._init_table(self._table_mesh)
         self._table_shown = self._table
         self._table_hidden = _Geometry(float("nan"), np.full(self._dirs.shape, 1e6, np.float32),
@@ -195,6 +223,29 @@ class Renderer:
 
     # -- images -------------------------------------------------------------------------------
 
+    def _shadowed(self, angle_deg: float, p: np.ndarray, n: np.ndarray, to_light: np.ndarray,
+                  r: np.ndarray) -> np.ndarray:
+        """Which points (K, 3) world frame, normals (K, 3), see something on their way to a light.
+
+        ``to_light`` (K, 3) are unit directions and ``r`` (K,) the distances, mm, to the light.
+        Returns a (K,) bool array.
+        """
+        # Shadow rays, in the object frame where the scene lives.
+        rot = rotation_z(angle_deg).astype(np.float32)
+        rays = np.concatenate([(p + n * 0.02) @ rot, to_light @ rot], axis=1).astype(np.float32)
+        hidden = self.scene.test_occlusions(
+            o3d.core.Tensor(rays), tnear=0.0, tfar=float("inf"), nthreads=0
+        ).numpy()
+        # test_occlusions has one tfar for all rays: compare against each ray's own length.
+        if hidden.any():
+            ans = self.scene.cast_rays(o3d.core.Tensor(rays[hidden]), nthreads=0)
+            hit_t = ans["t_hit"].numpy()
+            still = hit_t < (r[hidden] - 0.05)
+            hidden_idx = np.flatnonzero(hidden)
+            hidden[:] = False
+            hidden[hidden_idx[still]] = True
+        return hidden
+
     def laser_irradiance(self, geom: _Geometry, laser_index: int) -> tuple[np.ndarray, np.ndarray]:
         """Irradiance of one laser on the hit points, with the shadow test.
 
@@ -224,27 +275,140 @@ class Renderer:
             cos_i[front]
         if sel.size == 0:
             return sel, np.zeros(0, np.float32)
-        # Shadow rays, in the object frame where the scene lives.
-        rot = rotation_z(geom.angle).astype(np.float32)
-        rays = np.concatenate([(p + n * 0.02) @ rot, to_laser @ rot], axis=1).astype(np.float32)
-        hidden = self.scene.test_occlusions(
-            o3d.core.Tensor(rays), tnear=0.0, tfar=float("inf"), nthreads=0
-        ).numpy()
-        # test_occlusions has one tfar for all rays: compare against each ray's own length.
-        if hidden.any():
-            ans = self.scene.cast_rays(o3d.core.Tensor(rays[hidden]), nthreads=0)
-            hit_t = ans["t_hit"].numpy()
-            still = hit_t < (r[hidden] - 0.05)
-            hidden_idx = np.flatnonzero(hidden)
-            hidden[:] = False
-            hidden[hidden_idx[still]] = True
-        lit = ~hidden
+        lit = ~self._shadowed(geom.angle, p, n, to_laser, r)
         d = dist[sel[lit]]
         irr = (las.power * (300.0 / r[lit]) ** 2 * cos_i[lit]
                * np.exp(-0.5 * (d / sigma) ** 2)).astype(np.float32)
         return sel[lit], irr
 
-    def render(self, angle_deg: float, lasers_on: Sequence[bool] = ()) -> np.ndarray:
+    def projector_light(self, geom: _Geometry) -> _ProjectorLight:
+        """Where the projector's light falls at one angle and how strong white is there.
+
+        Computed once per angle (cached on ``geom``): projection of every hit point
+        into the pattern, the shadow test toward the projector centre, and the
+        Lambertian ``cos / r**2`` irradiance of a white pattern.
+
+        Raises
+        ------
+        ValueError
+            If the renderer has no projector.
+        """
+        spec = self.projector
+        if geom.projector is not None and geom.projector.spec is spec:
+            return geom.projector
+        if spec is None:
+            raise ValueError("this renderer has no projector (Rig.projector is None)")
+        model = spec.model
+        pw, ph = model.size
+        centre = spec.pose.translation
+        # Pixels that see nothing carry far points (1e6 mm) and zero normals: no light there.
+        pts = geom.points
+        # A cheap float32 pass first: in front of the projector and inside the lens's field
+        # (the distortion polynomial folds points far outside it back into the image).
+        to_frame = spec.pose.inverse().matrix[:3].astype(np.float32)  # world -> projector
+        p_proj = cv2.transform(pts.reshape(-1, 1, 3), to_frame).reshape(-1, 3)
+        z = p_proj[:, 2]
+        x0, x1, y0, y1 = self._projector_field()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn, yn = p_proj[:, 0] / z, p_proj[:, 1] / z
+        idx = np.flatnonzero((z > 0) & (pts[:, 2] < 1e5) & (xn > x0) & (xn < x1)
+                             & (yn > y0) & (yn < y1))
+        p64 = pts[idx].astype(np.float64)
+        to_proj = centre - p64
+        r = np.linalg.norm(to_proj, axis=1)
+        to_proj /= r[:, None]
+        cos_i = np.einsum("ij,ij->i", geom.normals[idx].astype(np.float64), to_proj)
+        # Exact projection in float64 (the ground truth the tests and decoders compare with).
+        uv = model.project((p64 - centre) @ spec.pose.rotation)
+        # Pattern pixels are unit squares centred on integers: the image spans -0.5 .. W - 0.5.
+        ok = ((cos_i > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= pw - 0.5)
+              & (uv[:, 1] >= -0.5) & (uv[:, 1] <= ph - 0.5))
+        idx, uv, to_proj, r, cos_i = idx[ok], uv[ok], to_proj[ok], r[ok], cos_i[ok]
+        self.shadow_rays_cast += idx.size
+        lit = ~self._shadowed(geom.angle, pts[idx], geom.normals[idx],
+                              to_proj.astype(np.float32), r)
+        idx, uv, r, cos_i = idx[lit], uv[lit], r[lit], cos_i[lit]
+        irr = spec.brightness * (300.0 / r) ** 2 * cos_i
+        weight = (geom.albedo[idx][:, ::-1] * irr[:, None]).astype(np.float32)  # RGB -> BGR
+        rows = -(-idx.size // _REMAP_COLS)
+        maps = np.full((rows * _REMAP_COLS, 2), -1.0, np.float32)
+        maps[:idx.size] = uv
+        geom.projector = _ProjectorLight(spec, idx, uv, maps.reshape(rows, _REMAP_COLS, 2),
+                                         weight)
+        return geom.projector
+
+    def _projector_field(self) -> tuple[float, float, float, float]:
+        """Bounds ``(x0, x1, y0, y1)`` of the projector's undistorted normalised field, padded."""
+        if self._field is not None and self._field[0] is self.projector:
+            return self._field[1]
+        model = self.projector.model
+        w, h = model.size
+        t = np.linspace(0.0, 1.0, 65)
+        one = np.ones_like(t)
+        u, v = t * w - 0.5, t * h - 0.5  # along the image's outer edges
+        border = np.concatenate([
+            np.stack([-0.5 * one, v], 1), np.stack([(w - 0.5) * one, v], 1),
+            np.stack([u, -0.5 * one], 1), np.stack([u, (h - 0.5) * one], 1)])
+        xy = model.normalize(border)
+        (x0, y0), (x1, y1) = xy.min(axis=0), xy.max(axis=0)
+        mx, my = 0.1 * (x1 - x0), 0.1 * (y1 - y0)
+        box = (float(x0 - mx), float(x1 + mx), float(y0 - my), float(y1 + my))
+        self._field = (self.projector, box)
+        return box
+
+    def projector_coordinates(self, angle_deg: float) -> np.ndarray:
+        """Ground truth of structured light: the pattern pixel that lights each camera pixel.
+
+        Parameters
+        ----------
+        angle_deg : float
+            Table angle, degrees.
+
+        Returns
+        -------
+        (H, W, 2) float64 array
+            Projector ``(u, v)`` in pattern pixels (distortion included) of the
+            surface point each camera pixel's centre ray meets; NaN where the
+            projector does not light it (outside the pattern, facing away, shadowed).
+        """
+        geom = self.geometry(angle_deg)
+        light = self.projector_light(geom)
+        h, w = self._shape
+        out = np.full((h * w, 2), np.nan)
+        out[light.sel] = light.uv
+        return out.reshape(h, w, 2)
+
+    def pattern_emission(self, pattern: np.ndarray) -> np.ndarray:
+        """The light a pattern sends out, as a fraction of white, before it meets the scene.
+
+        Parameters
+        ----------
+        pattern : (Hp, Wp) or (Hp, Wp, 3) uint8 array
+            Grey or BGR pattern, the projector's size.
+
+        Returns
+        -------
+        (Hp, Wp) or (Hp, Wp, 3) float32 array
+            ``black + (1 - black) * (v / 255) ** gamma``, defocused (Gaussian in
+            pattern pixels; no light comes from outside the panel).
+        """
+        spec = self.projector
+        if spec is None:
+            raise ValueError("this renderer has no projector (Rig.projector is None)")
+        img = np.asarray(pattern)
+        pw, ph = spec.size
+        if img.dtype != np.uint8 or img.shape[:2] != (ph, pw) or img.ndim not in (2, 3) \
+                or (img.ndim == 3 and img.shape[2] != 3):
+            raise ValueError(f"projector patterns are {pw}x{ph} uint8 (grey or BGR), "
+                             f"got {img.shape} {img.dtype}")
+        emitted = spec.emission_lut()[img]  # the panel's gamma acts per pixel, before defocus
+        if spec.defocus_px > 0:
+            emitted = cv2.GaussianBlur(emitted, (0, 0), spec.defocus_px,
+                                       borderType=cv2.BORDER_CONSTANT)
+        return emitted
+
+    def render(self, angle_deg: float, lasers_on: Sequence[bool] = (),
+               pattern: np.ndarray | None = None) -> np.ndarray:
         """A camera frame.
 
         Parameters
@@ -254,11 +418,18 @@ class Renderer:
         lasers_on : sequence of bool
             Power state indexed by firmware laser output; outputs without a
             simulated laser are ignored.
+        pattern : (Hp, Wp) or (Hp, Wp, 3) uint8 array or None
+            The projector's pattern (grey or BGR), or None for the projector off.
 
         Returns
         -------
         (H, W, 3) uint8 array
             BGR image, gamma-encoded, with blur and noise.
+
+        Raises
+        ------
+        ValueError
+            For a pattern without a projector, or of the wrong size or type.
         """
         geom = self.geometry(angle_deg)
         h, w = self._shape
@@ -275,6 +446,9 @@ class Renderer:
                                              optics.read_noise ** 2))
         electrons = geom.electrons
         noise_sd = geom.noise_sd
+        if pattern is not None:
+            electrons = self._add_pattern(geom, pattern, electrons)
+            noise_sd = cv2.sqrt(cv2.add(cv2.max(electrons, 0.0), optics.read_noise ** 2))
         sels, lights = [], []
         for i, las in enumerate(self.rig.lasers):
             if las.output < len(lasers_on) and lasers_on[las.output]:
@@ -292,13 +466,34 @@ class Renderer:
             np.add.at(patch, (v - v0, u - u0), light[:, ::-1])  # RGB -> BGR
             if optics.blur_sigma_px > 0:
                 patch = cv2.GaussianBlur(patch, (0, 0), optics.blur_sigma_px)
-            electrons = electrons.copy()
-            noise_sd = noise_sd.copy()
+            if pattern is None:  # else they are this frame's own arrays already
+                electrons = electrons.copy()
+                noise_sd = noise_sd.copy()
             roi = electrons[v0:v1, u0:u1]
             roi += patch * np.float32(gain)
             noise_sd[v0:v1, u0:u1] = cv2.sqrt(cv2.add(cv2.max(roi, 0.0),
                                                       optics.read_noise ** 2))
         return self._encode(electrons, noise_sd)
+
+    def _add_pattern(self, geom: _Geometry, pattern: np.ndarray,
+                     electrons: np.ndarray) -> np.ndarray:
+        """``electrons`` (H, W, 3) plus the projector's light for ``pattern``, as a new array."""
+        emitted = self.pattern_emission(pattern)
+        light = self.projector_light(geom)
+        h, w = self._shape
+        optics = self.rig.optics
+        k = light.sel.size
+        radiance = np.zeros((h * w, 3), np.float32)
+        if k:
+            # Bilinear lookup at each hit point's pattern pixel (edge pixels reach their edge).
+            sampled = cv2.remap(emitted, light.maps, None, cv2.INTER_LINEAR,
+                                borderMode=cv2.BORDER_REPLICATE)
+            sampled = sampled.reshape(-1, 1 if emitted.ndim == 2 else 3)[:k]
+            radiance[light.sel] = light.weight * sampled
+        img = radiance.reshape(h, w, 3)
+        if optics.blur_sigma_px > 0:
+            img = cv2.GaussianBlur(img, (0, 0), optics.blur_sigma_px)
+        return cv2.scaleAdd(img, optics.exposure * optics.full_well, electrons)
 
     def expose(self, radiance: np.ndarray) -> np.ndarray:
         """Turn linear radiance (H, W, 3) RGB into an 8-bit BGR frame (blur, noise, gamma)."""

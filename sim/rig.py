@@ -3,7 +3,8 @@
 The default rig is a Ciclop-like laser turntable: a 1280x960 camera about
 300 mm from the axis, two red line lasers 30 degrees either side of it,
 slightly misaligned (not exactly through the axis, slightly tilted), as a
-real build is.
+real build is.  A rig may also carry a projector (structured light), by
+default 130 mm to the camera's right (:func:`sim.projector.default_projector`).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 
 from calibration.file import Calibration, LaserCalibration
 from scanner.geometry import CameraModel, Plane, RigidTransform
+from sim.projector import ProjectorSpec, default_projector
 
 __all__ = ["CameraOptics", "LaserSpec", "Rig", "default_rig"]
 
@@ -99,6 +101,8 @@ class Rig:
         Image formation.
     table_radius_mm, table_thickness_mm : float
         The turntable disc (top at z = 0).
+    projector : ProjectorSpec or None
+        A projector lighting the scene (structured light), or none.
     """
 
     camera: CameraModel
@@ -107,6 +111,7 @@ class Rig:
     optics: CameraOptics = CameraOptics()
     table_radius_mm: float = 100.0
     table_thickness_mm: float = 8.0
+    projector: ProjectorSpec | None = None
 
     @property
     def camera_center(self) -> np.ndarray:
@@ -135,6 +140,26 @@ class Rig:
             quality={"reprojection_rms_px": 0.0, "axis_residual_mm": 0.0},
         )
 
+    def projector_truth(self) -> tuple[CameraModel, RigidTransform]:
+        """The exact projector calibration.
+
+        Returns
+        -------
+        model : CameraModel
+            Projector intrinsics and distortion (pattern pixels).
+        camera_to_projector : RigidTransform
+            ``p_proj = R @ p_cam + t``, mm.
+
+        Raises
+        ------
+        ValueError
+            If the rig has no projector.
+        """
+        if self.projector is None:
+            raise ValueError("this simulated rig has no projector")
+        table_to_projector = self.projector.pose.inverse()
+        return self.projector.model, table_to_projector @ self.table_to_camera.inverse()
+
     def with_optics(self, **changes: object) -> Rig:
         """A copy with some :class:`CameraOptics` fields changed."""
         return replace(self, optics=replace(self.optics, **changes))
@@ -157,7 +182,8 @@ def _laser(
     return LaserSpec(name, output, origin, Plane.from_point_normal(origin, normal))
 
 
-def default_rig(*, width: int = 1280, height: int = 960, noise: bool = True) -> Rig:
+def default_rig(*, width: int = 1280, height: int = 960, noise: bool = True,
+                projector: bool = False) -> Rig:
     """The default simulated scanner (Ciclop-like), see the module docstring.
 
     Parameters
@@ -166,6 +192,8 @@ def default_rig(*, width: int = 1280, height: int = 960, noise: bool = True) -> 
         Image size in pixels; intrinsics scale with the width.
     noise : bool
         Camera shot and read noise.
+    projector : bool
+        Add :func:`sim.projector.default_projector` beside the camera.
     """
     s = width / 1280.0
     matrix = np.array(
@@ -181,4 +209,5 @@ def default_rig(*, width: int = 1280, height: int = 960, noise: bool = True) -> 
         _laser("left", 0, np.array([-165.0, -285.0, 112.0]), np.array([1.2, 0.8, 0.0]), 0.6),
         _laser("right", 1, np.array([165.0, -285.0, 108.0]), np.array([-0.9, 1.1, 0.0]), -0.4),
     )
-    return Rig(camera, pose, lasers, CameraOptics(noise=noise))
+    return Rig(camera, pose, lasers, CameraOptics(noise=noise),
+               projector=default_projector(pose) if projector else None)
