@@ -19,7 +19,8 @@ import numpy as np
 from calibration.file import ProjectorCalibration
 from scanner.geometry import CameraModel
 
-__all__ = ["ProcamPoints", "points_from_maps", "triangulate_columns", "triangulate_rays"]
+__all__ = ["ProcamPoints", "consistent_mask", "depth_edges", "points_from_maps",
+           "triangulate_columns", "triangulate_rays"]
 
 
 @dataclass(frozen=True)
@@ -184,6 +185,85 @@ def _gauss_newton_step(x: np.ndarray, xc: np.ndarray, xp: np.ndarray, rot: np.nd
     step = np.zeros_like(x)
     step[ok] = np.linalg.solve(jtj[ok], jtr[ok][..., None])[..., 0]
     return x - step
+
+
+def consistent_mask(proj_x: np.ndarray, proj_y: np.ndarray | None, mask: np.ndarray, *,
+                    tolerance_px: float = 1.5) -> np.ndarray:
+    """Drop decoded pixels that disagree with their neighbourhood.
+
+    A wrong Gray-code bit or phase period moves a pixel's projector coordinate
+    by a whole stripe; when the error lies along the epipolar line the
+    triangulation gate cannot see it, but the pixel's neighbours can: a smooth
+    surface gives smoothly varying coordinates.  Each map is compared with its
+    5x5 median (invalid pixels count as far away, so the edges of valid regions
+    lose a pixel, conservatively).
+
+    Parameters
+    ----------
+    proj_x, proj_y : (H, W) float arrays
+        Decoded projector coordinates, projector pixels (``proj_y`` may be None).
+    mask : (H, W) bool array
+        Pixels valid so far.
+    tolerance_px : float
+        Largest allowed difference from the local median, projector pixels.
+
+    Returns
+    -------
+    (H, W) bool array
+        ``mask`` without the inconsistent pixels.
+    """
+    import cv2
+
+    out = np.asarray(mask, bool).copy()
+    for m in (proj_x, proj_y):
+        if m is None:
+            continue
+        filled = np.where(out, m, -1.0e4).astype(np.float32)
+        med = cv2.medianBlur(filled, 5)
+        out &= np.abs(filled - med) <= tolerance_px
+    return out
+
+
+def depth_edges(pixels: np.ndarray, points: np.ndarray, shape: tuple[int, int], *,
+                max_jump_mm: float = 3.0) -> np.ndarray:
+    """Which points sit on a depth discontinuity (mixed pixels at silhouettes).
+
+    A camera pixel that straddles an object's edge and the background behind it
+    decodes to a blend of the two and triangulates to a point floating between
+    them, which no ray gate or neighbourhood median sees.  Such pixels are where
+    the depth jumps within their 3x3 neighbourhood; they are dropped (the
+    silhouette loses one pixel, the surfaces none).
+
+    Parameters
+    ----------
+    pixels : (N, 2) array
+        Camera pixels ``(u, v)`` of the points (integers).
+    points : (N, 3) array
+        Camera-frame points, mm.
+    shape : (int, int)
+        Image ``(height, width)``.
+    max_jump_mm : float
+        Largest depth range within a 3x3 neighbourhood on a surface (a surface
+        at 80 degrees to the view at 300 mm spans about 2.5 mm).
+
+    Returns
+    -------
+    (N,) bool array
+        True for points on an edge.
+    """
+    import cv2
+
+    u = pixels[:, 0].astype(int)
+    v = pixels[:, 1].astype(int)
+    z = points[:, 2].astype(np.float32)
+    hi = np.full(shape, -1.0e6, np.float32)
+    lo = np.full(shape, 1.0e6, np.float32)
+    hi[v, u] = z
+    lo[v, u] = z
+    kernel = np.ones((3, 3), np.uint8)
+    rng = cv2.dilate(hi, kernel) - cv2.erode(lo, kernel)
+    # Neighbours that decoded nothing do not count: only valid ones set hi/lo.
+    return rng[v, u] > max_jump_mm
 
 
 def points_from_maps(proj_x: np.ndarray, proj_y: np.ndarray | None, mask: np.ndarray,

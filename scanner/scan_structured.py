@@ -1,4 +1,4 @@
-"""The structured-light scan loop: one Gray-code sequence per table angle.
+"""The structured-light scan loop: one pattern sequence per table angle.
 
 For each step: move the table, show each pattern and capture it (waiting for
 the projector's latency through ``not_before``, never a fixed guess), decode
@@ -27,10 +27,10 @@ from scanner.cloud import PointCloud
 from scanner.controller import Controller
 from scanner.errors import CalibrationError, DeviceError, InputError
 from scanner.geometry import rotation_z
-from scanner.procam import points_from_maps
+from scanner.procam import consistent_mask, depth_edges, points_from_maps
 from scanner.projector import Projector
 from scanner.scan import ScanResult
-from scanner.structured import GrayCodeSpec, decode_gray
+from scanner.structured import GrayCodeSpec, PhaseGraySpec, decode_gray, decode_phase
 from scanner.triangulate import camera_to_object, sample_bilinear
 
 log = logging.getLogger(__name__)
@@ -51,6 +51,10 @@ class StructuredSettings:
         Table positions over a full turn.
     start_deg : float
         Table angle of the first step, degrees.
+    patterns : str
+        ``"phase"``: Gray code plus 4-step phase shift on both axes (subpixel
+        projector coordinates; the default), or ``"gray"``: Gray code alone
+        (integer projector pixels, fewer frames).
     centred : bool
         Centred Gray code (for projector sizes that are not powers of two).
     min_z_mm, max_radius_mm, max_height_mm : float
@@ -67,8 +71,11 @@ class StructuredSettings:
 
     steps: int = 12
     start_deg: float = 0.0
+    patterns: str = "phase"
     centred: bool = False
-    min_z_mm: float = 0.5
+    # Higher than the laser scan's 0.5 mm: every view decodes some 10^5 table-top
+    # pixels, so the table's own noise tail reaches past 0.5 mm.
+    min_z_mm: float = 1.0
     max_radius_mm: float = 100.0
     max_height_mm: float = 300.0
     max_gap_mm: float = 0.5
@@ -81,6 +88,8 @@ class StructuredSettings:
             raise InputError(f"steps must be at least 1, got {self.steps}")
         if self.stride < 1:
             raise InputError(f"stride must be at least 1, got {self.stride}")
+        if self.patterns not in ("phase", "gray"):
+            raise InputError(f"patterns must be 'phase' or 'gray', got {self.patterns!r}")
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
@@ -134,8 +143,12 @@ def run_structured_scan(
         raise CalibrationError(
             f"calibration is for a {proj.model.width}x{proj.model.height} projector but "
             f"projector {projector.name} is {projector.size[0]}x{projector.size[1]}")
-    spec = GrayCodeSpec(projector.size[0], projector.size[1], centred=settings.centred)
+    w, h = projector.size
+    spec: GrayCodeSpec | PhaseGraySpec = (
+        PhaseGraySpec(w, h, centred=settings.centred) if settings.patterns == "phase"
+        else GrayCodeSpec(w, h, centred=settings.centred))
     patterns = spec.patterns()
+    white_index = spec.gray.white_index if isinstance(spec, PhaseGraySpec) else spec.white_index
     centre = calibration.camera_center_table
     parts: list[PointCloud] = []
     seconds = {"move": 0.0, "capture": 0.0, "process": 0.0}
@@ -152,7 +165,7 @@ def run_structured_scan(
             for k, pattern in enumerate(patterns):
                 on_screen = projector.show(pattern)
                 frame = camera.capture(timeout=settings.capture_timeout_s, not_before=on_screen)
-                if k == len(patterns) - 2:  # the all-white frame gives the colours
+                if k == white_index:  # the all-white frame gives the colours
                     colour = frame.image
                 frames.append(_grey(frame.image))
             projector.blank()
@@ -180,12 +193,15 @@ def run_structured_scan(
     return ScanResult(cloud, done, settings.steps, stopped_by, seconds)
 
 
-def _process_step(frames: list[np.ndarray], colour: np.ndarray | None, spec: GrayCodeSpec,
+def _process_step(frames: list[np.ndarray], colour: np.ndarray | None,
+                  spec: GrayCodeSpec | PhaseGraySpec,
                   calibration: Calibration, angle: float, step: int, centre: np.ndarray,
                   settings: StructuredSettings) -> PointCloud:
     """Decode one step's frames and triangulate them into object-frame points."""
-    dec = decode_gray(frames, spec)
-    mask = dec.mask
+    dec = decode_phase(frames, spec) if isinstance(spec, PhaseGraySpec) else \
+        decode_gray(frames, spec)
+    # Wrong periods along the epipolar line pass the ray gate: the neighbours catch them.
+    mask = consistent_mask(dec.proj_x, dec.proj_y, dec.mask)
     if settings.stride > 1:
         keep = np.zeros_like(mask)
         keep[::settings.stride, ::settings.stride] = True
@@ -193,6 +209,8 @@ def _process_step(frames: list[np.ndarray], colour: np.ndarray | None, spec: Gra
     pix, pts_cam = points_from_maps(dec.proj_x, dec.proj_y, mask, calibration.camera,
                                     calibration.projector, max_gap_mm=settings.max_gap_mm,
                                     max_error_px=settings.max_error_px)
+    edge = depth_edges(pix, pts_cam, mask.shape)
+    pix, pts_cam = pix[~edge], pts_cam[~edge]
     obj = camera_to_object(pts_cam, calibration.table_to_camera, angle)
     radius = np.hypot(obj[:, 0], obj[:, 1])
     ok = ((obj[:, 2] >= settings.min_z_mm) & (obj[:, 2] <= settings.max_height_mm)
