@@ -340,7 +340,7 @@ def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int
                 raise InputError(f"--projector-size: the simulated projector is "
                                  f"{rig.projector.size[0]}x{rig.projector.size[1]}")
             spec = GrayCodeSpec(*rig.projector.size)
-            placer = rig.board_placer(board, views=args.views)
+            placer = rig.board_placer(board, views=args.views, for_projector=True)
             print(f"{rig.describe()}; board {board}, {args.views} poses", file=sys.stderr)
             bar = _progress_bar(args.views, disabled=args.no_progress, desc="calibrating",
                                 unit="pose")

@@ -77,7 +77,8 @@ class SimRig:
 
     def board_placer(self, spec: BoardSpec, *, views: int = 16,
                      board_at: tuple[float, float] | None = None,
-                     printed: BoardSpec | None = None) -> SimBoardPlacer:
+                     printed: BoardSpec | None = None,
+                     for_projector: bool = False) -> SimBoardPlacer:
         """The simulated person who moves a calibration board for ``triscan calibrate``.
 
         Parameters
@@ -92,8 +93,13 @@ class SimRig:
         printed : BoardSpec or None
             The board actually held, when it is not the one the user named (a
             wrong ``--board``).
+        for_projector : bool
+            Hold the board where the projector lights it whole (projector
+            calibration; the rig must have a projector).
         """
-        kw = {} if board_at is None else {"face_y_mm": board_at[0], "x_mm": board_at[1]}
+        kw: dict = {} if board_at is None else {"face_y_mm": board_at[0], "x_mm": board_at[1]}
+        if for_projector:
+            kw["projector"] = self.rig.projector_truth()
         return SimBoardPlacer(self.renderer, self.firmware, printed or spec,
                               table_to_camera=self.rig.table_to_camera, views=views, **kw)
 

@@ -185,6 +185,7 @@ def standing_pose(board: SimBoard, *, face_y_mm: float = -22.0, x_mm: float = 6.
 def hand_held_poses(
     camera: CameraModel, board: SimBoard, count: int = 16, *, seed: int = 0,
     partial: bool = True,
+    projector: tuple[CameraModel, RigidTransform] | None = None,
 ) -> list[RigidTransform]:
     """Board poses a careful person holds up to the camera for intrinsics.
 
@@ -203,6 +204,9 @@ def hand_held_poses(
     partial : bool
         For a ChArUco board, let the first four views hang over the image
         corners (a chessboard must always be seen whole).
+    projector : (CameraModel, RigidTransform) or None
+        The projector's model and camera-to-projector pose: the board must then
+        also be whole in the projector's image (projector calibration).
 
     Returns
     -------
@@ -229,7 +233,7 @@ def hand_held_poses(
         yaw = -sign * rng.uniform(15.0, 40.0) * (0.4 if k % 4 < 2 else 1.0)
         roll = rng.uniform(-20.0, 20.0)
         rot = rotation_z(roll) @ _rot_y(yaw) @ _rot_x(pitch)
-        if partial and k < len(corners):
+        if partial and projector is None and k < len(corners):
             # A ChArUco board may hang over the edge: put its centre near an image
             # corner, where distortion is strongest and whole boards never reach.
             spot = np.array([[corners[k][0] * w, corners[k][1] * h]])
@@ -248,7 +252,8 @@ def hand_held_poses(
                 cand = RigidTransform(rot, t)
                 px = camera.project(cand.apply(outline))
                 if (np.all(np.isfinite(px)) and px[:, 0].min() > 12 and px[:, 1].min() > 12
-                        and px[:, 0].max() < w - 12 and px[:, 1].max() < h - 12):
+                        and px[:, 0].max() < w - 12 and px[:, 1].max() < h - 12
+                        and _in_projector(projector, cand.apply(outline))):
                     pose = cand
                     break
             if pose is not None:
@@ -257,6 +262,18 @@ def hand_held_poses(
             raise ValueError(f"board {board.spec} cannot be shown whole to a {w}x{h} camera")
         poses.append(pose)
     return poses
+
+
+def _in_projector(projector: tuple[CameraModel, RigidTransform] | None,
+                  points_cam: np.ndarray) -> bool:
+    """Whether camera-frame points are all inside the projector's image (or no projector)."""
+    if projector is None:
+        return True
+    model, cam_to_proj = projector
+    px = model.project(cam_to_proj.apply(points_cam))
+    pw, ph = model.size
+    return bool(np.all(np.isfinite(px)) and px[:, 0].min() > 8 and px[:, 1].min() > 8
+                and px[:, 0].max() < pw - 8 and px[:, 1].max() < ph - 8)
 
 
 @dataclass
@@ -282,6 +299,9 @@ class SimBoardPlacer:
         Number of hand-held views offered.
     seed : int
         Jitter of the hand-held poses.
+    projector : (CameraModel, RigidTransform) or None
+        Hold the board where this projector lights it whole (projector model,
+        camera-to-projector pose).
     face_y_mm, x_mm, lean_deg : float
         Where the board stands on the table (see :func:`standing_pose`).
     """
@@ -295,6 +315,7 @@ class SimBoardPlacer:
         table_to_camera: RigidTransform,
         views: int = 16,
         seed: int = 0,
+        projector: tuple[CameraModel, RigidTransform] | None = None,
         face_y_mm: float = -22.0,
         x_mm: float = 6.0,
         lean_deg: float = 0.4,
@@ -304,7 +325,8 @@ class SimBoardPlacer:
         self.board = SimBoard(spec)
         self.table_to_camera = table_to_camera
         self.views = views
-        self._poses = hand_held_poses(renderer.rig.camera, self.board, views, seed=seed)
+        self._poses = hand_held_poses(renderer.rig.camera, self.board, views, seed=seed,
+                                      projector=projector)
         self._standing, self._origin_height = standing_pose(
             self.board, face_y_mm=face_y_mm, x_mm=x_mm, lean_deg=lean_deg)
         self._object = renderer.obj

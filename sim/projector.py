@@ -144,16 +144,24 @@ class SimProjector(Projector):
     spec : ProjectorSpec
         Optics and pose (the pattern size is ``spec.model.size``).
     latency_s : float
-        Fault knob: seconds from :meth:`show` until the pattern is on screen.
+        Fault knob: seconds from :meth:`show` until the pattern is really on
+        screen (the physical delay).  The host's own estimate,
+        ``Projector.latency_s``, starts at the same value unless
+        ``host_latency_s`` is given; :func:`scanner.projector_pygame.measure_latency`
+        finds the physical one whatever the host believes.
+    host_latency_s : float or None
+        What the host is told the latency is (None: ``latency_s``).
     name : str
         Name in messages.
     history_s : float
         Patterns replaced longer ago than this are forgotten.
     """
 
-    def __init__(self, spec: ProjectorSpec, *, latency_s: float = 0.0, name: str = "sim",
+    def __init__(self, spec: ProjectorSpec, *, latency_s: float = 0.0,
+                 host_latency_s: float | None = None, name: str = "sim",
                  history_s: float = 10.0) -> None:
-        super().__init__(name, spec.size, latency_s)
+        super().__init__(name, spec.size, latency_s if host_latency_s is None else host_latency_s)
+        self.physical_latency_s = float(latency_s)
         self.spec = spec
         self.history_s = float(history_s)
         self._lock = threading.Lock()
@@ -161,13 +169,13 @@ class SimProjector(Projector):
 
     def _show(self, image: np.ndarray) -> None:
         # Stamped before show() reads the clock, so its returned time is never earlier.
-        on = time.monotonic() + self.latency_s
+        on = time.monotonic() + self.physical_latency_s
         pattern = np.array(image, dtype=np.uint8, copy=True)  # the caller may reuse its buffer
         pattern.flags.writeable = False
         with self._lock:
             self._history.append((on, pattern))
             # Keep the pattern on screen at now - history_s and everything after it.
-            horizon = on - self.latency_s - self.history_s
+            horizon = on - self.physical_latency_s - self.history_s
             first = 0
             while first + 1 < len(self._history) and self._history[first + 1][0] <= horizon:
                 first += 1
