@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 import pytest
+
+from sim.rig import default_rig
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "procam-graycode"
 needs_real = pytest.mark.skipif(not REAL.is_dir(), reason=f"real captures not present at {REAL}")
@@ -59,3 +63,21 @@ def test_calibrate_projector_from_two_real_captures_needs_a_camera(tmp_path: Pat
     # Each capture's corners did get projector coordinates on the way.
     for name in ("capture_0", "capture_1"):
         assert f"{name}: " in proc.stderr and "63 of 63 corners" in proc.stderr
+
+
+def test_structured_scan_from_the_command_line(tmp_path: Path) -> None:
+    proc = triscan("scan", "--sim", "--mode", "structured", "--steps", "1", "--no-progress",
+                   "--out", "sl.ply", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "1024x768 projector" in proc.stderr
+    doc = json.loads((tmp_path / "sl.calibration.json").read_text())
+    assert doc["projector"]["image_size"] == [1024, 768]
+    cloud = o3d.io.read_point_cloud(str(tmp_path / "sl.ply"))
+    assert len(cloud.points) > 50000 and cloud.has_colors()
+
+
+def test_structured_scan_needs_a_projector_in_the_calibration(tmp_path: Path) -> None:
+    default_rig().calibration().save(tmp_path / "laser.json")
+    proc = triscan("scan", "--sim", "--mode", "structured", "--steps", "1", "--no-progress",
+                   "--calibration", "laser.json", "--out", "sl.ply", cwd=tmp_path)
+    assert_one_line_error(proc, "no projector", "calibrate projector")
