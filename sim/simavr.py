@@ -120,6 +120,7 @@ class SimavrBoard:
         self.enabled = False
         self.sim_us = 0.0
         self.last_step_us = -1e9
+        self.step_gap_us = 0.0  # time between the last two ticks with steps
         self.laser_events: list[tuple[float, int, bool]] = []  # (sim us, laser, level)
         self._ticks = 0
         # (wall time, steps, lasers) at each change, to answer state_at() for past times.
@@ -165,6 +166,7 @@ class SimavrBoard:
                 if kind == "STEPS":
                     self.steps += int(parts[2])
                     self.pulses += int(parts[3])
+                    self.step_gap_us = t - self.last_step_us
                     self.last_step_us = t
                 elif kind == "LASER":
                     i, level = int(parts[2]), parts[3] == "1"
@@ -201,7 +203,10 @@ class SimavrBoard:
             self._catch_up()
             with self._lock:
                 steps, lasers = self.steps, tuple(self.lasers)
-                moving = self.sim_us - self.last_step_us < 5000.0  # steps in the last tick
+                # Moving while steps keep coming at their pace: at slow speeds a step
+                # comes every 10 ms or more, so "a step in the last tick" is not enough.
+                window = max(5000.0, min(1.5 * self.step_gap_us, 60000.0))
+                moving = self.sim_us - self.last_step_us < window
                 enabled = self.enabled
         else:
             with self._lock:
