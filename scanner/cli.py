@@ -81,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     scan.add_argument("--mode", choices=("laser", "structured"), default="laser",
                       help="laser stripes, or projector patterns (Gray code; --sim simulates a "
                            "1024x768 projector beside the camera)")
+    scan.add_argument("--display", type=int, default=1, metavar="N",
+                      help="--mode structured on hardware: the display the projector is "
+                           "(default 1; 0 is the primary screen)")
     scan.add_argument("--steps", type=_positive_int,
                       help="table positions over a full turn (default: 200 laser, 12 "
                            "structured)")
@@ -221,6 +224,11 @@ def cmd_scan(args: argparse.Namespace) -> int:
         with Controller(args.port, timeout=args.timeout) as controller:
             info = controller.identify()
             log.info("firmware %s %s on %s", info.name, info.version, args.port)
+        if args.mode == "structured":
+            from scanner.projector_pygame import PygameProjector
+
+            with PygameProjector(display=args.display) as projector:
+                log.info("projector on %s, %dx%d", projector.name, *projector.size)
         raise InputError(
             "scanning real hardware needs a camera backend, which this version does not have "
             "yet; use --sim for the simulator"
