@@ -47,11 +47,11 @@ class PygameProjector(Projector):
 
     def __init__(self, display: int = 1, size: tuple[int, int] | None = None,
                  latency_s: float = 0.0) -> None:
+        os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # before the import prints it
         try:
             import pygame
         except ImportError:
             raise InputError("the projector needs pygame-ce: pip install pygame-ce") from None
-        os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
         pygame.display.init()
         sizes = pygame.display.get_desktop_sizes()
         if not 0 <= display < len(sizes):
