@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -17,9 +18,11 @@ REAL = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "pro
 needs_real = pytest.mark.skipif(not REAL.is_dir(), reason=f"real captures not present at {REAL}")
 
 
-def triscan(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+def triscan(*args: str, cwd: Path, timeout: float = 300,
+            env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "scanner", *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=timeout)
+                          capture_output=True, text=True, timeout=timeout,
+                          env=None if env is None else {**os.environ, **env})
 
 
 def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
@@ -81,3 +84,10 @@ def test_structured_scan_needs_a_projector_in_the_calibration(tmp_path: Path) ->
     proc = triscan("scan", "--sim", "--mode", "structured", "--steps", "1", "--no-progress",
                    "--calibration", "laser.json", "--out", "sl.ply", cwd=tmp_path)
     assert_one_line_error(proc, "no projector", "calibrate projector")
+
+
+def test_hardware_structured_scan_names_a_missing_display(tmp_path: Path) -> None:
+    proc = triscan("scan", "--port", "sim://", "--mode", "structured", "--display", "5",
+                   cwd=tmp_path, env={"SDL_VIDEODRIVER": "dummy"})
+    assert_one_line_error(proc, "--display 5")
+    assert proc.stdout == ""  # no library banner
