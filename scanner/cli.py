@@ -188,6 +188,11 @@ def build_parser() -> argparse.ArgumentParser:
                           "(default: maps.npz)")
     dec.set_defaults(func=cmd_decode)
 
+    devs = sub.add_parser("devices", help="list cameras, serial ports and displays")
+    devs.add_argument("--all", action="store_true",
+                      help="also list motherboard serial ports with nothing behind them")
+    devs.set_defaults(func=cmd_devices)
+
     fw = sub.add_parser("firmware", help="build or flash the board's firmware")
     fw_sub = fw.add_subparsers(dest="action", required=True, metavar="ACTION")
     build = fw_sub.add_parser("build", help="compile firmware/ (make -C firmware)")
@@ -303,6 +308,33 @@ def cmd_scan(args: argparse.Namespace) -> int:
         return 0
     finally:
         rig.close()
+
+
+def cmd_devices(args: argparse.Namespace) -> int:
+    """``triscan devices``: what is plugged in, honestly (an empty list says so)."""
+    from scanner.devices import list_cameras, list_displays, list_serial_ports
+
+    cameras = list_cameras()
+    print("cameras (V4L2):")
+    for c in cameras:
+        print(f"  {c.path}  {c.card}  [{c.driver}, {c.bus}]")
+    if not cameras:
+        print("  none found (no /dev/video* capture device; is the webcam plugged in?)")
+    ports = list_serial_ports(include_legacy=args.all)
+    print("serial ports:")
+    for p in ports:
+        kind = f"  <- {p.kind}" if p.kind else ""
+        usb = f" [USB {p.usb_id}]" if p.usb_id else ""
+        print(f"  {p.device}  {p.description}{usb}{kind}")
+    if not ports:
+        print("  none found (no USB serial board; --all lists motherboard ports)")
+    displays, why = list_displays()
+    print("displays (a projector is one):")
+    for d in displays:
+        print(f"  --display {d.index}  {d.width}x{d.height}")
+    if why:
+        print(f"  {'only ' if displays else ''}{why}")
+    return 0
 
 
 def cmd_decode(args: argparse.Namespace) -> int:
