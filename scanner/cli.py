@@ -193,6 +193,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="also list motherboard serial ports with nothing behind them")
     devs.set_defaults(func=cmd_devices)
 
+    doc = sub.add_parser("doctor", help="check the set-up: permissions, camera, board, firmware")
+    doc.set_defaults(func=cmd_doctor)
+
     fw = sub.add_parser("firmware", help="build or flash the board's firmware")
     fw_sub = fw.add_subparsers(dest="action", required=True, metavar="ACTION")
     build = fw_sub.add_parser("build", help="compile firmware/ (make -C firmware)")
@@ -335,6 +338,20 @@ def cmd_devices(args: argparse.Namespace) -> int:
     if why:
         print(f"  {'only ' if displays else ''}{why}")
     return 0
+
+
+def cmd_doctor(args: argparse.Namespace) -> int:
+    """``triscan doctor``: exit 0 when nothing needs fixing, 1 otherwise."""
+    from scanner.doctor import run_checks
+
+    findings = run_checks()
+    for f in findings:
+        print(f"{'ok ' if f.ok else 'FIX'}  {f.check}: {f.message}")
+        if f.fix:
+            print(f"     -> {f.fix}")
+    bad = sum(not f.ok for f in findings)
+    print(f"{bad} problem{'s' if bad != 1 else ''} found" if bad else "all checks passed")
+    return EXIT_ERROR if bad else 0
 
 
 def cmd_decode(args: argparse.Namespace) -> int:
