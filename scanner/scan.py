@@ -247,15 +247,8 @@ def run_scan(
         controller.lasers_off(quiet=True)
     if stopped_by:
         log.info("scan stopped: %s", stopped_by)
-    cloud = PointCloud.concatenate(parts) if parts else _empty_cloud()
+    cloud = PointCloud.concatenate(parts) if parts else PointCloud.empty()
     return ScanResult(cloud, done, settings.steps, stopped_by, seconds)
-
-
-def _empty_cloud() -> PointCloud:
-    return PointCloud(
-        points=np.zeros((0, 3)), colors=np.zeros((0, 3), np.uint8), normals=None,
-        viewpoints=np.zeros((0, 3)), laser=np.zeros(0, np.int8), step=np.zeros(0, np.int32),
-    )
 
 
 def laser_names(text: str, available: Sequence[str]) -> tuple[str, ...]:

@@ -189,7 +189,7 @@ def run_structured_scan(
         except DeviceError:
             log.warning("could not blank projector %s", projector.name)
         controller.lasers_off(quiet=True)
-    cloud = PointCloud.concatenate(parts) if parts else _empty()
+    cloud = PointCloud.concatenate(parts) if parts else PointCloud.empty()
     return ScanResult(cloud, done, settings.steps, stopped_by, seconds)
 
 
@@ -225,9 +225,3 @@ def _process_step(frames: list[np.ndarray], colour: np.ndarray | None,
     return PointCloud(points=obj, colors=colors, normals=None, viewpoints=view,
                       laser=np.full(len(obj), PROJECTOR_SOURCE, np.int8),
                       step=np.full(len(obj), step, np.int32))
-
-
-def _empty() -> PointCloud:
-    return PointCloud(points=np.zeros((0, 3)), colors=np.zeros((0, 3), np.uint8), normals=None,
-                      viewpoints=np.zeros((0, 3)), laser=np.zeros(0, np.int8),
-                      step=np.zeros(0, np.int32))

@@ -3,33 +3,18 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from cliutil import assert_one_line_error, triscan
 
 from sim.rig import default_rig
 
 # Small but complete: 640x480, 8 hand-held views, 9 table angles.
 SMALL = ["--sim", "--resolution", "640x480", "--views", "8", "--angles=-40:40:10",
          "--no-progress"]
-
-
-def triscan(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "scanner", *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=timeout)
-
-
-def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
-    assert proc.returncode != 0
-    assert "Traceback" not in proc.stderr
-    errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("triscan: error:")]
-    assert len(errors) == 1, proc.stderr
-    for needle in needles:
-        assert needle in errors[0], errors[0]
 
 
 def test_calibrate_save_images_rerun_from_them_and_scan(tmp_path: Path) -> None:

@@ -10,24 +10,9 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import pytest
+from cliutil import assert_one_line_error, triscan
 
 SMALL = ["--resolution", "320x240", "--steps", "4", "--no-progress"]
-
-
-def triscan(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "scanner", *args], cwd=cwd, capture_output=True, text=True,
-        timeout=timeout,
-    )
-
-
-def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
-    assert proc.returncode != 0
-    assert "Traceback" not in proc.stderr
-    errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("triscan: error:")]
-    assert len(errors) == 1, proc.stderr
-    for needle in needles:
-        assert needle in errors[0], errors[0]
 
 
 def test_sim_scan_writes_cloud_preview_and_calibration(tmp_path: Path) -> None:

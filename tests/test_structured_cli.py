@@ -3,35 +3,17 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 import pytest
+from cliutil import assert_one_line_error, triscan
 
 from sim.rig import default_rig
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "procam-graycode"
 needs_real = pytest.mark.skipif(not REAL.is_dir(), reason=f"real captures not present at {REAL}")
-
-
-def triscan(*args: str, cwd: Path, timeout: float = 300,
-            env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "scanner", *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=timeout,
-                          env=None if env is None else {**os.environ, **env})
-
-
-def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
-    assert proc.returncode != 0
-    assert "Traceback" not in proc.stderr
-    errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("triscan: error:")]
-    assert len(errors) == 1, proc.stderr
-    for needle in needles:
-        assert needle in errors[0], errors[0]
 
 
 @needs_real
