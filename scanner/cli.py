@@ -22,6 +22,15 @@ EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 
 
+def _output(out: Path, suffix: str | None = None, why: str = "") -> Path:
+    """Check an ``--out`` path before any work: its folder exists, its suffix is right."""
+    if suffix is not None and out.suffix.lower() != suffix:
+        raise InputError(f"--out {out}: {why}; use a {suffix} name")
+    if not out.parent.exists():
+        raise InputError(f"--out {out}: folder {out.parent} does not exist")
+    return out
+
+
 def _resolution(text: str) -> tuple[int, int]:
     try:
         w, h = (int(x) for x in text.lower().split("x"))
@@ -219,11 +228,7 @@ def cmd_scan(args: argparse.Namespace) -> int:
     from scanner.plugins import load_backend, register_serial_url_handlers
     from scanner.scan import ScanSettings, laser_names, run_scan
 
-    out: Path = args.out
-    if out.suffix.lower() != ".ply":
-        raise InputError(f"--out {out}: the point cloud is written as PLY; use a .ply name")
-    if not out.parent.exists():
-        raise InputError(f"--out {out}: folder {out.parent} does not exist")
+    out = _output(args.out, ".ply", "the point cloud is written as PLY")
     preview = args.preview or out.with_suffix(".png")
     register_serial_url_handlers()
     if not args.sim:
@@ -358,11 +363,7 @@ def cmd_decode(args: argparse.Namespace) -> int:
     """``triscan decode CAPTURE_DIR --projector-size WxH``."""
     from scanner.structured import decode_folder
 
-    out: Path = args.out
-    if out.suffix.lower() != ".npz":
-        raise InputError(f"--out {out}: the maps are written as .npz; use a .npz name")
-    if not out.parent.exists():
-        raise InputError(f"--out {out}: folder {out.parent} does not exist")
+    out = _output(args.out, ".npz", "the maps are written as .npz")
     t0 = time.perf_counter()
     result = decode_folder(args.folder, args.projector_size, centred=args.centred, out=out)
     print(f"{args.folder}: {result.summary()}; maps written to {out} and "
@@ -380,9 +381,7 @@ def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int
     from scanner.plugins import load_backend
     from scanner.structured import GrayCodeSpec
 
-    out: Path = args.out
-    if not out.parent.exists():
-        raise InputError(f"--out {out}: folder {out.parent} does not exist")
+    out = _output(args.out)
     board = BoardSpec.parse(args.board or "chessboard:9x6:15mm")
     base = Calibration.load(args.calibration) if args.calibration else None
     t0 = time.perf_counter()
@@ -469,9 +468,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from scanner.controller import Controller
     from scanner.plugins import load_backend, register_serial_url_handlers
 
-    out: Path = args.out
-    if not out.parent.exists():
-        raise InputError(f"--out {out}: folder {out.parent} does not exist")
+    out = _output(args.out)
     report_path = args.report or out.with_suffix(".png")
     board = BoardSpec.parse(args.board or "chessboard:9x6:15mm")
     lasers = parse_lasers(args.lasers or "left,right")
