@@ -71,7 +71,7 @@ class Projector(abc.ABC):
             raise ProjectorError(f"projector {self.name} is closed")
         w, h = self.size
         img = np.asarray(image)
-        if img.dtype != np.uint8 or img.shape[:2] != (h, w) or img.ndim not in (2, 3):
+        if img.dtype != np.uint8 or img.shape not in ((h, w), (h, w, 3)):
             raise ProjectorError(
                 f"projector {self.name} shows {w}x{h} uint8 patterns, got {img.shape} {img.dtype}")
         self._show(img)

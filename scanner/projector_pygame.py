@@ -47,6 +47,8 @@ class PygameProjector(Projector):
 
     def __init__(self, display: int = 1, size: tuple[int, int] | None = None,
                  latency_s: float = 0.0) -> None:
+        if not latency_s >= 0.0 or latency_s == float("inf"):  # before the display is taken
+            raise ValueError(f"projector latency must be >= 0 s, got {latency_s}")
         os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # before the import prints it
         try:
             import pygame

@@ -122,6 +122,7 @@ def create_rig(
     noise: bool = True,
     rig: Rig | None = None,
     latency_s: float = 0.0,
+    stamp_lag_s: float = 0.0,
     firmware: str = "virtual",
     light: float = 1.0,
     laser_turn_deg: float = 0.0,
@@ -145,6 +146,9 @@ def create_rig(
         A custom rig instead of :func:`sim.rig.default_rig`.
     latency_s : float
         Camera latency, seconds.
+    stamp_lag_s : float
+        Camera fault: frame times reported this much after the true exposure
+        (what ``triscan devices latency`` measures and the profile corrects).
     firmware : str
         ``"virtual"`` (the Python firmware, behind a serial object) or
         ``"simavr"`` (the real C firmware in simavr, behind a pty).
@@ -199,5 +203,6 @@ def create_rig(
     renderer = Renderer(rig, obj, seed=seed)
     sim_projector = (SimProjector(rig.projector, latency_s=projector_latency_s)
                      if projector and rig.projector is not None else None)
-    camera = SimCamera(renderer, board, latency_s=latency_s, projector=sim_projector)
+    camera = SimCamera(renderer, board, latency_s=latency_s, stamp_lag_s=stamp_lag_s,
+                       projector=sim_projector)
     return SimRig(port, camera, board, rig, obj, renderer, sim_projector)

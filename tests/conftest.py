@@ -22,6 +22,7 @@ tests fail.
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
 import time
 import warnings
@@ -45,16 +46,27 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--hardware", metavar="PORT", default=None,
                      help="also run the protocol contract tests on a real board at PORT "
                           "(e.g. /dev/ttyACM0); they switch lasers and turn the table")
+    parser.addoption("--hardware-camera", metavar="DEVICE", default=None,
+                     help="also run the camera contract and the real-camera tests (MJPG, "
+                          "exposure, white balance) on the V4L2 camera at DEVICE (/dev/video0)")
+    parser.addoption("--hardware-display", metavar="N", default=None, type=int,
+                     help="also run the projector contract on the real display N (SDL index); "
+                          "it flashes patterns there")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    if config.getoption("hardware"):
-        return
-    # Deselect rather than skip: without a board these tests do not exist for this run.
+    # Deselect rather than skip: without a board (or a V4L2 device) these tests do not
+    # exist for this run; the V4L2 ones run inside the vivid guest (tests/test_vivid.py).
+    board = bool(config.getoption("hardware"))
+    display = config.getoption("hardware_display") is not None
+    v4l2 = bool(config.getoption("hardware_camera") or os.environ.get("TRISCAN_V4L2_DEVICE"))
     keep, drop = [], []
     for item in items:
         callspec = getattr(item, "callspec", None)
-        if callspec is not None and callspec.params.get("board") == "hardware":
+        params = callspec.params if callspec is not None else {}
+        if (not board and params.get("board") == "hardware") \
+                or (not display and params.get("projector") == "hardware") \
+                or (not v4l2 and item.get_closest_marker("v4l2") is not None):
             drop.append(item)
         else:
             keep.append(item)
