@@ -14,7 +14,9 @@ fi
 # libgomp is its OpenMP runtime. The AVR toolchain builds the board's firmware; simavr runs
 # it for the tests and `triscan scan --sim --firmware simavr`; avrdude flashes a real board.
 need=(libusb-1.0-0 libegl1 libgl1 libgomp1 make gcc libc6-dev gcc-avr avr-libc avrdude
-      simavr libsimavr-dev libsimavrparts1 libelf-dev)
+      simavr libsimavr-dev libsimavrparts1 libelf-dev
+      # tests/vivid: a qemu guest with the vivid V4L2 camera (v4l-utils only for debugging)
+      qemu-system-x86 busybox-static kmod cpio xz-utils v4l-utils)
 "$PY" -c 'import ensurepip' 2>/dev/null || need+=(python3-venv)
 missing=()
 for p in "${need[@]}"; do

@@ -131,6 +131,39 @@ class V4L2Camera(Camera):
 
     # ------------------------------------------------------------------ set-up
 
+    @classmethod
+    def probe(cls, path: str | Path) -> tuple[dict[str, str], list[FormatInfo],
+                                               dict[str, Control]]:
+        """What a camera is and offers, without streaming or changing its format.
+
+        Returns
+        -------
+        info : dict
+            ``driver``, ``card``, ``bus`` and ``current`` (format and size now set).
+        formats : list of FormatInfo
+        controls : dict of str to Control
+
+        Raises
+        ------
+        CameraError
+            As the constructor does for a node that cannot be opened.
+        """
+        self = cls.__new__(cls)  # just enough of a camera to ask it questions
+        self.path = str(path)
+        self._dev = cls._open(self.path)
+        self._maps, self._streaming, self._exposure = [], False, False
+        try:
+            info = self._dev.info
+            caps = self._ioctl(lambda d: info.device_capabilities, what="identify itself")
+            if _raw.Capability.VIDEO_CAPTURE not in caps:
+                raise CameraError(f"camera {self.path} ({info.card}) does not capture video")
+            fmt = self._ioctl(_lp.get_format, _raw.BufType.VIDEO_CAPTURE, what="read its format")
+            about = {"driver": info.driver, "card": info.card, "bus": info.bus_info,
+                     "current": f"{_fourcc(int(fmt.pixel_format))} {fmt.width}x{fmt.height}"}
+            return about, self.formats(), self._controls()
+        finally:
+            self._release()
+
     @staticmethod
     def _open(path: str):  # -> linuxpy Device
         try:

@@ -90,9 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     scan.add_argument("--mode", choices=("laser", "structured"), default="laser",
                       help="laser stripes, or projector patterns (Gray code; --sim simulates a "
                            "1024x768 projector beside the camera)")
-    scan.add_argument("--display", type=int, default=1, metavar="N",
+    scan.add_argument("--display", type=int, metavar="N",
                       help="--mode structured on hardware: the display the projector is "
-                           "(default 1; 0 is the primary screen)")
+                           "(default: the profile's, else 1; 0 is the primary screen)")
     scan.add_argument("--steps", type=_positive_int,
                       help="table positions over a full turn (default: 200 laser, 12 "
                            "structured)")
@@ -107,7 +107,13 @@ def build_parser() -> argparse.ArgumentParser:
     scan.add_argument("--preview", type=Path, metavar="FILE.png",
                       help="preview picture (default: --out with .png)")
     scan.add_argument("--port", metavar="PORT",
-                      help="serial port or URL of the scanner board (e.g. /dev/ttyACM0, sim://)")
+                      help="serial port or URL of the scanner board (default: the device "
+                           "profile's; e.g. /dev/ttyACM0)")
+    scan.add_argument("--video", metavar="DEVICE",
+                      help="camera node (default: the device profile's; e.g. /dev/video0)")
+    scan.add_argument("--profile", type=Path, metavar="FILE",
+                      help="device profile (default ~/.config/triscan/devices.json; "
+                           "`triscan devices set` writes it)")
     scan.add_argument("--resolution", type=_resolution, default=(1280, 960), metavar="WxH",
                       help="simulator camera resolution (default: 1280x960)")
     scan.add_argument("--no-noise", action="store_true", help="simulator: noise-free camera")
@@ -116,7 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
                            "running in simavr (needs ./install.sh's AVR tools)")
     scan.add_argument("--sim-faults", default="", metavar="K=V,...",
                       help="simulator fault injection: drop=P (lost replies), garbage=P "
-                           "(corrupt bytes), stall_after=N (board hangs), latency=S (camera)")
+                           "(corrupt bytes), stall_after=N (board hangs), latency=S (camera), "
+                           "stamp_lag=S (camera stamps frames S late)")
     scan.add_argument("--timeout", type=float, default=2.0,
                       help="seconds to wait for each reply from the board (default: 2)")
     scan.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -164,7 +171,12 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--lasers", metavar="NAME[:OUTPUT],...",
                      help="lasers to calibrate and their firmware outputs "
                           "(default: left,right = outputs 0 and 1)")
-    cal.add_argument("--port", metavar="PORT", help="serial port of the scanner board")
+    cal.add_argument("--port", metavar="PORT",
+                     help="serial port of the scanner board (default: the device profile's)")
+    cal.add_argument("--video", metavar="DEVICE",
+                     help="camera node (default: the device profile's)")
+    cal.add_argument("--profile", type=Path, metavar="FILE",
+                     help="device profile (default ~/.config/triscan/devices.json)")
     cal.add_argument("--timeout", type=float, default=2.0,
                      help="seconds to wait for each reply from the board (default: 2)")
     cal.add_argument("--seed", type=int, default=0, help="simulator random seed")
@@ -197,10 +209,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "(default: maps.npz)")
     dec.set_defaults(func=cmd_decode)
 
-    devs = sub.add_parser("devices", help="list cameras, serial ports and displays")
-    devs.add_argument("--all", action="store_true",
-                      help="also list motherboard serial ports with nothing behind them")
-    devs.set_defaults(func=cmd_devices)
+    from scanner.cli_devices import add_parser as add_devices
+
+    add_devices(sub, _resolution)
 
     doc = sub.add_parser("doctor", help="check the set-up: permissions, camera, board, firmware")
     doc.set_defaults(func=cmd_doctor)
@@ -220,35 +231,35 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_scan(args: argparse.Namespace) -> int:
-    """``triscan scan``."""
+    """``triscan scan``: the simulator (``--sim``) or the devices of the profile."""
     # Heavy imports here, so that --help and argument errors are instant.
     from calibration.file import Calibration
-    from scanner.cloud import estimate_normals, render_preview, write_ply
     from scanner.controller import Controller
     from scanner.plugins import load_backend, register_serial_url_handlers
-    from scanner.scan import ScanSettings, laser_names, run_scan
 
     out = _output(args.out, ".ply", "the point cloud is written as PLY")
     preview = args.preview or out.with_suffix(".png")
     register_serial_url_handlers()
-    if not args.sim:
-        if not args.port:
-            raise InputError("give --port PORT for a real scanner, or --sim for the simulator")
-        with Controller(args.port, timeout=args.timeout) as controller:
-            info = controller.identify()
-            log.info("firmware %s %s on %s", info.name, info.version, args.port)
-        if args.mode == "structured":
-            from scanner.projector_pygame import PygameProjector
-
-            with PygameProjector(display=args.display) as projector:
-                log.info("projector on %s, %dx%d", projector.name, *projector.size)
-        raise InputError(
-            "scanning real hardware needs a camera backend, which this version does not have "
-            "yet; use --sim for the simulator"
-        )
-    if args.port:
-        raise InputError("--port cannot be combined with --sim (the simulator has its own board)")
     structured = args.mode == "structured"
+    if not args.sim:
+        from scanner.hardware import open_hardware, print_notes
+
+        if args.calibration is None:
+            raise InputError("--calibration FILE is needed for a real scanner (make one with "
+                             "`triscan calibrate`)")
+        calibration = Calibration.load(args.calibration)
+        with open_hardware(args.profile, port=args.port, video=args.video,
+                           display=args.display, projector=structured,
+                           timeout_s=args.timeout) as hw:
+            print_notes(hw)
+            cp = hw.profile.camera
+            controls = (cp.controls, cp.texture_controls) if cp and cp.path == hw.camera.name \
+                else ({}, {})
+            return _scan_and_write(args, hw.controller, hw.camera, hw.projector, calibration,
+                                   out, preview, controls)
+    if args.port or args.video:
+        raise InputError("--port and --video cannot be combined with --sim (the simulator has "
+                         "its own board and camera)")
     rig = load_backend("sim")(
         object=args.object, seed=args.seed, width=args.resolution[0],
         height=args.resolution[1], noise=not args.no_noise, firmware=args.firmware,
@@ -256,6 +267,12 @@ def cmd_scan(args: argparse.Namespace) -> int:
     )
     try:
         print(rig.describe(), file=sys.stderr)
+        if args.profile is not None:
+            from scanner.profile import DeviceProfile
+
+            cp = DeviceProfile.load(args.profile).camera
+            if cp is not None and cp.path == "sim" and cp.latency_s is not None:
+                rig.camera.timestamp_lag_s = cp.latency_s  # measured by devices latency --sim
         cal_path: Path = args.calibration or out.with_suffix(".calibration.json")
         if args.calibration is None:
             truth = rig.ground_truth
@@ -270,78 +287,61 @@ def cmd_scan(args: argparse.Namespace) -> int:
             truth.save(cal_path)
             print(f"simulator's exact calibration written to {cal_path}", file=sys.stderr)
         calibration = Calibration.load(cal_path)
-        if structured:
-            from scanner.scan_structured import StructuredSettings, run_structured_scan
-
-            sl_settings = StructuredSettings(steps=args.steps or 12)
-            total = sl_settings.steps
-
-            def scan(controller, progress):
-                return run_structured_scan(controller, rig.camera, rig.projector, calibration,
-                                           sl_settings, progress=progress)
-        else:
-            settings = ScanSettings(
-                steps=args.steps or 200,
-                lasers=laser_names(args.lasers, [las.name for las in calibration.lasers]),
-            )
-            total = settings.steps
-
-            def scan(controller, progress):
-                return run_scan(controller, rig.camera, calibration, settings,
-                                progress=progress)
         with Controller(rig.port, timeout=args.timeout) as controller:
             info = controller.identify()
             log.info("firmware %s %s, protocol %s", info.name, info.version, info.protocol)
-            bar = _progress_bar(total, disabled=args.no_progress)
-            t0 = time.perf_counter()
-            try:
-                result = scan(controller, lambda done, n: bar.update(1))
-            finally:
-                bar.close()
-            elapsed = time.perf_counter() - t0
-        cloud = estimate_normals(result.cloud)
-        target = out if result.complete else out.with_suffix(".partial.ply")
-        write_ply(cloud, target)
-        render_preview(cloud, preview)
-        render_s = rig.camera.render_seconds
-        print(
-            f"{len(cloud)} points from {result.steps_done} of {result.steps_total} steps written "
-            f"to {target}; preview {preview}; {elapsed:.1f} s "
-            f"(rendering {render_s:.1f} s, triscan {elapsed - render_s:.1f} s)",
-            file=sys.stderr,
-        )
-        if result.stopped_by:
-            print(f"triscan: error: scan stopped: {result.stopped_by}", file=sys.stderr)
-            return EXIT_INTERRUPTED if "interrupted" in result.stopped_by else EXIT_ERROR
-        return 0
+            return _scan_and_write(args, controller, rig.camera, rig.projector, calibration,
+                                   out, preview, ({}, {}))
     finally:
         rig.close()
 
 
-def cmd_devices(args: argparse.Namespace) -> int:
-    """``triscan devices``: what is plugged in, honestly (an empty list says so)."""
-    from scanner.devices import list_cameras, list_displays, list_serial_ports
+def _scan_and_write(args: argparse.Namespace, controller, camera, projector, calibration,
+                    out: Path, preview: Path, controls: tuple[dict, dict]) -> int:
+    """Run the laser or structured scan and write the cloud (partial if it stopped)."""
+    from scanner.cloud import estimate_normals, render_preview, write_ply
+    from scanner.scan import ScanSettings, laser_names, run_scan
 
-    cameras = list_cameras()
-    print("cameras (V4L2):")
-    for c in cameras:
-        print(f"  {c.path}  {c.card}  [{c.driver}, {c.bus}]")
-    if not cameras:
-        print("  none found (no /dev/video* capture device; is the webcam plugged in?)")
-    ports = list_serial_ports(include_legacy=args.all)
-    print("serial ports:")
-    for p in ports:
-        kind = f"  <- {p.kind}" if p.kind else ""
-        usb = f" [USB {p.usb_id}]" if p.usb_id else ""
-        print(f"  {p.device}  {p.description}{usb}{kind}")
-    if not ports:
-        print("  none found (no USB serial board; --all lists motherboard ports)")
-    displays, why = list_displays()
-    print("displays (a projector is one):")
-    for d in displays:
-        print(f"  --display {d.index}  {d.width}x{d.height}")
-    if why:
-        print(f"  {'only ' if displays else ''}{why}")
+    if args.mode == "structured":
+        from scanner.scan_structured import StructuredSettings, run_structured_scan
+
+        sl_settings = StructuredSettings(steps=args.steps or 12)
+        total = sl_settings.steps
+
+        def scan(progress):
+            return run_structured_scan(controller, camera, projector, calibration,
+                                       sl_settings, progress=progress)
+    else:
+        settings = ScanSettings(
+            steps=args.steps or 200,
+            lasers=laser_names(args.lasers, [las.name for las in calibration.lasers]),
+            laser_controls=dict(controls[0]), texture_controls=dict(controls[1]),
+        )
+        total = settings.steps
+
+        def scan(progress):
+            return run_scan(controller, camera, calibration, settings, progress=progress)
+
+    bar = _progress_bar(total, disabled=args.no_progress)
+    t0 = time.perf_counter()
+    try:
+        result = scan(lambda done, n: bar.update(1))
+    finally:
+        bar.close()
+    elapsed = time.perf_counter() - t0
+    cloud = estimate_normals(result.cloud)
+    target = out if result.complete else out.with_suffix(".partial.ply")
+    write_ply(cloud, target)
+    render_preview(cloud, preview)
+    render_s = getattr(camera, "render_seconds", None)
+    timing = f"{elapsed:.1f} s" + ("" if render_s is None else
+                                   f" (rendering {render_s:.1f} s, triscan "
+                                   f"{elapsed - render_s:.1f} s)")
+    print(f"{len(cloud)} points from {result.steps_done} of {result.steps_total} steps written "
+          f"to {target}; preview {preview}; {timing}", file=sys.stderr)
+    if result.stopped_by:
+        print(f"triscan: error: scan stopped: {result.stopped_by}", file=sys.stderr)
+        return EXIT_INTERRUPTED if "interrupted" in result.stopped_by else EXIT_ERROR
     return 0
 
 
@@ -457,16 +457,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from calibration.file import Calibration
     from calibration.report import write_report
     from calibration.routine import (
-        CalibrationSettings,
-        ImageStore,
-        capture,
-        default_angles,
         observe_folder,
         parse_lasers,
         solve,
     )
-    from scanner.controller import Controller
-    from scanner.plugins import load_backend, register_serial_url_handlers
+    from scanner.plugins import register_serial_url_handlers
 
     out = _output(args.out)
     report_path = args.report or out.with_suffix(".png")
@@ -495,48 +490,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     else:
         register_serial_url_handlers()
         if not args.sim:
-            if not args.port:
-                raise InputError("give --port PORT for a real scanner, --sim for the simulator, "
-                                 "or --from DIR for saved images")
             if args.origin_height is None:
                 raise InputError("--origin-height MM is needed: measure the height of the "
                                  "board's lowest corner row above the table")
-            with Controller(args.port, timeout=args.timeout) as controller:
-                controller.identify()
-            raise InputError("calibrating real hardware needs a camera backend, which this "
-                             "version does not have yet; use --sim or --from DIR")
-        if args.port:
-            raise InputError("--port cannot be combined with --sim (the simulator has its "
-                             "own board)")
-        rig = load_backend("sim")(seed=args.seed, width=args.resolution[0],
-                                  height=args.resolution[1], noise=not args.no_noise,
-                                  firmware=args.firmware, light=args.sim_light,
-                                  laser_turn_deg=args.sim_laser_turn)
-        try:
-            printed = BoardSpec.parse(args.sim_board) if args.sim_board else None
-            placer = rig.board_placer(board, views=args.views, board_at=args.sim_board_at,
-                                      printed=printed)
-            height = (args.origin_height if args.origin_height is not None
-                      else placer.origin_height_mm)
-            settings = CalibrationSettings(board, height, lasers,
-                                           angles_deg=args.angles or default_angles(),
-                                           views=args.views)
-            print(f"{rig.describe()}; board {board} (lowest corner row {height:.2f} mm above "
-                  "the table)", file=sys.stderr)
-            store = (ImageStore(args.save_images, settings, rig.camera.size)
-                     if args.save_images else None)
-            total = (0 if camera else settings.views) + len(settings.angles_deg)
-            bar = _progress_bar(total, disabled=args.no_progress, desc="calibrating",
-                                unit="frame")
-            with Controller(rig.port, timeout=args.timeout) as controller:
-                try:
-                    obs = capture(controller, rig.camera, placer, settings,
-                                  intrinsics=camera is None, store=store,
-                                  progress=lambda phase, done, n: bar.update(1))
-                finally:
-                    bar.close()
-        finally:
-            rig.close()
+            obs, settings = _calibrate_hardware(args, board, lasers, camera)
+        elif args.port or args.video:
+            raise InputError("--port and --video cannot be combined with --sim (the simulator "
+                             "has its own board and camera)")
+        else:
+            obs, settings = _calibrate_sim(args, board, lasers, camera)
     if not obs.table:
         return _camera_only(obs, settings, args, out, report_path, t0)
     outcome = solve(obs, settings, camera=camera)
@@ -562,6 +524,71 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
           + (f"; OpenCV intrinsics {args.opencv}" if args.opencv else "")
           + f"; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     return 0
+
+
+def _calibrate_sim(args: argparse.Namespace, board, lasers, camera):
+    """Capture the calibration views on the simulator (unattended)."""
+    from calibration.board import BoardSpec
+    from calibration.routine import CalibrationSettings, ImageStore, capture, default_angles
+    from scanner.controller import Controller
+    from scanner.plugins import load_backend
+
+    rig = load_backend("sim")(seed=args.seed, width=args.resolution[0],
+                              height=args.resolution[1], noise=not args.no_noise,
+                              firmware=args.firmware, light=args.sim_light,
+                              laser_turn_deg=args.sim_laser_turn)
+    try:
+        printed = BoardSpec.parse(args.sim_board) if args.sim_board else None
+        placer = rig.board_placer(board, views=args.views, board_at=args.sim_board_at,
+                                  printed=printed)
+        height = (args.origin_height if args.origin_height is not None
+                  else placer.origin_height_mm)
+        settings = CalibrationSettings(board, height, lasers,
+                                       angles_deg=args.angles or default_angles(),
+                                       views=args.views)
+        print(f"{rig.describe()}; board {board} (lowest corner row {height:.2f} mm above "
+              "the table)", file=sys.stderr)
+        store = (ImageStore(args.save_images, settings, rig.camera.size)
+                 if args.save_images else None)
+        total = (0 if camera else settings.views) + len(settings.angles_deg)
+        bar = _progress_bar(total, disabled=args.no_progress, desc="calibrating",
+                            unit="frame")
+        with Controller(rig.port, timeout=args.timeout) as controller:
+            try:
+                obs = capture(controller, rig.camera, placer, settings,
+                              intrinsics=camera is None, store=store,
+                              progress=lambda phase, done, n: bar.update(1))
+            finally:
+                bar.close()
+    finally:
+        rig.close()
+    return obs, settings
+
+
+def _calibrate_hardware(args: argparse.Namespace, board, lasers, camera):
+    """Capture the calibration views on the real scanner, prompting for each placement."""
+    from calibration.routine import (
+        CalibrationSettings,
+        ImageStore,
+        PromptPlacer,
+        capture,
+        default_angles,
+    )
+    from scanner.hardware import open_hardware, print_notes
+
+    settings = CalibrationSettings(board, args.origin_height, lasers,
+                                   angles_deg=args.angles or default_angles(), views=args.views)
+    placer = PromptPlacer(args.origin_height)
+    with open_hardware(args.profile, port=args.port, video=args.video,
+                       timeout_s=args.timeout) as hw:
+        print_notes(hw)
+        print(f"board on {hw.controller.port}, camera {hw.camera.name} "
+              f"{hw.camera.size[0]}x{hw.camera.size[1]}; board {board}", file=sys.stderr)
+        store = (ImageStore(args.save_images, settings, hw.camera.size)
+                 if args.save_images else None)
+        obs = capture(hw.controller, hw.camera, placer, settings, intrinsics=camera is None,
+                      store=store)
+    return obs, settings
 
 
 def _camera_only(obs, settings, args: argparse.Namespace, out: Path, report_path: Path,
@@ -637,7 +664,8 @@ def cmd_firmware_flash(args: argparse.Namespace) -> int:
 
 
 _FAULTS = {"drop": ("drop_reply", float), "garbage": ("garbage", float),
-           "stall_after": ("stall_after", int), "latency": ("latency_s", float)}
+           "stall_after": ("stall_after", int), "latency": ("latency_s", float),
+           "stamp_lag": ("stamp_lag_s", float)}
 
 
 def _sim_faults(text: str) -> dict[str, float | int]:

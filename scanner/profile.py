@@ -55,7 +55,7 @@ class CameraProfile:
     card : str
         The kernel's name for it, to notice a different camera on the same node.
     pixel_format : str
-        ``MJPG`` or ``YUYV`` (FourCC).
+        ``MJPG``, ``YUYV`` or another FourCC, or ``auto`` (MJPG where offered).
     size : (int, int)
         Frame ``(width, height)``, pixels.
     buffers : int
@@ -65,7 +65,8 @@ class CameraProfile:
     texture_controls : dict
         Overrides for the texture (colour) frame.
     latency_s : float or None
-        Measured by ``triscan devices latency``; None until measured.
+        How much the camera's frame times lag the true exposure start, seconds,
+        measured by ``triscan devices latency``; None until measured.
     """
 
     path: str
@@ -199,8 +200,8 @@ class DeviceProfile:
                         fail(f"camera.{key}.{name}", "must be an integer")
                 controls[key] = dict(ctl)
             buffers = get(c, "buffers", int, "camera.", 2)
-            if not 1 <= buffers <= 32:
-                fail("camera.buffers", "must be 1 to 32")
+            if not 2 <= buffers <= 32:
+                fail("camera.buffers", "must be 2 to 32")
             camera = CameraProfile(get(c, "path", str, "camera."), get(c, "card", str,
                                                                           "camera.", ""),
                                    fmt, (size[0], size[1]), buffers, controls["controls"],

@@ -55,6 +55,13 @@ class ScanSettings:
         Points higher than this above the table are dropped.
     capture_timeout_s : float
         Deadline for each frame.
+    laser_controls : dict
+        Camera controls (name -> value) for the laser-on and laser-off frames
+        (short exposure: a thin, unsaturated stripe).
+    texture_controls : dict
+        Camera controls for the colour frame (longer exposure); when given, each
+        step captures a separate colour frame with them, else the laser-off
+        frame gives the colour.
     """
 
     steps: int = 200
@@ -65,6 +72,8 @@ class ScanSettings:
     max_radius_mm: float = 100.0
     max_height_mm: float = 300.0
     capture_timeout_s: float = 5.0
+    laser_controls: dict[str, int | bool | str] = field(default_factory=dict)
+    texture_controls: dict[str, int | bool | str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.steps < 1:
@@ -110,6 +119,7 @@ def process_laser_frame(
     laser: LaserCalibration,
     angle_deg: float,
     settings: ScanSettings,
+    colour: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Turn one laser-on / laser-off frame pair into object-frame points.
 
@@ -125,13 +135,15 @@ def process_laser_frame(
         Table angle of the frames, degrees.
     settings : ScanSettings
         Extraction parameters and the working volume.
+    colour : (H, W, 3) uint8 array or None
+        BGR colour frame (texture settings) at the same angle; None: ``off``.
 
     Returns
     -------
     points : (N, 3) float64 array
         Object-frame points, millimetres.
     colors : (N, 3) uint8 array
-        RGB colour of each point from the laser-off frame.
+        RGB colour of each point from the colour (else laser-off) frame.
     """
     line = extract_line(on, off, settings.line)
     if len(line) == 0:
@@ -146,7 +158,7 @@ def process_laser_frame(
         & (obj[:, 2] <= settings.max_height_mm)
         & (radius <= settings.max_radius_mm)
     )
-    bgr = sample_bilinear(off, pixels[keep])
+    bgr = sample_bilinear(off if colour is None else colour, pixels[keep])
     colors = np.clip(np.rint(bgr[:, ::-1]), 0, 255).astype(np.uint8)
     return obj[keep], colors
 
@@ -202,12 +214,24 @@ def run_scan(
     done = 0
     stopped_by: str | None = None
     centre = calibration.camera_center_table
+    texture = dict(settings.texture_controls)
     try:
         controller.lasers_off()
+        if settings.laser_controls:
+            camera.set_controls(settings.laser_controls)
+        laser_values = {k: c.value for k, c in camera.controls().items()} if texture else {}
         for step in range(settings.steps):
             t0 = time.perf_counter()
             angle = controller.move_to(settings.start_deg + step * 360.0 / settings.steps)
             t1 = time.perf_counter()
+            colour = None
+            if texture:
+                # set_controls makes frames exposed before the change stale, like a move does.
+                changed = camera.set_controls(texture)  # with any automatic mode it switched
+                colour = camera.capture(timeout=settings.capture_timeout_s,
+                                        not_before=time.monotonic()).image
+                camera.set_controls({k: laser_values[k] for k in changed
+                                     if laser_values.get(k) is not None})
             # Frames exposed before the table stopped may show it moving: never use them.
             off = camera.capture(timeout=settings.capture_timeout_s, not_before=time.monotonic())
             frames = []
@@ -224,7 +248,7 @@ def run_scan(
                 frame_hook(step, angle, off, list(zip(lasers, frames, strict=True)))
             for las, on in zip(lasers, frames, strict=True):
                 pts, cols = process_laser_frame(on.image, off.image, calibration, las, angle,
-                                                settings)
+                                                settings, colour)
                 # The camera centre as seen from the object at this angle orients normals later.
                 view = np.tile(rotation_z(-angle) @ centre, (len(pts), 1))
                 parts.append(PointCloud(

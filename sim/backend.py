@@ -147,8 +147,9 @@ def create_rig(
     latency_s : float
         Camera latency, seconds.
     stamp_lag_s : float
-        Camera fault: frame times reported this much after the true exposure
-        (what ``triscan devices latency`` measures and the profile corrects).
+        Camera fault: a driver that stamps frames on arrival, this many seconds
+        after their exposure (what ``triscan devices latency`` measures and the
+        device profile corrects); on top of ``latency_s``.
     firmware : str
         ``"virtual"`` (the Python firmware, behind a serial object) or
         ``"simavr"`` (the real C firmware in simavr, behind a pty).
@@ -203,6 +204,7 @@ def create_rig(
     renderer = Renderer(rig, obj, seed=seed)
     sim_projector = (SimProjector(rig.projector, latency_s=projector_latency_s)
                      if projector and rig.projector is not None else None)
-    camera = SimCamera(renderer, board, latency_s=latency_s, stamp_lag_s=stamp_lag_s,
+    camera = SimCamera(renderer, board, latency_s=latency_s + stamp_lag_s,
+                       stamp_lag_s=stamp_lag_s,
                        projector=sim_projector)
     return SimRig(port, camera, board, rig, obj, renderer, sim_projector)

@@ -109,7 +109,8 @@ class SimCamera(Camera):
             wait = not_before - offset - now
             if wait > timeout:
                 time.sleep(timeout)
-                raise CameraError(f"camera {self.name} delivered no fresh frame within {timeout:.1f} s")
+                raise CameraError(f"camera {self.name} delivered no fresh frame within "
+                                  f"{timeout:.1f} s")
             time.sleep(wait)
             now = time.monotonic()
         exposed = now - self.latency_s

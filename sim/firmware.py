@@ -19,6 +19,7 @@ may be changed at any time: `drop_reply`, `garbage`, `stall_after` and
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import random
@@ -382,6 +383,10 @@ class VirtualFirmware:
             steps, _ = self._profile.at(t)
             count = int(self._settings["lasers"])
             lasers = tuple(self._laser_on[:count])
+            for changed, previous in reversed(self._laser_log):
+                if t >= changed:
+                    break
+                lasers = previous[:count]  # a frame exposed before a switch shows the old state
             deadline = self._watchdog_deadline()
             if deadline is not None and t >= deadline:
                 lasers = (False,) * count
@@ -437,6 +442,9 @@ class VirtualFirmware:
             now = self._clock()
             self._settings = dict(self._eeprom)
             self._laser_on = [False] * MAX_LASERS
+            # (time of a laser switch, outputs before it): what state_at(t) shows for past t
+            self._laser_log: collections.deque[tuple[float, tuple[bool, ...]]] = \
+                collections.deque(maxlen=64)
             self._motor = True
             self._profile = _Profile.rest(now, 0)
             self._last_n = 0
@@ -622,7 +630,11 @@ class VirtualFirmware:
         if n is not None:
             self._last_n = n
             self._last_reply = None  # pending: a resend arriving during WAIT is discarded
+        before = tuple(self._laser_on)
         reply = self._execute(frame, now)
+        if tuple(self._laser_on) != before:
+            with self._lock:  # the outputs switched while the command ran, before its reply
+                self._laser_log.append((self._clock(), before))
         if self._restart_pending:
             self._restart_pending = False
             self._reply(reply)

@@ -10,10 +10,14 @@ from pathlib import Path
 
 def triscan(*args: str, cwd: Path, timeout: float = 300,
             env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
-    """``python -m scanner ARGS`` in ``cwd``; stdout and stderr captured as text."""
+    """``python -m scanner ARGS`` in ``cwd``; stdout and stderr captured as text.
+
+    The device profile's folder is ``cwd`` (``XDG_CONFIG_HOME``), so a developer's
+    own ``~/.config/triscan/devices.json`` never changes a test.
+    """
+    full = {**os.environ, "XDG_CONFIG_HOME": str(cwd / ".config"), **(env or {})}
     return subprocess.run([sys.executable, "-m", "scanner", *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=timeout,
-                          env=None if env is None else {**os.environ, **env})
+                          capture_output=True, text=True, timeout=timeout, env=full)
 
 
 def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:

@@ -106,9 +106,14 @@ def test_calibrate_from_a_folder_without_manifest(tmp_path: Path) -> None:
     assert_one_line_error(proc, "--from empty", "manifest.json")
 
 
-def test_calibrate_hardware_needs_a_port(tmp_path: Path) -> None:
+def test_calibrate_hardware_needs_a_board_and_a_camera(tmp_path: Path) -> None:
     proc = triscan("calibrate", cwd=tmp_path)
-    assert_one_line_error(proc, "--port")
+    assert_one_line_error(proc, "--origin-height MM is needed")
+    proc = triscan("calibrate", "--origin-height", "20", cwd=tmp_path)
+    assert_one_line_error(proc, "no scanner board named", "--port")
+    proc = triscan("calibrate", "--origin-height", "20", "--port", "sim://", "--video",
+                   "/dev/video97", cwd=tmp_path)
+    assert_one_line_error(proc, "camera /dev/video97: no such device")
 
 
 @pytest.mark.parametrize(("edit", "needle"), [

@@ -58,9 +58,37 @@ def test_calibration_for_another_camera(tmp_path: Path) -> None:
     assert_one_line_error(proc, "320x240", "640x480")
 
 
+def _calibration(tmp_path: Path) -> str:
+    from sim.backend import create_rig
+
+    rig = create_rig(width=320, height=240)
+    try:
+        rig.ground_truth.save(tmp_path / "cal.json")
+    finally:
+        rig.close()
+    return "cal.json"
+
+
 def test_port_that_does_not_exist(tmp_path: Path) -> None:
-    proc = triscan("scan", "--port", "/dev/ttyDOESNOTEXIST", cwd=tmp_path)
+    cal = _calibration(tmp_path)
+    proc = triscan("scan", "--port", "/dev/ttyDOESNOTEXIST", "--calibration", cal, cwd=tmp_path)
     assert_one_line_error(proc, "/dev/ttyDOESNOTEXIST")
+
+
+def test_real_scan_needs_a_calibration_board_and_camera(tmp_path: Path) -> None:
+    proc = triscan("scan", "--port", "/dev/ttyACM0", cwd=tmp_path)
+    assert_one_line_error(proc, "--calibration FILE is needed")
+    cal = _calibration(tmp_path)
+    proc = triscan("scan", "--calibration", cal, cwd=tmp_path)
+    assert_one_line_error(proc, "no scanner board named", "--port", "devices set")
+    # The board answers (the virtual firmware behind its URL); the camera is named nowhere.
+    proc = triscan("scan", "--calibration", cal, "--port", "sim://", cwd=tmp_path)
+    assert_one_line_error(proc, "no camera named", "--video")
+    proc = triscan("scan", "--calibration", cal, "--port", "sim://", "--video", "/dev/video97",
+                   cwd=tmp_path)
+    assert_one_line_error(proc, "camera /dev/video97: no such device")
+    proc = triscan("scan", "--sim", "--video", "/dev/video0", cwd=tmp_path)
+    assert_one_line_error(proc, "cannot be combined with --sim")
 
 
 def test_reply_that_never_comes_keeps_the_points(tmp_path: Path) -> None:

@@ -69,7 +69,10 @@ def test_structured_scan_needs_a_projector_in_the_calibration(tmp_path: Path) ->
 
 
 def test_hardware_structured_scan_names_a_missing_display(tmp_path: Path) -> None:
+    from sim.rig import default_rig
+
+    default_rig(width=320, height=240).calibration().save(tmp_path / "cal.json")
     proc = triscan("scan", "--port", "sim://", "--mode", "structured", "--display", "5",
-                   cwd=tmp_path, env={"SDL_VIDEODRIVER": "dummy"})
+                   "--calibration", "cal.json", cwd=tmp_path, env={"SDL_VIDEODRIVER": "dummy"})
     assert_one_line_error(proc, "--display 5")
     assert proc.stdout == ""  # no library banner
