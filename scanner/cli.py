@@ -133,9 +133,12 @@ def build_parser() -> argparse.ArgumentParser:
         "calibrate", help="calibrate camera, turntable axis and laser planes",
         description="Calibrate the scanner with a printed board: hand-held views for the camera, "
                     "then the board standing on the turntable for the axis and the lasers.")
-    cal.add_argument("target", nargs="*", metavar="projector [CAPTURE_DIR...]",
-                     help="'projector' calibrates a projector from Gray-code captures of the "
-                          "board (folders of frames, or --sim)")
+    cal.add_argument("target", nargs="*", metavar="board | projector [CAPTURE_DIR...]",
+                     help="'board' writes the board to print (PDF/PNG); 'projector' "
+                          "calibrates a projector from Gray-code captures of the board "
+                          "(folders of frames, or --sim)")
+    cal.add_argument("--page", default="a4", choices=("a4", "letter", "a3"),
+                     help="'calibrate board': paper size of the PDF (default a4)")
     cal.add_argument("--sim", action="store_true",
                      help="calibrate the rendered simulator (unattended)")
     cal.add_argument("--projector-size", type=_resolution, metavar="WxH",
@@ -371,6 +374,22 @@ def cmd_decode(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate_board(args: argparse.Namespace) -> int:
+    """``triscan calibrate board [--board SPEC] [--out board.pdf] [--page a4]``."""
+    from calibration.board import BoardSpec
+    from calibration.printout import write_board
+
+    if len(args.target) > 1:
+        raise InputError("calibrate board takes no folders")
+    out = Path("board.pdf") if args.out == Path("calibration.json") else args.out
+    _output(out)
+    board = BoardSpec.parse(args.board or "chessboard:9x6:15mm")
+    w, h = write_board(board, out, args.page)
+    print(f"board {board} written to {out} ({w:.0f}x{h:.0f} mm with its margin): print it at "
+          "100 %, check the 100 mm ruler, glue it flat", file=sys.stderr)
+    return 0
+
+
 def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int:
     """``triscan calibrate projector CAPTURE_DIR... | --sim``."""
     import numpy as np
@@ -447,9 +466,11 @@ def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """``triscan calibrate``: capture (or read saved images), solve, write file and report."""
     if args.target:
+        if args.target[0] == "board":
+            return cmd_calibrate_board(args)
         if args.target[0] != "projector":
-            raise InputError(f"calibrate: unknown target {args.target[0]!r} (only 'projector'; "
-                             "without a target the laser scanner is calibrated)")
+            raise InputError(f"calibrate: unknown target {args.target[0]!r} ('board' or "
+                             "'projector'; without a target the laser scanner is calibrated)")
         return cmd_calibrate_projector(args, args.target[1:])
     if args.projector_size or args.calibration:
         raise InputError("--projector-size and --calibration belong to 'calibrate projector'")
