@@ -216,7 +216,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_devices(sub, _resolution)
 
-    doc = sub.add_parser("doctor", help="check the set-up: permissions, camera, board, firmware")
+    doc = sub.add_parser("doctor", help="check the set-up: permissions, udev, camera, board, "
+                                        "firmware")
+    doc.add_argument("--profile", type=Path, metavar="FILE",
+                     help="device profile (default ~/.config/triscan/devices.json)")
     doc.set_defaults(func=cmd_doctor)
 
     fw = sub.add_parser("firmware", help="build or flash the board's firmware")
@@ -352,7 +355,7 @@ def cmd_doctor(args: argparse.Namespace) -> int:
     """``triscan doctor``: exit 0 when nothing needs fixing, 1 otherwise."""
     from scanner.doctor import run_checks
 
-    findings = run_checks()
+    findings = run_checks(args.profile)
     for f in findings:
         print(f"{'ok ' if f.ok else 'FIX'}  {f.check}: {f.message}")
         if f.fix:
