@@ -301,6 +301,8 @@ class Camera(abc.ABC):
         """``raw`` as the integer ``ctl`` takes, or CameraError saying what is allowed."""
         if not ctl.writable:
             raise CameraError(f"camera {self.name}: control {ctl.name} is read-only")
+        if ctl.kind == "button":
+            return 1  # pressing it; a button has no range or value
         if isinstance(raw, str):
             label = raw.strip().lower()
             hits = [k for k, v in ctl.menu.items() if label == v.lower()] or \

@@ -288,7 +288,8 @@ class V4L2Camera(Camera):
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                raise CameraError(f"camera {self.path} delivered no frame within {timeout:.1f} s")
+                raise CameraError(f"camera {self.path} delivered no fresh frame within "
+                                  f"{timeout:.1f} s")
             try:
                 ready, _, broken = select.select([fd], [], [fd], remaining)
             except (OSError, ValueError):

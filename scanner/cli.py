@@ -305,7 +305,6 @@ def cmd_scan(args: argparse.Namespace) -> int:
 def _scan_and_write(args: argparse.Namespace, controller, camera, projector, calibration,
                     out: Path, preview: Path, controls: tuple[dict, dict]) -> int:
     """Run the laser or structured scan and write the cloud (partial if it stopped)."""
-    from scanner.cloud import estimate_normals, render_preview, write_ply
     from scanner.scan import ScanSettings, laser_names, run_scan
 
     if args.mode == "structured":
@@ -335,6 +334,8 @@ def _scan_and_write(args: argparse.Namespace, controller, camera, projector, cal
     finally:
         bar.close()
     elapsed = time.perf_counter() - t0
+    from scanner.cloud import estimate_normals, render_preview, write_ply  # Open3D: slow import
+
     cloud = estimate_normals(result.cloud)
     target = out if result.complete else out.with_suffix(".partial.ply")
     write_ply(cloud, target)

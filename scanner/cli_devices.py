@@ -138,7 +138,12 @@ def cmd_devices_set(args: argparse.Namespace) -> int:
     from scanner.hardware import load_profile
     from scanner.profile import CameraProfile, ProjectorProfile, SerialProfile
 
-    profile, path = load_profile(args.profile)
+    if args.profile is not None and not args.profile.exists():
+        from scanner.profile import DeviceProfile
+
+        profile, path = DeviceProfile(), args.profile  # a new profile file
+    else:
+        profile, path = load_profile(args.profile)
     if not (args.port or args.video or args.display is not None or args.control
             or args.texture_control or args.pixel_format or args.size or args.buffers):
         raise InputError("devices set: name something to save (--port, --video, --control, "

@@ -13,10 +13,13 @@ import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-import open3d as o3d
+
+if TYPE_CHECKING:
+    import open3d as o3d
 from scipy.spatial import cKDTree
 
 from scanner.errors import InputError
@@ -189,12 +192,21 @@ class PointCloud:
         )
 
 
+def _open3d():
+    """Open3D, imported on first use: it takes seconds to load and most commands never need it."""
+    import open3d
+
+    return open3d
+
+
 def _quiet() -> o3d.utility.VerbosityContextManager:
     # Open3D prints its own warnings for failures we report as InputError.
+    o3d = _open3d()
     return o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error)
 
 
 def _to_o3d(cloud: PointCloud) -> o3d.geometry.PointCloud:
+    o3d = _open3d()
     pc = o3d.geometry.PointCloud()
     pc.points = o3d.utility.Vector3dVector(cloud.points)
     pc.colors = o3d.utility.Vector3dVector(cloud.colors.astype(np.float64) / 255.0)
@@ -234,6 +246,7 @@ def estimate_normals(
             points=cloud.points, colors=cloud.colors, normals=np.zeros((0, 3)),
             viewpoints=cloud.viewpoints, laser=cloud.laser, step=cloud.step,
         )
+    o3d = _open3d()
     pc = o3d.geometry.PointCloud()
     pc.points = o3d.utility.Vector3dVector(cloud.points)
     with _quiet():
@@ -296,7 +309,7 @@ def write_ply(cloud: PointCloud, path: PathLike) -> None:
             tmp.write_bytes(_empty_ply_header(cloud.normals is not None))
         else:
             with _quiet():
-                ok = o3d.io.write_point_cloud(
+                ok = _open3d().io.write_point_cloud(
                     str(tmp), _to_o3d(cloud), write_ascii=False, compressed=False
                 )
             if not ok:
@@ -412,7 +425,7 @@ def read_ply(path: PathLike) -> PointCloud:
     if declared == 0:
         return PointCloud.empty()
     with _quiet():
-        pc = o3d.io.read_point_cloud(str(path), format="ply")
+        pc = _open3d().io.read_point_cloud(str(path), format="ply")
     points = np.asarray(pc.points, dtype=np.float64)
     if points.shape[0] != declared:
         raise InputError(

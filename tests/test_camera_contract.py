@@ -54,12 +54,22 @@ def sim_scene() -> Iterator[object]:
 V4L2_SIZE = (640, 360)  # a size vivid's webcam input and most webcams offer
 
 
-def _open_v4l2(config: pytest.Config, **kwargs: object) -> V4L2Camera:
+def _open_v4l2(config: pytest.Config, *, stamps: str = "start", **kwargs: object) -> V4L2Camera:
+    """The device under test; vivid at 640x360, 25 fps, stamping like a UVC webcam.
+
+    ``stamps="start"`` switches vivid to start-of-exposure timestamps, as uvcvideo
+    gives; ``"end"`` keeps vivid's end-of-frame ones.
+    """
     dev = _device(config)
     assert dev is not None
-    if "size" not in kwargs and os.environ.get("TRISCAN_V4L2_DEVICE"):
-        kwargs["size"] = V4L2_SIZE
-    return V4L2Camera(dev, **kwargs)  # type: ignore[arg-type]
+    vivid = bool(os.environ.get("TRISCAN_V4L2_DEVICE"))
+    if vivid:
+        kwargs.setdefault("size", V4L2_SIZE)
+        kwargs.setdefault("fps", 25)
+    cam = V4L2Camera(dev, **kwargs)  # type: ignore[arg-type]
+    if vivid and "timestamp_source" in cam.controls():
+        cam.set_controls({"timestamp_source": 1 if stamps == "start" else 0})
+    return cam
 
 
 @pytest.fixture
@@ -215,6 +225,22 @@ def test_v4l2_stale_frames_really_exist_and_are_dropped(request: pytest.FixtureR
 
 
 @v4l2
+def test_v4l2_end_of_frame_stamps_are_moved_to_the_exposure_start(
+        request: pytest.FixtureRequest) -> None:
+    """A driver stamping the end of the frame: the exposure (here one frame period) is taken
+    off, so a frame asked for after a change never started before it."""
+    with _open_v4l2(request.config, stamps="end") as cam:
+        if os.environ.get("TRISCAN_V4L2_DEVICE"):
+            assert cam.controls()["timestamp_source"].value == 0
+        period = cam.exposure_s
+        assert period is not None and 0.0 < period <= 1.0
+        for _ in range(3):
+            change = time.monotonic()
+            frame = cam.capture(timeout=5.0, not_before=change)
+            assert change <= frame.timestamp <= time.monotonic() + period
+
+
+@v4l2
 def test_v4l2_every_raw_format_decodes_to_the_same_picture(request: pytest.FixtureRequest) -> None:
     """Each decodable format gives the same bars (channel order, stride and chroma right)."""
     with _open_v4l2(request.config) as cam:
@@ -281,11 +307,13 @@ def test_v4l2_disconnect_ends_captures_with_a_named_error(request: pytest.Fixtur
         if "disconnect" not in ctls:
             pytest.fail(f"vivid has no disconnect control here: {sorted(ctls)}")
         cam.capture(timeout=5.0)
-        cam.set_controls({"disconnect": 1})
         start = time.monotonic()
         with pytest.raises(CameraError, match="disconnected"):
+            cam.set_controls({"disconnect": 1})  # reading the controls back may already fail
             for _ in range(100):
                 cam.capture(timeout=2.0)
+        with pytest.raises(CameraError, match="disconnected"):
+            cam.capture(timeout=2.0)
         assert time.monotonic() - start < 5.0
 
 

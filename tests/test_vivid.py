@@ -33,7 +33,9 @@ from vivid.guest import (
     run_in_guest,
 )
 
-CONTRACT = "tests/test_camera_contract.py"
+# Run inside the guest: the camera contract and the real-hardware commands on vivid.
+# The contract ends by pressing vivid's Disconnect button, so it runs last.
+GUEST_TESTS = ("tests/test_hardware_path.py", "tests/test_camera_contract.py")
 GUEST_TIMEOUT_S = 600.0  # TCG on CI's two cores; a run takes well under a minute here
 
 
@@ -97,9 +99,9 @@ def check_contract_run(result: GuestResult, junit: Path) -> JunitSummary:
     tail = "\n".join(result.output.splitlines()[-80:])
     assert junit.is_file(), f"the guest wrote no {junit.name} (exit {result.rc}):\n{tail}"
     summary = read_junit(junit)
-    assert result.rc == 0, f"pytest in the guest exited {result.rc}:\n{tail}"
     assert not summary.failed and not summary.errors, \
-        f"failed: {summary.failed}, errors: {summary.errors}\n{tail}"
+        f"in the guest, failed: {summary.failed}, errors: {summary.errors}\n{tail}"
+    assert result.rc == 0, f"pytest in the guest exited {result.rc}:\n{tail}"
     skipped = [name for name in summary.skipped if _is_v4l2(name)]
     assert not skipped, f"V4L2 tests skipped in the guest (a silent pass): {skipped}\n{tail}"
     assert any(_is_v4l2(name) for name in summary.passed), \
@@ -158,22 +160,41 @@ def test_a_build_without_busybox_says_which_package(tmp_path: Path) -> None:
     assert proc.stdout == ""
 
 
-def test_junit_outcomes_are_told_apart(tmp_path: Path) -> None:
-    report = tmp_path / "junit.xml"
-    report.write_text(
-        '<testsuites><testsuite name="pytest">'
-        '<testcase classname="t" name="test_a[v4l2]"/>'
-        '<testcase classname="t" name="test_b[v4l2]"><skipped message="no"/></testcase>'
-        '<testcase classname="t" name="test_c[sim]"><failure message="x"/></testcase>'
-        '<testcase classname="t" name="test_d"><error message="y"/></testcase>'
-        '</testsuite></testsuites>')
-    summary = read_junit(report)
-    assert summary == JunitSummary(passed=["t::test_a[v4l2]"], failed=["t::test_c[sim]"],
-                                   errors=["t::test_d"], skipped=["t::test_b[v4l2]"])
-    result = GuestResult(rc=1, output="", seconds=0.0, out_dir=tmp_path)
-    with pytest.raises(AssertionError, match="exited 1"):
-        check_contract_run(result, report)
+def _junit(path: Path, *cases: str) -> Path:
+    path.write_text('<testsuites><testsuite name="pytest">' + "".join(cases)
+                    + "</testsuite></testsuites>")
+    return path
 
+
+def test_junit_outcomes_are_told_apart(tmp_path: Path) -> None:
+    report = _junit(tmp_path / "junit.xml",
+                    '<testcase classname="t" name="test_a[v4l2]"/>',
+                    '<testcase classname="t" name="test_b[v4l2]"><skipped/></testcase>',
+                    '<testcase classname="t" name="test_c[sim]"><failure/></testcase>',
+                    '<testcase classname="t" name="test_d"><error/></testcase>')
+    assert read_junit(report) == JunitSummary(
+        passed=["t::test_a[v4l2]"], failed=["t::test_c[sim]"], errors=["t::test_d"],
+        skipped=["t::test_b[v4l2]"])
+
+
+@pytest.mark.parametrize(("rc", "cases", "complaint"), [
+    (1, ['<testcase classname="t" name="test_a[sim]"><failure/></testcase>'], "failed: "),
+    (1, ['<testcase classname="t" name="test_a[v4l2]"/>'], "exited 1"),
+    (0, ['<testcase classname="t" name="test_a[v4l2]"><skipped/></testcase>'], "skipped"),
+    (0, ['<testcase classname="t" name="test_a[sim]"/>'], "no test with 'v4l2'"),
+    (0, ['<testcase classname="t" name="test_a[v4l2]"/>'], None),
+], ids=["failure", "exit-status", "v4l2-skipped", "no-v4l2", "good"])
+def test_a_contract_run_passes_only_with_v4l2_tests_run(
+        tmp_path: Path, rc: int, cases: list[str], complaint: str | None) -> None:
+    report = _junit(tmp_path / "junit.xml", *cases)
+    result = GuestResult(rc=rc, output="", seconds=0.0, out_dir=tmp_path)
+    if complaint is None:
+        check_contract_run(result, report)
+        return
+    with pytest.raises(AssertionError, match=complaint):
+        check_contract_run(result, report)
+    with pytest.raises(AssertionError, match=r"wrote no junit\.xml"):
+        check_contract_run(result, tmp_path / "missing" / "junit.xml")
 
 # --------------------------------------------------------------------------- the guest
 
@@ -182,11 +203,11 @@ def test_junit_outcomes_are_told_apart(tmp_path: Path) -> None:
 def test_camera_contract_passes_on_vivid_in_a_guest(tmp_path: Path) -> None:
     reason = missing()
     if reason is not None:
-        if os.environ.get("CI"):
+        if os.environ.get("CI") and not os.environ.get("TRISCAN_IN_GUEST"):
             pytest.fail(f"CI must run the vivid guest, but {reason}", pytrace=False)
         pytest.skip(f"the vivid guest cannot run here: {reason}")
     result = run_in_guest(
-        [".venv/bin/python", "-m", "pytest", CONTRACT, "-p", "no:cacheprovider", "-q",
+        [".venv/bin/python", "-m", "pytest", *GUEST_TESTS, "-p", "no:cacheprovider", "-q",
          f"--junitxml={GUEST_OUT}/junit.xml"],
         env={"TRISCAN_V4L2_DEVICE": "/dev/video0"}, out_dir=tmp_path / "guest",
         timeout_s=GUEST_TIMEOUT_S)

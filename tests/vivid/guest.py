@@ -61,6 +61,8 @@ _BUILD_TIMEOUT_S = 900.0  # a cold build downloads a 70 MB package
 _POWEROFF_GRACE_S = 20.0  # after the exit marker, for qemu to notice the power-off
 _TAIL_LINES = 40
 _ENV_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+# Searched, not matched at the start: output without a final newline runs into the marker.
+_EXIT_LINE = re.compile(MARK_EXIT + r" (\d+)$")
 
 
 class GuestError(RuntimeError):
@@ -340,19 +342,23 @@ def run_in_guest(argv: Sequence[str], *, timeout_s: float = 240,
     (out_dir / "cmd.sh").write_text(script)
     (out_dir / "guest.env").write_text(
         f"REPO={shlex.quote(str(REPO))}\nVIVID_OPTS={shlex.quote(vivid_options)}\n"
-        f"VIDEO_TIMEOUT={max(5, int(timeout_s / 4))}\n")
+        f"VIDEO_TIMEOUT={min(30, max(5, int(timeout_s / 4)))}\n")
 
     lines: list[str] = []
     exited = threading.Event()  # the exit marker has been printed
 
     def read(stream) -> None:
+        show = echo
         for raw in stream:
             line = raw.decode("utf-8", "replace").rstrip("\r\n").replace("\r", "")
             lines.append(line)
-            if line.startswith(MARK_EXIT):
+            if _EXIT_LINE.search(line):
                 exited.set()
-            if echo is not None:
-                echo(line)
+            if show is not None:
+                try:
+                    show(line)
+                except Exception:  # e.g. a closed pipe: keep draining qemu's output
+                    show = None
 
     start = time.monotonic()
     deadline = start + timeout_s
@@ -381,7 +387,10 @@ def run_in_guest(argv: Sequence[str], *, timeout_s: float = 240,
             proc.stdout.close()
     seconds = time.monotonic() - start
 
-    fails = [ln for ln in lines if ln.startswith(MARK_FAIL)]
+    # Only lines before the command started: its own output may say anything.
+    setup = lines[:next((i for i, ln in enumerate(lines) if ln.startswith(MARK_START)),
+                        len(lines))]
+    fails = [ln for ln in setup if ln.startswith(MARK_FAIL)]
     if fails:
         raise GuestError(f"the vivid guest failed to set up: {fails[-1][len(MARK_FAIL):].strip()}"
                          f"\nlast console lines:\n{_tail(lines)}")
@@ -403,9 +412,8 @@ def _exit_status(out_dir: Path, lines: list[str]) -> int | None:
     with contextlib.suppress(OSError, ValueError):
         return int((out_dir / RC_FILE).read_text().strip())
     for line in reversed(lines):
-        if line.startswith(MARK_EXIT):
-            with contextlib.suppress(ValueError, IndexError):
-                return int(line.split()[1])
+        if match := _EXIT_LINE.search(line):
+            return int(match[1])
     return None
 
 
@@ -437,6 +445,8 @@ def main(args: Sequence[str] | None = None) -> int:
                         help="only build the kernel and initramfs and print their paths")
     parser.add_argument("cmd", nargs=argparse.REMAINDER, help="-- CMD ARGS...")
     opts = parser.parse_args(args)
+    # SIGTERM would end Python without running run_in_guest's clean-up: make it an exit.
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     cmd = opts.cmd[1:] if opts.cmd[:1] == ["--"] else opts.cmd
     try:
         if opts.build_only:
@@ -452,6 +462,9 @@ def main(args: Sequence[str] | None = None) -> int:
     except (GuestError, ValueError) as exc:
         print(f"guest.py: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("guest.py: interrupted (qemu stopped)", file=sys.stderr)
+        return 130
     boot = "" if result.boot_seconds is None else \
         f", command started at {result.boot_seconds:.1f} s"
     print(f"guest.py: exit {result.rc} after {result.seconds:.1f} s{boot}; "
