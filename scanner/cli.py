@@ -176,6 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "(default: left,right = outputs 0 and 1)")
     cal.add_argument("--port", metavar="PORT",
                      help="serial port of the scanner board (default: the device profile's)")
+    cal.add_argument("--display", type=int, metavar="N",
+                     help="'calibrate projector' live: the projector's display (default: "
+                          "the profile's)")
     cal.add_argument("--video", metavar="DEVICE",
                      help="camera node (default: the device profile's)")
     cal.add_argument("--profile", type=Path, metavar="FILE",
@@ -432,10 +435,24 @@ def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int
             image_size = rig.camera.size
         finally:
             rig.close()
+    elif not folders:
+        # Live on the real rig: the projector on its display, the profile's camera.
+        from calibration.routine import PromptPlacer
+        from scanner.hardware import open_hardware, print_notes
+
+        with open_hardware(args.profile, video=args.video, display=args.display, board=False,
+                           projector=True) as hw:
+            print_notes(hw)
+            if args.projector_size and tuple(args.projector_size) != hw.projector.size:
+                raise InputError(f"--projector-size: {hw.projector.name} is "
+                                 f"{hw.projector.size[0]}x{hw.projector.size[1]}")
+            spec = GrayCodeSpec(*hw.projector.size)
+            print(f"camera {hw.camera.name}, projector {hw.projector.name}; board {board}, "
+                  f"{args.views} poses", file=sys.stderr)
+            views = capture_procam(hw.camera, hw.projector, PromptPlacer(0.0), spec, board,
+                                   args.views, store=args.save_images)
+            image_size = hw.camera.size
     else:
-        if not folders:
-            raise InputError("calibrate projector: give the capture folders (one per board "
-                             "pose), or --sim")
         if args.projector_size is None:
             raise InputError("calibrate projector: --projector-size WxH is needed")
         spec = GrayCodeSpec(*args.projector_size)

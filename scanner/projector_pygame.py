@@ -49,6 +49,12 @@ class PygameProjector(Projector):
                  latency_s: float = 0.0) -> None:
         if not latency_s >= 0.0 or latency_s == float("inf"):  # before the display is taken
             raise ValueError(f"projector latency must be >= 0 s, got {latency_s}")
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+                or os.environ.get("SDL_VIDEODRIVER")):
+            # SDL would print its own complaint and then fail; say what is wrong instead.
+            raise InputError(f"--display {display}: no graphical session (DISPLAY and "
+                             "WAYLAND_DISPLAY are not set); the projector window needs the "
+                             "desktop the projector is a screen of")
         os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # before the import prints it
         try:
             import pygame

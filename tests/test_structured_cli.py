@@ -76,3 +76,12 @@ def test_hardware_structured_scan_names_a_missing_display(tmp_path: Path) -> Non
                    "--calibration", "cal.json", cwd=tmp_path, env={"SDL_VIDEODRIVER": "dummy"})
     assert_one_line_error(proc, "--display 5")
     assert proc.stdout == ""  # no library banner
+
+
+def test_live_projector_calibration_names_what_is_missing(tmp_path: Path) -> None:
+    env = {"DISPLAY": "", "WAYLAND_DISPLAY": "", "SDL_VIDEODRIVER": ""}
+    proc = triscan("calibrate", "projector", cwd=tmp_path, env=env)
+    assert_one_line_error(proc, "no graphical session")
+    proc = triscan("calibrate", "projector", "--display", "0", "--video", "/dev/video97",
+                   cwd=tmp_path, env={"SDL_VIDEODRIVER": "dummy"})
+    assert_one_line_error(proc, "camera /dev/video97: no such device")
