@@ -72,6 +72,18 @@ def _pair(text: str) -> tuple[float, float]:
     return a, b
 
 
+def _device_options(parser: argparse.ArgumentParser) -> None:
+    """``--port``, ``--video``, ``--profile``: the real devices, defaulting to the profile's."""
+    parser.add_argument("--port", metavar="PORT",
+                        help="serial port or URL of the scanner board (default: the device "
+                             "profile's; e.g. /dev/ttyACM0)")
+    parser.add_argument("--video", metavar="DEVICE",
+                        help="camera node (default: the device profile's; e.g. /dev/video0)")
+    parser.add_argument("--profile", type=Path, metavar="FILE",
+                        help="device profile (default ~/.config/triscan/devices.json; "
+                             "`triscan devices set` writes it)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
     parser = argparse.ArgumentParser(
@@ -106,14 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="point cloud to write (default: scan.ply)")
     scan.add_argument("--preview", type=Path, metavar="FILE.png",
                       help="preview picture (default: --out with .png)")
-    scan.add_argument("--port", metavar="PORT",
-                      help="serial port or URL of the scanner board (default: the device "
-                           "profile's; e.g. /dev/ttyACM0)")
-    scan.add_argument("--video", metavar="DEVICE",
-                      help="camera node (default: the device profile's; e.g. /dev/video0)")
-    scan.add_argument("--profile", type=Path, metavar="FILE",
-                      help="device profile (default ~/.config/triscan/devices.json; "
-                           "`triscan devices set` writes it)")
+    _device_options(scan)
     scan.add_argument("--resolution", type=_resolution, default=(1280, 960), metavar="WxH",
                       help="simulator camera resolution (default: 1280x960)")
     scan.add_argument("--no-noise", action="store_true", help="simulator: noise-free camera")
@@ -174,15 +179,10 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--lasers", metavar="NAME[:OUTPUT],...",
                      help="lasers to calibrate and their firmware outputs "
                           "(default: left,right = outputs 0 and 1)")
-    cal.add_argument("--port", metavar="PORT",
-                     help="serial port of the scanner board (default: the device profile's)")
+    _device_options(cal)
     cal.add_argument("--display", type=int, metavar="N",
                      help="'calibrate projector' live: the projector's display (default: "
                           "the profile's)")
-    cal.add_argument("--video", metavar="DEVICE",
-                     help="camera node (default: the device profile's)")
-    cal.add_argument("--profile", type=Path, metavar="FILE",
-                     help="device profile (default ~/.config/triscan/devices.json)")
     cal.add_argument("--timeout", type=float, default=2.0,
                      help="seconds to wait for each reply from the board (default: 2)")
     cal.add_argument("--seed", type=int, default=0, help="simulator random seed")
