@@ -131,6 +131,13 @@ def build_parser() -> argparse.ArgumentParser:
                            "stamp_lag=S (camera stamps frames S late)")
     scan.add_argument("--timeout", type=float, default=2.0,
                       help="seconds to wait for each reply from the board (default: 2)")
+    scan.add_argument("--session", type=Path, metavar="DIR",
+                      help="write every step to this session directory as it completes "
+                           "(`triscan resume DIR` continues an interrupted scan, "
+                           "`triscan reconstruct DIR` re-processes it)")
+    scan.add_argument("--keep-frames", action="store_true",
+                      help="with --session: also keep the raw frames (PNG), so reconstruct "
+                           "can extract the stripes again with other settings")
     scan.add_argument("--no-progress", action="store_true", help="no progress bar")
     scan.set_defaults(func=cmd_scan)
 
@@ -218,6 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
     from scanner.cli_devices import add_parser as add_devices
 
     add_devices(sub, _resolution)
+    from scanner.cli_session import add_parser as add_session_commands
+
+    add_session_commands(sub)
 
     doc = sub.add_parser("doctor", help="check the set-up: permissions, udev, camera, board, "
                                         "firmware")
@@ -265,7 +275,8 @@ def cmd_scan(args: argparse.Namespace) -> int:
             controls = (cp.controls, cp.texture_controls) if cp and cp.path == hw.camera.name \
                 else ({}, {})
             return _scan_and_write(args, hw.controller, hw.camera, hw.projector, calibration,
-                                   out, preview, controls)
+                                   out, preview, controls, Path(args.calibration),
+                                   hw.profile_path)
     if args.port or args.video:
         raise InputError("--port and --video cannot be combined with --sim (the simulator has "
                          "its own board and camera)")
@@ -300,46 +311,62 @@ def cmd_scan(args: argparse.Namespace) -> int:
             info = controller.identify()
             log.info("firmware %s %s, protocol %s", info.name, info.version, info.protocol)
             return _scan_and_write(args, controller, rig.camera, rig.projector, calibration,
-                                   out, preview, ({}, {}))
+                                   out, preview, ({}, {}), cal_path, args.profile)
     finally:
         rig.close()
 
 
 def _scan_and_write(args: argparse.Namespace, controller, camera, projector, calibration,
-                    out: Path, preview: Path, controls: tuple[dict, dict]) -> int:
-    """Run the laser or structured scan and write the cloud (partial if it stopped)."""
+                    out: Path, preview: Path, controls: tuple[dict, dict],
+                    calibration_path: Path, profile_path: Path | None) -> int:
+    """Run the laser or structured scan and write the cloud (partial if it stopped).
+
+    With a session (new or resumed) every completed step is on disk before the
+    next begins, and the cloud written is built from all of the session's steps.
+    """
+    from scanner.cli_session import scan_sink
     from scanner.scan import ScanSettings, laser_names, run_scan
 
     if args.mode == "structured":
         from scanner.scan_structured import StructuredSettings, run_structured_scan
 
-        sl_settings = StructuredSettings(steps=args.steps or 12)
-        total = sl_settings.steps
+        settings = StructuredSettings(steps=args.steps or 12)
+        sink = scan_sink(args, "structured", settings, calibration_path, profile_path)
 
         def scan(progress):
             return run_structured_scan(controller, camera, projector, calibration,
-                                       sl_settings, progress=progress)
+                                       settings, progress=progress, sink=sink)
     else:
         settings = ScanSettings(
             steps=args.steps or 200,
             lasers=laser_names(args.lasers, [las.name for las in calibration.lasers]),
             laser_controls=dict(controls[0]), texture_controls=dict(controls[1]),
         )
-        total = settings.steps
+        sink = scan_sink(args, "laser", settings, calibration_path, profile_path)
 
         def scan(progress):
-            return run_scan(controller, camera, calibration, settings, progress=progress)
+            return run_scan(controller, camera, calibration, settings, progress=progress,
+                            sink=sink)
 
-    bar = _progress_bar(total, disabled=args.no_progress)
+    earlier = len(sink.done) if sink is not None else 0
+    bar = _progress_bar(settings.steps, disabled=args.no_progress, initial=earlier)
     t0 = time.perf_counter()
     try:
         result = scan(lambda done, n: bar.update(1))
     finally:
         bar.close()
+        if sink is not None:
+            sink.close()
     elapsed = time.perf_counter() - t0
     from scanner.cloud import estimate_normals, render_preview, write_ply  # Open3D: slow import
 
-    cloud = estimate_normals(result.cloud)
+    points = result.cloud
+    if earlier:  # resumed: the steps recorded before this run count too
+        from scanner.reprocess import session_cloud
+        from scanner.session import read_session
+
+        points = session_cloud(read_session(sink.folder), calibration, settings)
+    cloud = estimate_normals(points)
     target = out if result.complete else out.with_suffix(".partial.ply")
     write_ply(cloud, target)
     render_preview(cloud, preview)
@@ -735,12 +762,13 @@ class _NoBar:
         pass
 
 
-def _progress_bar(total: int, *, disabled: bool, desc: str = "scanning", unit: str = "step"):
+def _progress_bar(total: int, *, disabled: bool, desc: str = "scanning", unit: str = "step",
+                  initial: int = 0):
     if disabled:
         return _NoBar()
     from tqdm import tqdm
 
-    return tqdm(total=total, unit=unit, desc=desc, dynamic_ncols=True)
+    return tqdm(total=total, unit=unit, desc=desc, dynamic_ncols=True, initial=initial)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -16,6 +16,7 @@ import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -30,7 +31,8 @@ from scanner.triangulate import camera_to_object, sample_bilinear, triangulate_l
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ScanResult", "ScanSettings", "process_laser_frame", "run_scan"]
+__all__ = ["ScanResult", "ScanSettings", "StepSink", "extract_laser_step", "laser_step_cloud",
+           "laser_step_points", "process_laser_frame", "run_scan"]
 
 
 @dataclass(frozen=True)
@@ -112,6 +114,74 @@ class ScanResult:
         return self.stopped_by is None and self.steps_done == self.steps_total
 
 
+def extract_laser_step(on: np.ndarray, off: np.ndarray, settings: ScanSettings,
+                       colour: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The stripe of one laser-on / laser-off pair, with its colours: what a session keeps.
+
+    Parameters
+    ----------
+    on, off : (H, W, 3) uint8 arrays
+        BGR frames with the laser on and all lasers off, same table angle.
+    settings : ScanSettings
+        Its ``line`` parameters are used.
+    colour : (H, W, 3) uint8 array or None
+        BGR colour frame (texture settings); None: ``off``.
+
+    Returns
+    -------
+    pixels : (N, 2) float64 array
+        Sub-pixel stripe centres ``(u, v)``, pixels (distorted image coordinates).
+    colors : (N, 3) uint8 array
+        RGB colour at each centre.
+    """
+    line = extract_line(on, off, settings.line)
+    if len(line) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 3), np.uint8)
+    pixels = line.pixels
+    bgr = sample_bilinear(off if colour is None else colour, pixels)
+    return pixels, np.clip(np.rint(bgr[:, ::-1]), 0, 255).astype(np.uint8)
+
+
+def laser_step_points(pixels: np.ndarray, colors: np.ndarray, calibration: Calibration,
+                      laser: LaserCalibration, angle_deg: float,
+                      settings: ScanSettings) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate one laser's stripe pixels into object-frame points inside the working volume.
+
+    Parameters
+    ----------
+    pixels : (N, 2) float array
+        Stripe centres ``(u, v)``, pixels, as :func:`extract_laser_step` gives.
+    colors : (N, 3) uint8 array
+        Their RGB colours.
+    calibration : Calibration
+        Camera, turntable pose and laser planes.
+    laser : LaserCalibration
+        The laser that was on.
+    angle_deg : float
+        Table angle of the frames, degrees.
+    settings : ScanSettings
+        The working volume.
+
+    Returns
+    -------
+    points : (M, 3) float64 array
+        Object-frame points, millimetres (M <= N).
+    colors : (M, 3) uint8 array
+    """
+    if len(pixels) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    cam_pts = triangulate_laser(np.asarray(pixels, np.float64), calibration.camera, laser.plane)
+    obj = camera_to_object(cam_pts, calibration.table_to_camera, angle_deg)
+    radius = np.hypot(obj[:, 0], obj[:, 1])
+    keep = (
+        np.isfinite(obj).all(axis=1)
+        & (obj[:, 2] >= settings.min_z_mm)
+        & (obj[:, 2] <= settings.max_height_mm)
+        & (radius <= settings.max_radius_mm)
+    )
+    return obj[keep], colors[keep]
+
+
 def process_laser_frame(
     on: np.ndarray,
     off: np.ndarray,
@@ -123,20 +193,7 @@ def process_laser_frame(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Turn one laser-on / laser-off frame pair into object-frame points.
 
-    Parameters
-    ----------
-    on, off : (H, W, 3) uint8 arrays
-        BGR frames with the laser on and all lasers off, same table angle.
-    calibration : Calibration
-        Camera, turntable pose and laser planes.
-    laser : LaserCalibration
-        The laser that was on.
-    angle_deg : float
-        Table angle of the frames, degrees.
-    settings : ScanSettings
-        Extraction parameters and the working volume.
-    colour : (H, W, 3) uint8 array or None
-        BGR colour frame (texture settings) at the same angle; None: ``off``.
+    :func:`extract_laser_step` then :func:`laser_step_points`.
 
     Returns
     -------
@@ -145,22 +202,47 @@ def process_laser_frame(
     colors : (N, 3) uint8 array
         RGB colour of each point from the colour (else laser-off) frame.
     """
-    line = extract_line(on, off, settings.line)
-    if len(line) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-    pixels = line.pixels
-    cam_pts = triangulate_laser(pixels, calibration.camera, laser.plane)
-    obj = camera_to_object(cam_pts, calibration.table_to_camera, angle_deg)
-    radius = np.hypot(obj[:, 0], obj[:, 1])
-    keep = (
-        np.isfinite(obj).all(axis=1)
-        & (obj[:, 2] >= settings.min_z_mm)
-        & (obj[:, 2] <= settings.max_height_mm)
-        & (radius <= settings.max_radius_mm)
-    )
-    bgr = sample_bilinear(off if colour is None else colour, pixels[keep])
-    colors = np.clip(np.rint(bgr[:, ::-1]), 0, 255).astype(np.uint8)
-    return obj[keep], colors
+    pixels, colors = extract_laser_step(on, off, settings, colour)
+    return laser_step_points(pixels, colors, calibration, laser, angle_deg, settings)
+
+
+def laser_step_cloud(record: dict[str, np.ndarray], step: int, calibration: Calibration,
+                     settings: ScanSettings) -> PointCloud:
+    """The points of one recorded step (see :data:`StepSink`), for the chosen lasers.
+
+    ``record`` holds ``angle`` and, per laser name, ``NAME/pixels`` and
+    ``NAME/colors``; lasers of ``settings`` missing from it give no points.
+    """
+    angle = float(record["angle"])
+    centre = calibration.camera_center_table
+    parts = []
+    for name in settings.lasers:
+        if f"{name}/pixels" not in record:
+            continue
+        las = calibration.laser(name)
+        pts, cols = laser_step_points(record[f"{name}/pixels"], record[f"{name}/colors"],
+                                      calibration, las, angle, settings)
+        # The camera centre as seen from the object at this angle orients normals later.
+        view = np.tile(rotation_z(-angle) @ centre, (len(pts), 1))
+        parts.append(PointCloud(points=pts, colors=cols, normals=None, viewpoints=view,
+                                laser=np.full(len(pts), las.output, np.int8),
+                                step=np.full(len(pts), step, np.int32)))
+    return PointCloud.concatenate(parts) if parts else PointCloud.empty()
+
+
+class StepSink(Protocol):
+    """Where a scan puts each completed step (a session on disk).
+
+    ``done`` lists the steps already recorded (a resumed scan skips them);
+    ``record(step, data, frames)`` is called once per completed step with its
+    extracted data (arrays by name) and, if ``keep_frames``, its raw frames.
+    """
+
+    done: set[int]
+    keep_frames: bool
+
+    def record(self, step: int, data: dict[str, np.ndarray],
+               frames: dict[str, np.ndarray]) -> None: ...
 
 
 def run_scan(
@@ -172,6 +254,7 @@ def run_scan(
     progress: Callable[[int, int], None] | None = None,
     frame_hook: Callable[[int, float, Frame, list[tuple[LaserCalibration, Frame]]], None]
     | None = None,
+    sink: StepSink | None = None,
 ) -> ScanResult:
     """Scan a full turn.
 
@@ -190,6 +273,9 @@ def run_scan(
     frame_hook : callable or None
         Called as ``frame_hook(step, angle_deg, off_frame, [(laser, on_frame), ...])``
         with each step's frames before they are dropped (saving raw frames, benchmarks).
+    sink : StepSink or None
+        Receives each completed step (a session); steps in ``sink.done`` are
+        skipped, so the same call resumes an interrupted scan.
 
     Returns
     -------
@@ -213,14 +299,15 @@ def run_scan(
     seconds = {"move": 0.0, "capture": 0.0, "process": 0.0}
     done = 0
     stopped_by: str | None = None
-    centre = calibration.camera_center_table
     texture = dict(settings.texture_controls)
     try:
         controller.lasers_off()
         if settings.laser_controls:
             camera.set_controls(settings.laser_controls)
         laser_values = {k: c.value for k, c in camera.controls().items()} if texture else {}
-        for step in range(settings.steps):
+        todo = [k for k in range(settings.steps) if sink is None or k not in sink.done]
+        done = settings.steps - len(todo)
+        for step in todo:
             t0 = time.perf_counter()
             angle = controller.move_to(settings.start_deg + step * 360.0 / settings.steps)
             t1 = time.perf_counter()
@@ -246,27 +333,29 @@ def run_scan(
             t2 = time.perf_counter()
             if frame_hook is not None:
                 frame_hook(step, angle, off, list(zip(lasers, frames, strict=True)))
+            record: dict[str, np.ndarray] = {"angle": np.array(angle)}
             for las, on in zip(lasers, frames, strict=True):
-                pts, cols = process_laser_frame(on.image, off.image, calibration, las, angle,
-                                                settings, colour)
-                # The camera centre as seen from the object at this angle orients normals later.
-                view = np.tile(rotation_z(-angle) @ centre, (len(pts), 1))
-                parts.append(PointCloud(
-                    points=pts, colors=cols, normals=None, viewpoints=view,
-                    laser=np.full(len(pts), las.output, np.int8),
-                    step=np.full(len(pts), step, np.int32),
-                ))
+                pixels, cols = extract_laser_step(on.image, off.image, settings, colour)
+                record[f"{las.name}/pixels"] = pixels
+                record[f"{las.name}/colors"] = cols
+            parts.append(laser_step_cloud(record, step, calibration, settings))
+            if sink is not None:
+                raw = {"off": off.image, **{las.name: f.image for las, f in
+                                            zip(lasers, frames, strict=True)}}
+                if colour is not None:
+                    raw["colour"] = colour
+                sink.record(step, record, raw if sink.keep_frames else {})
             t3 = time.perf_counter()
             seconds["move"] += t1 - t0
             seconds["capture"] += t2 - t1
             seconds["process"] += t3 - t2
-            done = step + 1
+            done += 1
             if progress is not None:
                 progress(done, settings.steps)
     except KeyboardInterrupt:
-        stopped_by = f"interrupted by the user at step {done + 1} of {settings.steps}"
+        stopped_by = f"interrupted by the user after {done} of {settings.steps} steps"
     except DeviceError as exc:
-        stopped_by = f"{exc} (at step {done + 1} of {settings.steps})"
+        stopped_by = f"{exc} (after {done} of {settings.steps} steps)"
     finally:
         controller.lasers_off(quiet=True)
     if stopped_by:

@@ -29,13 +29,13 @@ from scanner.errors import CalibrationError, DeviceError, InputError
 from scanner.geometry import rotation_z
 from scanner.procam import consistent_mask, depth_edges, points_from_maps
 from scanner.projector import Projector
-from scanner.scan import ScanResult
+from scanner.scan import ScanResult, StepSink
 from scanner.structured import GrayCodeSpec, PhaseGraySpec, decode_gray, decode_phase
 from scanner.triangulate import camera_to_object, sample_bilinear
 
 log = logging.getLogger(__name__)
 
-__all__ = ["StructuredSettings", "run_structured_scan"]
+__all__ = ["StructuredSettings", "decode_step", "run_structured_scan", "structured_step_cloud"]
 
 #: Marks projector points in ``PointCloud.laser`` (laser outputs are 0..3).
 PROJECTOR_SOURCE = -1
@@ -104,6 +104,7 @@ def run_structured_scan(
     settings: StructuredSettings,
     *,
     progress: Callable[[int, int], None] | None = None,
+    sink: StepSink | None = None,
 ) -> ScanResult:
     """Scan a full turn with the projector.
 
@@ -120,6 +121,9 @@ def run_structured_scan(
     settings : StructuredSettings
     progress : callable or None
         Called as ``progress(steps_done, steps_total)`` after each step.
+    sink : StepSink or None
+        Receives each completed step's decoded maps (a session); steps in
+        ``sink.done`` are skipped, so the same call resumes an interrupted scan.
 
     Returns
     -------
@@ -149,14 +153,15 @@ def run_structured_scan(
         else GrayCodeSpec(w, h, centred=settings.centred))
     patterns = spec.patterns()
     white_index = spec.gray.white_index if isinstance(spec, PhaseGraySpec) else spec.white_index
-    centre = calibration.camera_center_table
     parts: list[PointCloud] = []
     seconds = {"move": 0.0, "capture": 0.0, "process": 0.0}
     done = 0
     stopped_by: str | None = None
     try:
         controller.lasers_off()
-        for step in range(settings.steps):
+        todo = [k for k in range(settings.steps) if sink is None or k not in sink.done]
+        done = settings.steps - len(todo)
+        for step in todo:
             t0 = time.perf_counter()
             angle = controller.move_to(settings.start_deg + step * 360.0 / settings.steps)
             t1 = time.perf_counter()
@@ -170,19 +175,23 @@ def run_structured_scan(
                 frames.append(_grey(frame.image))
             projector.blank()
             t2 = time.perf_counter()
-            parts.append(_process_step(frames, colour, spec, calibration, angle, step, centre,
-                                       settings))
+            record = decode_step(frames, colour, spec, angle)
+            parts.append(structured_step_cloud(record, step, calibration, settings))
+            if sink is not None:
+                raw = {f"pattern_{k:02d}": f for k, f in enumerate(frames)} \
+                    if sink.keep_frames else {}
+                sink.record(step, record, raw)
             del frames
             seconds["move"] += t1 - t0
             seconds["capture"] += t2 - t1
             seconds["process"] += time.perf_counter() - t2
-            done = step + 1
+            done += 1
             if progress is not None:
                 progress(done, settings.steps)
     except KeyboardInterrupt:
-        stopped_by = f"interrupted by the user at step {done + 1} of {settings.steps}"
+        stopped_by = f"interrupted by the user after {done} of {settings.steps} steps"
     except DeviceError as exc:
-        stopped_by = f"{exc} (at step {done + 1} of {settings.steps})"
+        stopped_by = f"{exc} (after {done} of {settings.steps} steps)"
     finally:
         try:
             projector.blank()
@@ -193,20 +202,38 @@ def run_structured_scan(
     return ScanResult(cloud, done, settings.steps, stopped_by, seconds)
 
 
-def _process_step(frames: list[np.ndarray], colour: np.ndarray | None,
-                  spec: GrayCodeSpec | PhaseGraySpec,
-                  calibration: Calibration, angle: float, step: int, centre: np.ndarray,
-                  settings: StructuredSettings) -> PointCloud:
-    """Decode one step's frames and triangulate them into object-frame points."""
+def decode_step(frames: list[np.ndarray], colour: np.ndarray | None,
+                spec: GrayCodeSpec | PhaseGraySpec, angle: float) -> dict[str, np.ndarray]:
+    """Decode one step's frames: what a session keeps of it.
+
+    Returns
+    -------
+    dict
+        ``angle`` (degrees), ``proj_x``, ``proj_y`` ((H, W) float32 projector
+        pixels, NaN where invalid), ``mask`` ((H, W) bool) and ``colour``
+        ((H, W, 3) uint8 BGR from the white frame; absent if there was none).
+    """
     dec = decode_phase(frames, spec) if isinstance(spec, PhaseGraySpec) else \
         decode_gray(frames, spec)
+    record = {"angle": np.array(angle), "proj_x": dec.proj_x.astype(np.float32),
+              "proj_y": dec.proj_y.astype(np.float32), "mask": dec.mask}
+    if colour is not None:
+        record["colour"] = colour
+    return record
+
+
+def structured_step_cloud(record: dict[str, np.ndarray], step: int, calibration: Calibration,
+                          settings: StructuredSettings) -> PointCloud:
+    """Triangulate one recorded step (see :func:`decode_step`) into object-frame points."""
+    angle = float(record["angle"])
+    proj_x, proj_y = record["proj_x"], record["proj_y"]
     # Wrong periods along the epipolar line pass the ray gate: the neighbours catch them.
-    mask = consistent_mask(dec.proj_x, dec.proj_y, dec.mask)
+    mask = consistent_mask(proj_x, proj_y, record["mask"])
     if settings.stride > 1:
         keep = np.zeros_like(mask)
         keep[::settings.stride, ::settings.stride] = True
         mask = mask & keep
-    pix, pts_cam = points_from_maps(dec.proj_x, dec.proj_y, mask, calibration.camera,
+    pix, pts_cam = points_from_maps(proj_x, proj_y, mask, calibration.camera,
                                     calibration.projector, max_gap_mm=settings.max_gap_mm,
                                     max_error_px=settings.max_error_px)
     edge = depth_edges(pix, pts_cam, mask.shape)
@@ -216,12 +243,13 @@ def _process_step(frames: list[np.ndarray], colour: np.ndarray | None,
     ok = ((obj[:, 2] >= settings.min_z_mm) & (obj[:, 2] <= settings.max_height_mm)
           & (radius <= settings.max_radius_mm))
     pix, obj = pix[ok], obj[ok]
+    colour = record.get("colour")
     if colour is not None and len(pix):
         bgr = sample_bilinear(colour, pix)
         colors = np.clip(np.rint(bgr[:, ::-1]), 0, 255).astype(np.uint8)
     else:
         colors = np.zeros((len(pix), 3), np.uint8)
-    view = np.tile(rotation_z(-angle) @ centre, (len(obj), 1))
+    view = np.tile(rotation_z(-angle) @ calibration.camera_center_table, (len(obj), 1))
     return PointCloud(points=obj, colors=colors, normals=None, viewpoints=view,
                       laser=np.full(len(obj), PROJECTOR_SOURCE, np.int8),
                       step=np.full(len(obj), step, np.int32))

@@ -16,6 +16,7 @@ is), then blurred with the camera's optics like every other light.
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -68,7 +69,10 @@ class Renderer:
     obj : SimObject
         The object on the table (turntable frame at angle 0).
     seed : int
-        Seed of the camera noise.
+        Seed of the camera noise.  The noise of a :meth:`render` frame is a pure
+        function of the seed and what is in view (scene, angle, lasers, pattern),
+        not of how many frames came before, so a scan resumed after a crash sees
+        the same frames as one that ran through.
     projector : ProjectorSpec or None
         The projector whose patterns :meth:`render` shows (default ``rig.projector``).
     """
@@ -79,6 +83,8 @@ class Renderer:
         self.projector = projector if projector is not None else rig.projector
         self._field: tuple[ProjectorSpec, tuple[float, float, float, float]] | None = None
         self._rng = np.random.default_rng(seed)
+        self._seed = int(seed)
+        self._scene_version = 0
         w, h = rig.camera.size
         self._shape = (h, w)
         u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
@@ -130,6 +136,7 @@ class Renderer:
         self._object_scene.add_triangles(obj.tensor_mesh())
         self._init_object_region()
         self._geom: _Geometry | None = None
+        self._scene_version = getattr(self, "_scene_version", 0) + 1
 
     def _cast(self, scene: o3d.t.geometry.RaycastingScene, eye: np.ndarray, dirs: np.ndarray):
         rays = np.empty((dirs.shape[0], 6), np.float32)
@@ -473,7 +480,10 @@ class Renderer:
             roi += patch * np.float32(gain)
             noise_sd[v0:v1, u0:u1] = cv2.sqrt(cv2.add(cv2.max(roi, 0.0),
                                                       optics.read_noise ** 2))
-        return self._encode(electrons, noise_sd)
+        key = zlib.crc32(np.array([angle_deg], np.float64).tobytes()
+                         + bytes(bool(x) for x in lasers_on)
+                         + (b"" if pattern is None else np.ascontiguousarray(pattern).tobytes()))
+        return self._encode(electrons, noise_sd, key=(self._scene_version, key))
 
     def _add_pattern(self, geom: _Geometry, pattern: np.ndarray,
                      electrons: np.ndarray) -> np.ndarray:
@@ -505,13 +515,19 @@ class Renderer:
         sd = cv2.sqrt(cv2.add(cv2.max(electrons, 0.0), optics.read_noise ** 2))
         return self._encode(electrons, sd)
 
-    def _encode(self, electrons: np.ndarray, noise_sd: np.ndarray) -> np.ndarray:
-        """Add noise to a BGR signal (H, W, 3) in electrons, saturate, gamma-encode to uint8."""
+    def _encode(self, electrons: np.ndarray, noise_sd: np.ndarray,
+                key: tuple[int, int] | None = None) -> np.ndarray:
+        """Add noise to a BGR signal (H, W, 3) in electrons, saturate, gamma-encode to uint8.
+
+        ``key`` (scene version, view hash) makes the noise a function of the view;
+        without it the noise follows the renderer's own random sequence.
+        """
         optics = self.rig.optics
         if optics.noise:
             # Shot noise (variance = signal) and read noise, as one Gaussian.
             n = electrons.size
-            start = int(self._rng.integers(0, self._noise_bank.size - n))
+            rng = self._rng if key is None else np.random.default_rng([self._seed, *key])
+            start = int(rng.integers(0, self._noise_bank.size - n))
             noise = self._noise_bank[start:start + n].reshape(electrons.shape)
             electrons = cv2.add(electrons, cv2.multiply(noise_sd, noise))
         level = cv2.max(cv2.multiply(electrons, 1.0 / optics.full_well), 0.0)
