@@ -370,6 +370,11 @@ def _scan_and_write(args: argparse.Namespace, controller, camera, projector, cal
     target = out if result.complete else out.with_suffix(".partial.ply")
     write_ply(cloud, target)
     render_preview(cloud, preview)
+    if sink is not None:
+        from scanner.cli_session import write_session_report
+
+        write_session_report(sink.folder, sink.folder / "report.html", cloud, calibration,
+                             preview, title=f"triscan scan {sink.folder}")
     render_s = getattr(camera, "render_seconds", None)
     timing = f"{elapsed:.1f} s" + ("" if render_s is None else
                                    f" (rendering {render_s:.1f} s, triscan "

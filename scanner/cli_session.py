@@ -94,6 +94,32 @@ def scan_sink(args: argparse.Namespace, mode: str, settings: object, calibration
     return writer
 
 
+def write_session_report(session_dir: Path, html_path: Path, cloud, calibration,
+                         preview: Path, *, title: str, mesh=None) -> Path:
+    """The session's HTML report: settings, calibration quality, points per step, views."""
+    import numpy as np
+
+    from scanner.report_html import write_html_report
+    from scanner.session import read_session
+
+    session = read_session(session_dir)
+    counts = np.bincount(cloud.step, minlength=session.steps) if len(cloud) else \
+        np.zeros(session.steps, int)
+    notes = list(session.problems)
+    missing = [k for k in range(session.steps) if k not in session.records]
+    if missing:
+        notes.append(f"{len(missing)} of {session.steps} steps not recorded (first: step "
+                     f"{missing[0]}); `triscan resume {session_dir}` scans them")
+    settings = {"mode": session.mode, "steps": session.steps, "created":
+                session.info.get("created"), "source": session.info.get("source"),
+                **session.info["settings"]}
+    return write_html_report(html_path, title=title, settings=settings,
+                             calibration_quality=dict(calibration.quality) or None,
+                             step_counts=[int(c) for c in counts[:session.steps]],
+                             preview_png=preview if preview.exists() else None, cloud=cloud,
+                             mesh=mesh, notes=notes)
+
+
 def cmd_resume(args: argparse.Namespace) -> int:
     """``triscan resume DIR``: the same scan again, appending to the session."""
     from scanner.cli import cmd_scan
@@ -179,6 +205,9 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     cloud = estimate_normals(cloud)
     write_ply(cloud, out)
     render_preview(cloud, preview)
+    report = write_session_report(args.session, out.with_suffix(".html"), cloud, calibration,
+                                  preview, title=f"triscan reconstruct {args.session}")
     print(f"{len(cloud)} points from {len(session.records)} of {session.steps} steps written "
-          f"to {out}; preview {preview}; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+          f"to {out}; preview {preview}; report {report}; {time.perf_counter() - t0:.1f} s",
+          file=sys.stderr)
     return 0
