@@ -222,3 +222,10 @@ def test_structured_session_resumes_and_reconstructs(tmp_path: Path) -> None:
     assert rec.returncode == 0, rec.stderr
     n_half, n_whole = len(read_ply(tmp_path / "half.ply")), len(read_ply(tmp_path / "whole.ply"))
     assert 0.15 * n_whole < n_half < 0.35 * n_whole
+
+
+def test_every_session_scan_writes_its_html_report(reference: Path) -> None:
+    page = (reference / "s" / "report.html").read_text()
+    assert page.count('class="bar') == STEPS  # one bar per step of the chart
+    assert "triscan-data" in page and "data:image/png;base64," in page
+    assert "http://" not in page and "https://" not in page
