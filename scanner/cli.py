@@ -382,7 +382,8 @@ def _scan_and_write(args: argparse.Namespace, controller, camera, projector, cal
     print(f"{len(cloud)} points from {result.steps_done} of {result.steps_total} steps written "
           f"to {target}; preview {preview}; {timing}", file=sys.stderr)
     if result.stopped_by:
-        print(f"triscan: error: scan stopped: {result.stopped_by}", file=sys.stderr)
+        again = f"; `triscan resume {sink.folder}` continues it" if sink is not None else ""
+        print(f"triscan: error: scan stopped: {result.stopped_by}{again}", file=sys.stderr)
         return EXIT_INTERRUPTED if "interrupted" in result.stopped_by else EXIT_ERROR
     return 0
 
