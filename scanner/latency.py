@@ -39,10 +39,11 @@ class LagMeasurement:
     lag_s : float
         Seconds to subtract from the camera's frame times (>= 0).
     stale_s : list of float
-        For each switch, the latest frame time (relative to the switch, s)
-        of a frame that did not yet show it (NaN if none came).
+        For each switch, the latest frame time of a frame that did not yet show
+        it, relative to the board's reply, s (NaN if none came).
     first_s : list of float
-        For each switch, the frame time (relative, s) of the first frame that did.
+        For each switch, the frame time of the first frame that did, relative to
+        the moment the command was sent, s.
     frame_period_s : float
         Median spacing of the frames seen, seconds.
     """
@@ -116,19 +117,25 @@ def measure_camera_lag(controller: Controller, camera: Camera, laser: int = 0, *
         for _ in range(switches):
             state = not state
             target = hi if state else lo
+            # The laser switches somewhere between sending the command and its reply: a
+            # changed frame bounds the lag from above counted from before the command, a
+            # stale one from below counted from after the reply, so the round trip (long
+            # on a loaded machine) never makes the lag too small.
+            before = time.monotonic()
             controller.set_laser(laser, state)
             t0 = time.monotonic()
             latest_stale = float("nan")
             while True:
-                frame = camera.capture(timeout=timeout_s, not_before=t0)
+                frame = camera.capture(timeout=timeout_s, not_before=before)
                 stamps.append(frame.timestamp)
                 level = float(_grey(frame.image)[mask].mean())
                 # Changed = at least 85 % of the way to the new level (a frame exposed
                 # across the switch is part-lit: it counts as not changed).
                 if abs(level - target) <= 0.15 * (hi - lo):
-                    first.append(frame.timestamp - t0)
+                    first.append(frame.timestamp - before)
                     break
-                latest_stale = frame.timestamp - t0
+                latest_stale = max(frame.timestamp - t0, latest_stale) \
+                    if np.isfinite(latest_stale) else frame.timestamp - t0
                 if time.monotonic() - t0 > timeout_s:
                     raise CameraError(f"camera {camera.name} never showed laser {laser} "
                                       f"switching {'on' if state else 'off'} within "
