@@ -144,6 +144,12 @@ def cmd_resume(args: argparse.Namespace) -> int:
             ns.profile = args.session / "devices.json"
         ns.session = None
         ns.no_progress = args.no_progress
+        if getattr(ns, "sim_faults", ""):
+            # The board's faults stood for the cable that was pulled: it is back now.
+            # The camera's (latency, stamp lag) are what the camera is, and stay.
+            kept = [f for f in ns.sim_faults.split(",")
+                    if f.strip().split("=")[0] in ("latency", "stamp_lag")]
+            ns.sim_faults = ",".join(kept)
         ns.resume_writer = writer
         left = session.steps - len(writer.done)
         print(f"session {args.session}: {len(writer.done)} of {session.steps} steps on disk, "

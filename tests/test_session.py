@@ -229,3 +229,17 @@ def test_every_session_scan_writes_its_html_report(reference: Path) -> None:
     assert page.count('class="bar') == STEPS  # one bar per step of the chart
     assert "triscan-data" in page and "data:image/png;base64," in page
     assert "http://" not in page and "https://" not in page
+
+
+def test_a_board_that_hangs_stops_the_scan_and_resume_finishes_it(reference: Path,
+                                                                 tmp_path: Path) -> None:
+    proc = triscan("scan", *SMALL, "--steps", str(STEPS), "--session", "s", "--out", "h.ply",
+                   "--timeout", "0.5", "--sim-faults", "stall_after=120", cwd=tmp_path)
+    assert proc.returncode == 1
+    assert "scan stopped" in proc.stderr and "triscan resume s" in proc.stderr
+    assert (tmp_path / "h.partial.ply").exists()
+    done = len(read_session(tmp_path / "s").records)
+    assert 0 < done < STEPS
+    res = triscan("resume", "s", "--no-progress", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    _same_cloud(reference / "ref.ply", tmp_path / "h.ply")
