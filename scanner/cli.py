@@ -228,6 +228,9 @@ def build_parser() -> argparse.ArgumentParser:
     from scanner.cli_session import add_parser as add_session_commands
 
     add_session_commands(sub)
+    from scanner.cli_models import add_parser as add_model_commands
+
+    add_model_commands(sub)
 
     doc = sub.add_parser("doctor", help="check the set-up: permissions, udev, camera, board, "
                                         "firmware")

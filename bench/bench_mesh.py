@@ -1,0 +1,195 @@
+"""Full-size benchmark of meshing and registration on the simulator.
+
+For each object: a full-size laser scan (1280x960 camera, noise on, ``--steps``
+table positions; the table turned fast, since motion is not under test), then
+
+* the two lasers' agreement (:func:`scanner.mesh.merge_lasers`);
+* cleaning (:func:`scanner.mesh.clean`), with what each stage removed;
+* screened Poisson at each ``--depths`` and ball pivoting on the cloud thinned
+  to ``--ball-voxel`` mm: points, triangles, watertight, time, and the
+  distance between the mesh and the true one in both directions: samples of
+  the reconstructed surface to the true mesh, and samples of the true surface
+  to the reconstruction (also without the base on the table, which no laser
+  sees); max (the two maxima give the Hausdorff distance), mean, RMS, p95.
+
+Then the two-pose registration: an asymmetric block scanned standing and turned
+90 degrees about x (re-placed on the table by the simulator's rule), registered
+(:func:`scanner.register.register`); the error of the recovered relative pose.
+
+Run: ``python bench/bench_mesh.py [--objects vase,star] [--steps 200] [--depths 8,9]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from scanner.cloud import PointCloud
+from scanner.controller import Controller
+from scanner.mesh import Mesh, ball_pivot_mesh, clean, merge_lasers, poisson_mesh, voxel_down
+from scanner.register import register, rotation_angle_deg
+from scanner.scan import ScanSettings, run_scan
+from sim.backend import create_rig
+from sim.objects import SimObject, place_on_table
+from sim.truth import surface_distances
+
+
+def scan(obj: str, steps: int, seed: int, size: tuple[int, int]) -> tuple[SimObject, PointCloud,
+                                                                         float]:
+    rig = create_rig(object=obj, width=size[0], height=size[1], seed=seed)
+    t0 = time.perf_counter()
+    try:
+        with Controller(rig.port) as ctl:
+            ctl.set_setting("speed", 36000)
+            ctl.set_setting("accel", 1000000)
+            result = run_scan(ctl, rig.camera, rig.ground_truth, ScanSettings(steps=steps))
+        return rig.obj, result.cloud, time.perf_counter() - t0
+    finally:
+        rig.close()
+
+
+def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, count: int,
+                rng: np.random.Generator) -> np.ndarray:
+    """Points (count, 3) spread uniformly by area over a triangle mesh."""
+    tri = vertices[triangles]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    face = rng.choice(len(tri), size=count, p=area / area.sum())
+    r1, r2 = np.sqrt(rng.random(count)), rng.random(count)
+    t = tri[face]
+    return ((1 - r1)[:, None] * t[:, 0] + (r1 * (1 - r2))[:, None] * t[:, 1]
+            + (r1 * r2)[:, None] * t[:, 2])
+
+
+def distances_to(mesh: Mesh, points: np.ndarray) -> np.ndarray:
+    """Unsigned distance (N,) mm from points (N, 3) to a reconstructed mesh."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+                        o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
+    d = scene.compute_distance(o3d.core.Tensor(points.astype(np.float32)), nthreads=0)
+    return d.numpy().astype(np.float64)
+
+
+def figures(d: np.ndarray) -> str:
+    return (f"max {d.max():.3f}  mean {d.mean():.3f}  RMS {np.sqrt(np.mean(d ** 2)):.3f}  "
+            f"p95 {np.percentile(d, 95):.3f} mm")
+
+
+def hausdorff_report(mesh: Mesh, obj: SimObject, samples: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    recon = np.concatenate([mesh.vertices, sample_mesh(mesh.vertices, mesh.triangles, samples,
+                                                       rng)])
+    to_true = surface_distances(obj, recon)
+    truth, _ = obj.sample_surface(samples, rng)
+    to_recon = distances_to(mesh, truth)
+    above = truth[:, 2] > 0.6  # the base on the table is seen by no laser
+    print(f"      mesh -> true:       {figures(to_true)}")
+    print(f"      true -> mesh:       {figures(to_recon)}")
+    print(f"      true -> mesh, no base: {figures(to_recon[above])}")
+    print(f"      Hausdorff {max(to_true.max(), to_recon.max()):.3f} mm")
+
+
+def report_mesh(name: str, mesh: Mesh, seconds: float, obj: SimObject, samples: int) -> None:
+    t0 = time.perf_counter()
+    watertight = mesh.is_watertight()
+    check = time.perf_counter() - t0
+    vol = f", volume {mesh.volume_mm3:,.0f} mm^3" if watertight else ""
+    print(f"    {name}: {len(mesh.vertices):,} vertices, {len(mesh):,} triangles, watertight "
+          f"{'yes' if watertight else 'no'} ({mesh.boundary_edges()} open edges){vol}; "
+          f"{seconds:.1f} s (+{check:.1f} s watertight check)")
+    hausdorff_report(mesh, obj, samples, seed=1)
+
+
+def bench_object(name: str, args: argparse.Namespace) -> None:
+    obj, cloud, scan_s = scan(name, args.steps, args.seed, (1280, 960))
+    print(f"{name}: {len(cloud):,} points from {args.steps} steps in {scan_s:.1f} s "
+          f"(true volume {Mesh(obj.vertices, obj.triangles).volume_mm3:,.0f} mm^3)")
+    t0 = time.perf_counter()
+    _, agreement = merge_lasers(cloud)
+    print(f"  {agreement.summary()}; point noise "
+          f"{agreement.pairs[0].noise_mm if agreement.pairs else float('nan'):.3f} mm "
+          f"({time.perf_counter() - t0:.1f} s)")
+    cleaned, report = clean(cloud)
+    print(f"  clean: {report.summary()} ({report.seconds:.1f} s)")
+    for depth in args.depths:
+        t0 = time.perf_counter()
+        mesh = poisson_mesh(cleaned, depth=depth)
+        report_mesh(f"Poisson depth {depth}", mesh, time.perf_counter() - t0, obj, args.samples)
+    t0 = time.perf_counter()
+    thin = voxel_down(cleaned, args.ball_voxel)
+    mesh = ball_pivot_mesh(thin)
+    report_mesh(f"ball pivoting on {len(thin):,} points ({args.ball_voxel} mm voxels)", mesh,
+                time.perf_counter() - t0, obj, args.samples)
+
+
+def asymmetric_block() -> tuple[np.ndarray, np.ndarray]:
+    """A 60 x 40 x 30 mm block with a boss on top and a knob on one side (no symmetry)."""
+    import open3d as o3d
+
+    block = o3d.geometry.TriangleMesh.create_box(60.0, 40.0, 30.0).subdivide_midpoint(3)
+    block.translate((-30.0, -20.0, 0.0))
+    boss = o3d.geometry.TriangleMesh.create_cylinder(radius=8.0, height=20.0, resolution=48,
+                                                     split=4)
+    boss.translate((14.0, 7.0, 38.0))
+    knob = o3d.geometry.TriangleMesh.create_sphere(radius=10.0, resolution=30)
+    knob.translate((-30.0, -6.0, 15.0))
+    mesh = block + boss + knob
+    return place_on_table(np.asarray(mesh.vertices)), np.asarray(mesh.triangles)
+
+
+def bench_registration(args: argparse.Namespace) -> None:
+    import open3d as o3d
+
+    turn = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # 90 deg about x
+    v, t = asymmetric_block()
+    with tempfile.TemporaryDirectory() as tmp:
+        clouds = []
+        for label, verts in (("standing", v), ("turned", v @ turn.T)):
+            mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts),
+                                             o3d.utility.Vector3iVector(t))
+            mesh.compute_triangle_normals()
+            path = Path(tmp) / f"{label}.stl"
+            o3d.io.write_triangle_mesh(str(path), mesh)
+            _, cloud, scan_s = scan(str(path), args.reg_steps, args.seed + len(clouds),
+                                    (1280, 960))
+            clouds.append(clean(cloud)[0])
+            print(f"registration: {label} scan, {len(cloud):,} points in {scan_s:.1f} s")
+    turned = v @ turn.T
+    shift = place_on_table(turned)[0] - turned[0]
+    truth = np.eye(4)
+    truth[:3, :3] = turn.T
+    truth[:3, 3] = -turn.T @ shift
+    r = register(clouds[1], clouds[0], seed=args.seed)
+    print(f"  {r.summary()}")
+    if r.ok:
+        err = np.linalg.inv(truth) @ r.transform
+        moved = clouds[1].points @ (r.transform[:3, :3] - truth[:3, :3]).T + (
+            r.transform[:3, 3] - truth[:3, 3])
+        print(f"  pose error: rotation {rotation_angle_deg(err):.4f} deg, translation "
+              f"{np.linalg.norm(err[:3, 3]):.4f} mm, largest displacement over the object "
+              f"{np.linalg.norm(moved, axis=1).max():.4f} mm (bar: 0.2 deg, 0.2 mm)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--objects", default="vase,star")
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--depths", default="8,9", help="Poisson octree depths, comma separated")
+    parser.add_argument("--ball-voxel", type=float, default=0.5)
+    parser.add_argument("--samples", type=int, default=200_000)
+    parser.add_argument("--reg-steps", type=int, default=120)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    args.depths = [int(d) for d in args.depths.split(",") if d]
+    for name in args.objects.split(","):
+        bench_object(name, args)
+    bench_registration(args)
+
+
+if __name__ == "__main__":
+    main()
