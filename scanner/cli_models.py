@@ -68,7 +68,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     mesh.add_argument("--no-clean", action="store_true",
                       help="keep the table and outliers (only normals are estimated)")
     mesh.add_argument("--preview", type=Path, metavar="FILE.png",
-                      help="preview image (default: beside --out, .png)")
+                      help="preview image (default: beside --out, .mesh.png)")
     mesh.set_defaults(func=cmd_mesh)
 
     merge = sub.add_parser("merge", help="register scans of one object in different poses "
@@ -86,8 +86,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def _check_out(out: Path, suffixes: tuple[str, ...], what: str) -> None:
     """Check an ``--out`` path before any work is done."""
     if out.suffix.lower() not in suffixes:
-        raise InputError(f"--out {out}: {what} is written as {' or '.join(suffixes)}; "
-                         f"use such a name")
+        kinds = suffixes[0] if len(suffixes) == 1 else \
+            f"{', '.join(suffixes[:-1])} or {suffixes[-1]}"
+        raise InputError(f"--out {out}: {what} is written as {kinds}; use such a name")
     if not out.parent.is_dir():
         raise InputError(f"--out {out}: folder {out.parent} does not exist")
     if out.is_dir():
@@ -104,7 +105,8 @@ def cmd_mesh(args: argparse.Namespace) -> int:
     from scanner.mesh import MESH_SUFFIXES
 
     _check_out(args.out, MESH_SUFFIXES, "the mesh")
-    preview = args.preview or args.out.with_suffix(".png")
+    # Not OUT.png: for `scan --out v.ply` then `mesh v.ply --out v.stl` that is the scan's own.
+    preview = args.preview or args.out.with_suffix(".mesh.png")
     _check_preview(preview)
     t0 = time.perf_counter()
     from scanner.cloud import read_ply

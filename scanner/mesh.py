@@ -395,9 +395,9 @@ def clean(
        ``nb_neighbors`` nearest neighbours is more than ``std_ratio`` standard
        deviations above the average of that mean;
     3. radius outliers (Open3D): points with fewer than ``min_points`` other
-       points within ``radius_mm`` (by default three times the median
-       distance from a point to its second-nearest neighbour, so the test
-       scales with the cloud's own spacing);
+       points within ``radius_mm`` (by default four times the 95th
+       percentile of the distance from a point to its nearest neighbour, so
+       the test scales with the cloud's own spacing, sparse parts included);
     4. voxel downsampling: one point per cube of ``voxel_mm``, at the mean
        position of the points in it, with their mean colour; ``viewpoints``,
        ``laser`` and ``step`` (which cannot be averaged) are those of the
@@ -459,8 +459,10 @@ def clean(
         if radius is not None and len(cur) > 2:
             r_mm = radius[0]
             if r_mm is None:
-                d, _ = cKDTree(cur.points).query(cur.points, k=[3])
-                r_mm = 3.0 * float(np.median(d[:, 0]))
+                # Scale-free: a scan's spacing varies a lot (surfaces seen at a grazing angle
+                # are sparse), so judge against nearly the sparsest real points.
+                d, _ = cKDTree(cur.points).query(cur.points, k=[2])
+                r_mm = 4.0 * float(np.percentile(d[:, 0], 95))
             # Open3D counts the point itself among the neighbours.
             with _quiet():
                 _, keep = pc.remove_radius_outlier(int(radius[1]) + 1, float(r_mm))
@@ -698,9 +700,11 @@ class Mesh:
         self-intersecting).  The manifold tests are Open3D's; Open3D's own
         self-intersection test compares triangle pairs and takes minutes above
         about 10^5 triangles, so the same property is checked here by casting
-        every edge as a ray (Open3D ``RaycastingScene``) and looking for a
-        triangle it passes through between its ends.  Each undirected edge
-        must also be used once in each direction (consistent orientation).
+        every edge as a ray (Open3D ``RaycastingScene``) for the triangles it
+        may pass through between its ends, each candidate then confirmed in
+        float64 (edges lying in a triangle's plane do not count).  Each
+        undirected edge must also be used once in each direction (consistent
+        orientation).  About 3 s for 10^6 triangles.
         """
         if len(self) == 0:
             return False
@@ -862,10 +866,9 @@ def poisson_mesh(
        horizontally below the lowest point: the object goes on down to the
        table), are removed with their triangles: surface that was
        extrapolated rather than seen.  Vertices on the box faces (the caps)
-       are kept.  With
-       ``close``, holes this leaves that are at most about 4 octree cells
-       across (scattered weak vertices in a well-scanned surface) are closed
-       again; larger trimmed areas stay open.
+       are kept.  With ``close``, holes this leaves that are at most about 4
+       octree cells across (scattered weak vertices in a well-scanned
+       surface) are closed again; larger trimmed areas stay open.
     4. Repairs: vertices closer than 0.01 cell merged (marching cubes makes
        needle triangles there, which can fold through their neighbours),
        degenerate, duplicated and non-manifold-edge triangles removed,

@@ -18,7 +18,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -60,7 +60,7 @@ class Registration:
     translation_mm : float
         Length of the translation part, mm.
     global_fitness : float
-        Fitness of the global (RANSAC) stage, at its coarser distance.
+        Fitness of the chosen global (RANSAC) result, at its coarser distance.
     voxel_mm : float
         Voxel size of the global stage, mm.
     source_points, target_points : int
@@ -149,6 +149,7 @@ def register(
     max_rmse_mm: float | None = None,
     min_points: int = 50,
     ransac_iterations: int = 100_000,
+    tries: int = 4,
 ) -> Registration:
     """Find the rigid transform carrying ``source`` onto ``target``.
 
@@ -157,7 +158,10 @@ def register(
        features (radius 5 voxels).
     2. Global registration: RANSAC over mutual feature matches (3 points a
        sample, edge-length and distance checks, 1.5 voxel inlier distance),
-       seeded with ``seed`` through ``open3d.utility.random.seed``.
+       ``tries`` times with seeds derived from ``seed`` (set through
+       ``open3d.utility.random.seed``); each result is refined and the one
+       with the best final fitness kept, since a single run can stop at a
+       plausible wrong pose (e.g. a block's flat faces matched unturned).
     3. Refinement: point-to-plane ICP on clouds thinned to ``voxel_mm / 8``,
        with correspondence distances of 1.5 and then 0.5 ``voxel_mm`` and a
        Tukey robust loss (half that distance), so points outside the overlap
@@ -187,7 +191,9 @@ def register(
         Fewest points each cloud must have, after the global stage's thinning
         too.
     ransac_iterations : int
-        Most RANSAC iterations.
+        Most RANSAC iterations per run.
+    tries : int
+        Independent RANSAC runs (at least 1).
 
     Returns
     -------
@@ -210,8 +216,8 @@ def register(
     if voxel_mm is None:
         diag = float(np.linalg.norm(target.points.max(axis=0) - target.points.min(axis=0)))
         voxel_mm = max(diag / 50.0, 0.5)
-    if not voxel_mm > 0:
-        raise ValueError(f"voxel_mm must be positive, got {voxel_mm}")
+    if not voxel_mm > 0 or tries < 1:
+        raise ValueError(f"need voxel_mm > 0 and tries >= 1, got {voxel_mm}, {tries}")
     voxel = float(voxel_mm)
     o3d = _open3d()
     reg = o3d.pipelines.registration
@@ -226,14 +232,21 @@ def register(
     with _quiet():
         fs = reg.compute_fpfh_feature(ps, feature)
         ft = reg.compute_fpfh_feature(pt, feature)
-        o3d.utility.random.seed(int(seed))
-        coarse = reg.registration_ransac_based_on_feature_matching(
-            ps, pt, fs, ft, True, 1.5 * voxel,
-            reg.TransformationEstimationPointToPoint(False), 3,
-            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-             reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
-            reg.RANSACConvergenceCriteria(int(ransac_iterations), 0.999))
-    if coarse.fitness <= 0 or len(coarse.correspondence_set) < 3:
+    # Several independent RANSAC runs: one can settle on a plausible wrong pose (flat faces of
+    # a block matched without the turn); the best after refinement wins.
+    candidates = []
+    for run_seed in np.random.SeedSequence(seed).generate_state(tries):
+        with _quiet():
+            o3d.utility.random.seed(int(run_seed) & 0x7FFFFFFF)
+            coarse = reg.registration_ransac_based_on_feature_matching(
+                ps, pt, fs, ft, True, 1.5 * voxel,
+                reg.TransformationEstimationPointToPoint(False), 3,
+                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+                 reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+                reg.RANSACConvergenceCriteria(int(ransac_iterations), 0.9999))
+        if coarse.fitness > 0 and len(coarse.correspondence_set) >= 3:
+            candidates.append(coarse)
+    if not candidates:
         return fail("the global search found no consistent match between the clouds' features",
                     voxel_mm=voxel)
 
@@ -243,22 +256,27 @@ def register(
     # Normals over a whole voxel: smaller neighbourhoods hold a single stripe and are noisy.
     ps = _o3d_cloud(_prepare(source, fine, voxel))
     pt = _o3d_cloud(_prepare(target, fine, voxel))
-    transform = np.asarray(coarse.transformation, dtype=np.float64).copy()
-    with _quiet():
-        for dist in (1.5 * voxel, 0.5 * voxel):
-            result = reg.registration_icp(
-                ps, pt, dist, transform,
-                reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=0.5 * dist)),
-                reg.ICPConvergenceCriteria(relative_fitness=1e-8, relative_rmse=1e-8,
-                                           max_iteration=100))
-            transform = np.asarray(result.transformation, dtype=np.float64).copy()
-    fitness, rmse = _match_figures(ps, pt, transform, voxel)
+    best = None
+    for coarse in candidates:
+        transform = np.asarray(coarse.transformation, dtype=np.float64).copy()
+        with _quiet():
+            for dist in (1.5 * voxel, 0.5 * voxel):
+                result = reg.registration_icp(
+                    ps, pt, dist, transform,
+                    reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=0.5 * dist)),
+                    reg.ICPConvergenceCriteria(relative_fitness=1e-8, relative_rmse=1e-8,
+                                               max_iteration=100))
+                transform = np.asarray(result.transformation, dtype=np.float64).copy()
+        fitness, rmse = _match_figures(ps, pt, transform, voxel)
+        if best is None or (fitness, -rmse) > (best[0], -best[1]):
+            best = (fitness, rmse, transform, float(coarse.fitness))
+    fitness, rmse, transform, global_fitness = best
     figures = {
         "transform": transform, "fitness": fitness,
         "inlier_rmse_mm": rmse, "max_distance_mm": voxel,
         "rotation_deg": rotation_angle_deg(transform),
         "translation_mm": float(np.linalg.norm(transform[:3, 3])),
-        "global_fitness": float(coarse.fitness), "voxel_mm": voxel,
+        "global_fitness": global_fitness, "voxel_mm": voxel,
     }
     rest = {k: v for k, v in figures.items() if k != "transform"}
     if fitness < min_fitness:
@@ -274,10 +292,8 @@ def register(
 def merge_poses(
     clouds: Sequence[PointCloud],
     *,
-    voxel_mm: float | None = None,
-    seed: int = 0,
-    min_fitness: float = 0.4,
     strict: bool = True,
+    **options: Any,
 ) -> tuple[PointCloud, list[Registration]]:
     """Register every cloud onto the first and join them, in the first cloud's frame.
 
@@ -285,11 +301,11 @@ def merge_poses(
     ----------
     clouds : sequence of PointCloud
         At least one; the first is the reference.
-    voxel_mm, seed, min_fitness
-        As for :func:`register`.
     strict : bool
         Raise when a registration fails; with False, a cloud that fails is
         left out of the merge (its failed Registration is still returned).
+    **options
+        Passed to :func:`register` (``voxel_mm``, ``seed``, ``min_fitness``, ...).
 
     Returns
     -------
@@ -311,7 +327,7 @@ def merge_poses(
     out = [clouds[0]]
     regs: list[Registration] = []
     for i, cloud in enumerate(clouds[1:], start=1):
-        r = register(cloud, clouds[0], voxel_mm=voxel_mm, seed=seed, min_fitness=min_fitness)
+        r = register(cloud, clouds[0], **options)
         regs.append(r)
         if r.ok:
             out.append(transform_cloud(cloud, r.transform))

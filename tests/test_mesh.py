@@ -394,7 +394,7 @@ def test_mesh_command(tmp_path, vase, capsys) -> None:
     assert f"{len(cloud)} points in" in line and "watertight yes" in line
     mesh = read_mesh(out)
     assert mesh.is_watertight()
-    assert (tmp_path / "vase.png").is_file()
+    assert (tmp_path / "vase.mesh.png").is_file()
 
     ball = tmp_path / "ball.obj"
     assert run_cli("mesh", str(src), "--out", str(ball), "--method", "ball", "--voxel", "2",

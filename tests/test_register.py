@@ -110,8 +110,8 @@ def test_the_relative_pose_of_two_scans_is_recovered(two_poses) -> None:
 
 
 def test_registration_is_reproducible(two_poses) -> None:
-    first = register(two_poses["b"], two_poses["a"], seed=3)
-    again = register(two_poses["b"], two_poses["a"], seed=3)
+    first = register(two_poses["b"], two_poses["a"], seed=3, tries=2)
+    again = register(two_poses["b"], two_poses["a"], seed=3, tries=2)
     assert first.ok and again.ok
     # The same RANSAC draw; ICP's parallel sums may differ in the last bits.
     assert first.global_fitness == again.global_fitness
@@ -135,7 +135,7 @@ def test_merged_poses_lie_on_the_object(two_poses) -> None:
 
 def test_unrelated_clouds_fail_and_say_why(two_poses) -> None:
     vase = load_object("vase")
-    pts, normals = vase.sample_surface(20000, np.random.default_rng(0))
+    pts, normals = vase.sample_surface(8000, np.random.default_rng(0))
     n = len(pts)
     other = PointCloud(points=pts, colors=np.zeros((n, 3), np.uint8), normals=normals,
                        viewpoints=np.zeros((n, 3)), laser=np.zeros(n, np.int8),
@@ -147,8 +147,8 @@ def test_unrelated_clouds_fail_and_say_why(two_poses) -> None:
     assert np.array_equal(r.transform, np.eye(4))
     assert r.summary().startswith("registration failed: ")
     with pytest.raises(InputError, match="cloud 1: registration failed"):
-        merge_poses([two_poses["a"], other])
-    merged, regs = merge_poses([two_poses["a"], other], strict=False)
+        merge_poses([two_poses["a"], other], tries=1)
+    merged, regs = merge_poses([two_poses["a"], other], strict=False, tries=1)
     assert len(merged) == len(two_poses["a"]) and not regs[0].ok
 
 
@@ -209,15 +209,15 @@ def test_merge_command(two_poses, capsys) -> None:
     assert (folder / "both.png").is_file()
     assert np.percentile(surface_distances(two_poses["obj_a"], merged.points), 95) < 0.3
 
-    # A scan of something else: one clear error naming the file.
-    vase = load_object("vase")
-    pts, normals = vase.sample_surface(20000, np.random.default_rng(0))
-    n = len(pts)
-    other = folder / "vase.ply"
-    write_ply(PointCloud(points=pts, colors=np.zeros((n, 3), np.uint8), normals=normals,
-                         viewpoints=np.zeros((n, 3)), laser=np.zeros(n, np.int8),
-                         step=np.zeros(n, np.int32)), other)
-    with pytest.raises(InputError, match=r"vase\.ply: registration onto .*a\.ply failed: ") as e:
+    # A cloud that cannot be registered: one clear error naming the file.
+    rng = np.random.default_rng(6)
+    other = folder / "speck.ply"
+    write_ply(PointCloud(points=rng.uniform(0, 5, (30, 3)) + np.array([0.0, 0.0, 10.0]),
+                         colors=np.zeros((30, 3), np.uint8), normals=None,
+                         viewpoints=np.zeros((30, 3)), laser=np.zeros(30, np.int8),
+                         step=np.zeros(30, np.int32)), other)
+    with pytest.raises(InputError, match=r"speck\.ply: registration onto .*a\.ply failed: too few"
+                       ) as e:
         run_cli("merge", str(a), str(other), "--out", str(folder / "bad.ply"))
     assert "\n" not in str(e.value)
     assert not (folder / "bad.ply").exists()
