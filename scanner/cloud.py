@@ -665,6 +665,32 @@ def _write_png(img_rgb: np.ndarray, path: Path) -> None:
         raise InputError(f"cannot write preview to {path}: {reason}") from exc
 
 
+def check_preview_args(path: str | Path, size: Sequence[int],
+                       views: Iterable[str]) -> tuple[Path, int, int, list[str]]:
+    """Check a preview's path, size and views before any rendering (the common mistakes).
+
+    Returns ``(path, width, height, views)``; InputError for a size under
+    64 x 64 px, no or unknown views, or a path that cannot be written.
+    """
+    path = Path(path)
+    width, height = (int(v) for v in size)
+    if width < 64 or height < 64:
+        raise InputError(f"preview size must be at least 64 x 64 px, got {width} x {height}")
+    views = list(views)
+    if not views:
+        raise InputError("preview needs at least one view")
+    unknown = [v for v in views if v not in PREVIEW_VIEWS]
+    if unknown:
+        raise InputError(
+            f"unknown preview view {unknown[0]!r} (choose from {', '.join(PREVIEW_VIEWS)})"
+        )
+    if not path.parent.is_dir():
+        raise InputError(f"cannot write preview to {path}: directory {path.parent} does not exist")
+    if path.is_dir():
+        raise InputError(f"cannot write preview to {path}: it is a directory")
+    return path, width, height, views
+
+
 def render_preview(
     cloud: PointCloud,
     path: PathLike,
@@ -708,24 +734,7 @@ def render_preview(
         ``cannot write preview to <path>: <reason>`` when the file cannot be
         written.
     """
-    path = Path(path)
-    width, height = (int(v) for v in size)
-    if width < 64 or height < 64:
-        raise InputError(f"preview size must be at least 64 x 64 px, got {width} x {height}")
-    views = list(views)
-    if not views:
-        raise InputError("preview needs at least one view")
-    unknown = [v for v in views if v not in PREVIEW_VIEWS]
-    if unknown:
-        raise InputError(
-            f"unknown preview view {unknown[0]!r} (choose from {', '.join(PREVIEW_VIEWS)})"
-        )
-
-    # Fail before rendering, not after, for the common mistakes.
-    if not path.parent.is_dir():
-        raise InputError(f"cannot write preview to {path}: directory {path.parent} does not exist")
-    if path.is_dir():
-        raise InputError(f"cannot write preview to {path}: it is a directory")
+    path, width, height, views = check_preview_args(path, size, views)
 
     font_scale = max(0.35, 0.6 * min(width / 1200, height / 900))
     img = np.empty((height, width, 3), np.uint8)

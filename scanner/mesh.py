@@ -35,6 +35,7 @@ from scanner.cloud import (
     _quiet,
     _view_basis,
     _write_png,
+    check_preview_args,
     estimate_normals,
 )
 from scanner.errors import InputError
@@ -1360,21 +1361,7 @@ def render_mesh_preview(
         For an unknown view, a size under 64 x 64 px or no views, or
         ``cannot write preview to <path>: <reason>``.
     """
-    path = Path(path)
-    width, height = (int(v) for v in size)
-    if width < 64 or height < 64:
-        raise InputError(f"preview size must be at least 64 x 64 px, got {width} x {height}")
-    views = list(views)
-    if not views:
-        raise InputError("preview needs at least one view")
-    unknown = [v for v in views if v not in PREVIEW_VIEWS]
-    if unknown:
-        raise InputError(
-            f"unknown preview view {unknown[0]!r} (choose from {', '.join(PREVIEW_VIEWS)})")
-    if not path.parent.is_dir():
-        raise InputError(f"cannot write preview to {path}: directory {path.parent} does not exist")
-    if path.is_dir():
-        raise InputError(f"cannot write preview to {path}: it is a directory")
+    path, width, height, views = check_preview_args(path, size, views)
 
     font_scale = max(0.35, 0.6 * min(width / 1200, height / 900))
     img = np.empty((height, width, 3), np.uint8)

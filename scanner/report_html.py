@@ -26,7 +26,6 @@ import importlib.resources
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -34,6 +33,7 @@ import numpy as np
 
 from scanner.cloud import PointCloud
 from scanner.errors import InputError
+from scanner.fileio import atomic_write
 
 __all__ = ["subsample_indices", "write_html_report"]
 
@@ -454,23 +454,4 @@ def _page(*, title: str, settings: Mapping[str, object],
 
 
 def _write_atomic(path: Path, payload: bytes) -> None:
-    try:
-        fd, tmp_name = tempfile.mkstemp(suffix=".html", prefix=".tmp-", dir=path.parent)
-    except OSError as exc:
-        reason = exc.strerror or str(exc)
-        if not path.parent.is_dir():
-            reason = f"directory {path.parent} does not exist"
-        raise InputError(f"cannot write HTML report to {path}: {reason}") from exc
-    tmp = Path(tmp_name)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(payload)
-        # mkstemp makes the file private (0600); give it the usual permissions.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise InputError(f"cannot write HTML report to {path}: {exc.strerror or exc}") from exc
-    finally:
-        tmp.unlink(missing_ok=True)
+    atomic_write(path, payload, "HTML report")

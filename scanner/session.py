@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from scanner.errors import InputError
+from scanner.fileio import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -56,12 +57,7 @@ _MODES = ("laser", "structured")
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, data, "session file", durable=True)
 
 
 def _npz_bytes(arrays: Mapping[str, np.ndarray], compress: bool) -> bytes:
