@@ -12,8 +12,9 @@ table positions; the table turned fast, since motion is not under test), then
   to the reconstruction (also without the base on the table, which no laser
   sees); max (the two maxima give the Hausdorff distance), mean, RMS, p95.
 
-Then the two-pose registration: an asymmetric block scanned standing and turned
-90 degrees about x (re-placed on the table by the simulator's rule), registered
+Then the two-pose registration: the asymmetric built-in ``block`` scanned standing
+and turned 90 degrees about x (``pose="x90"``, re-placed on the table by the
+simulator's rule), registered
 (:func:`scanner.register.register`); the error of the recovered relative pose.
 
 Run: ``python bench/bench_mesh.py [--objects vase,star] [--steps 200] [--depths 8,9]``.
@@ -22,9 +23,7 @@ Run: ``python bench/bench_mesh.py [--objects vase,star] [--steps 200] [--depths 
 from __future__ import annotations
 
 import argparse
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -34,13 +33,13 @@ from scanner.mesh import Mesh, ball_pivot_mesh, clean, merge_lasers, poisson_mes
 from scanner.register import register, rotation_angle_deg
 from scanner.scan import ScanSettings, run_scan
 from sim.backend import create_rig
-from sim.objects import SimObject, place_on_table
+from sim.objects import SimObject, parse_pose, turn_object
 from sim.truth import surface_distances
 
 
-def scan(obj: str, steps: int, seed: int, size: tuple[int, int]) -> tuple[SimObject, PointCloud,
-                                                                         float]:
-    rig = create_rig(object=obj, width=size[0], height=size[1], seed=seed)
+def scan(obj: str, steps: int, seed: int, size: tuple[int, int], pose: str = ""
+         ) -> tuple[SimObject, PointCloud, float]:
+    rig = create_rig(object=obj, pose=pose, width=size[0], height=size[1], seed=seed)
     t0 = time.perf_counter()
     try:
         with Controller(rig.port) as ctl:
@@ -127,43 +126,16 @@ def bench_object(name: str, args: argparse.Namespace) -> None:
                 time.perf_counter() - t0, obj, args.samples)
 
 
-def asymmetric_block() -> tuple[np.ndarray, np.ndarray]:
-    """A 60 x 40 x 30 mm block with a boss on top and a knob on one side (no symmetry)."""
-    import open3d as o3d
-
-    block = o3d.geometry.TriangleMesh.create_box(60.0, 40.0, 30.0).subdivide_midpoint(3)
-    block.translate((-30.0, -20.0, 0.0))
-    boss = o3d.geometry.TriangleMesh.create_cylinder(radius=8.0, height=20.0, resolution=48,
-                                                     split=4)
-    boss.translate((14.0, 7.0, 38.0))
-    knob = o3d.geometry.TriangleMesh.create_sphere(radius=10.0, resolution=30)
-    knob.translate((-30.0, -6.0, 15.0))
-    mesh = block + boss + knob
-    return place_on_table(np.asarray(mesh.vertices)), np.asarray(mesh.triangles)
-
-
 def bench_registration(args: argparse.Namespace) -> None:
-    import open3d as o3d
-
-    turn = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # 90 deg about x
-    v, t = asymmetric_block()
-    with tempfile.TemporaryDirectory() as tmp:
-        clouds = []
-        for label, verts in (("standing", v), ("turned", v @ turn.T)):
-            mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts),
-                                             o3d.utility.Vector3iVector(t))
-            mesh.compute_triangle_normals()
-            path = Path(tmp) / f"{label}.stl"
-            o3d.io.write_triangle_mesh(str(path), mesh)
-            _, cloud, scan_s = scan(str(path), args.reg_steps, args.seed + len(clouds),
-                                    (1280, 960))
-            clouds.append(clean(cloud)[0])
-            print(f"registration: {label} scan, {len(cloud):,} points in {scan_s:.1f} s")
-    turned = v @ turn.T
-    shift = place_on_table(turned)[0] - turned[0]
-    truth = np.eye(4)
-    truth[:3, :3] = turn.T
-    truth[:3, 3] = -turn.T @ shift
+    clouds, objs = [], []
+    for label, pose in (("standing", ""), ("turned", "x90")):
+        obj, cloud, scan_s = scan("block", args.reg_steps, args.seed + len(clouds), (1280, 960),
+                                  pose=pose)
+        clouds.append(clean(cloud)[0])
+        objs.append(obj)
+        print(f"registration: block {label} scan, {len(cloud):,} points in {scan_s:.1f} s")
+    # The simulator re-placed it: p_turned = T p_standing, so turned to standing is T^-1.
+    truth = np.linalg.inv(turn_object(objs[0], parse_pose("x90"))[1])
     r = register(clouds[1], clouds[0], seed=args.seed)
     print(f"  {r.summary()}")
     if r.ok:

@@ -1,7 +1,10 @@
 """``triscan mesh`` and ``triscan merge``: surfaces from clouds, and scans joined.
 
 Split from :mod:`scanner.cli`; :func:`add_parser` adds both commands to the
-top-level subparsers.  Each command returns an exit status and raises
+top-level subparsers, and :func:`add_mesh_options`, :func:`mesh_cloud` and
+:func:`register_and_join` serve ``triscan scan --mesh/--merge-with`` and
+``triscan reconstruct --mesh`` as well, so every way to a model is the same.
+Each command returns an exit status and raises
 :class:`~scanner.errors.TriscanError` subclasses for user mistakes, which the
 CLI prints as one line.  The heavy modules (Open3D) are imported inside the
 commands, so ``--help`` and argument errors stay instant.
@@ -11,11 +14,20 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from scanner.errors import InputError
 
-__all__ = ["add_parser", "cmd_merge", "cmd_mesh"]
+if TYPE_CHECKING:
+    from scanner.cloud import PointCloud
+    from scanner.mesh import Mesh
+
+__all__ = ["MeshOptions", "add_mesh_options", "add_parser", "check_out", "cmd_merge",
+           "cmd_mesh", "mesh_cloud", "mesh_options", "mesh_summary", "read_clouds",
+           "register_and_join"]
 
 
 def _positive_float(text: str) -> float:
@@ -48,25 +60,72 @@ def _depth(text: str) -> int:
     return value
 
 
+@dataclass(frozen=True)
+class MeshOptions:
+    """How a cloud becomes a mesh (the options of ``triscan mesh``).
+
+    Attributes
+    ----------
+    method : str
+        ``"poisson"`` or ``"ball"``.
+    depth : int
+        Poisson octree depth.
+    trim : float
+        Poisson density trimming quantile in [0, 1).
+    voxel_mm : float or None
+        Thin to one point per cube of this edge first, mm.
+    clean : bool
+        Remove the table and outliers first.
+    """
+
+    method: str = "poisson"
+    depth: int = 9
+    trim: float = 0.02
+    voxel_mm: float | None = None
+    clean: bool = True
+
+
+def add_mesh_options(parser: argparse.ArgumentParser, prefix: str = "") -> None:
+    """Add the meshing options; ``prefix`` ``"mesh-"`` gives ``--mesh-method`` and so on
+    (for ``scan`` and ``reconstruct``, where ``--voxel`` alone would be ambiguous)."""
+    flag, dest = f"--{prefix}", prefix.replace("-", "_")
+    d = MeshOptions()
+    parser.add_argument(f"{flag}method", dest=f"{dest}method", choices=("poisson", "ball"),
+                        default=d.method,
+                        help="poisson: smooth surface, closed where the scan allows (default); "
+                             "ball: ball pivoting through the points themselves")
+    parser.add_argument(f"{flag}depth", dest=f"{dest}depth", type=_depth, default=d.depth,
+                        metavar="N",
+                        help="Poisson octree depth: finest cell = 1.1 x size / 2^N (default 9; "
+                             "8 for a noisy or sparse scan)")
+    parser.add_argument(f"{flag}trim", dest=f"{dest}trim", type=_fraction, default=d.trim,
+                        metavar="Q",
+                        help="Poisson: remove the least supported fraction Q of the surface "
+                             "where no point is near (default 0.02; 0 keeps a closed mesh)")
+    parser.add_argument(f"{flag}voxel", dest=f"{dest}voxel", type=_positive_float,
+                        metavar="MM", help="thin the cloud to one point per MM cube first")
+    parser.add_argument(f"{flag}no-clean", dest=f"{dest}no_clean", action="store_true",
+                        help="keep the table and outliers (only normals are estimated)")
+
+
+def mesh_options(args: argparse.Namespace, prefix: str = "") -> MeshOptions:
+    """The :class:`MeshOptions` of parsed arguments (see :func:`add_mesh_options`)."""
+    dest = prefix.replace("-", "_")
+    d = MeshOptions()
+    return MeshOptions(method=getattr(args, f"{dest}method", d.method),
+                       depth=getattr(args, f"{dest}depth", d.depth),
+                       trim=getattr(args, f"{dest}trim", d.trim),
+                       voxel_mm=getattr(args, f"{dest}voxel", d.voxel_mm),
+                       clean=not getattr(args, f"{dest}no_clean", False))
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Add ``mesh`` and ``merge`` to the top-level subparsers."""
     mesh = sub.add_parser("mesh", help="turn a point cloud into a triangle mesh (STL, OBJ, PLY)")
     mesh.add_argument("cloud", type=Path, metavar="IN.ply", help="point cloud (from triscan scan)")
     mesh.add_argument("--out", type=Path, required=True, metavar="FILE",
                       help="mesh to write: .stl (binary, no colours), .obj or .ply")
-    mesh.add_argument("--method", choices=("poisson", "ball"), default="poisson",
-                      help="poisson: smooth surface, closed where the scan allows (default); "
-                           "ball: ball pivoting through the points themselves")
-    mesh.add_argument("--depth", type=_depth, default=9, metavar="N",
-                      help="Poisson octree depth: finest cell = 1.1 x size / 2^N (default 9; 8 "
-                           "for a noisy or sparse scan)")
-    mesh.add_argument("--trim", type=_fraction, default=0.02, metavar="Q",
-                      help="Poisson: remove the least supported fraction Q of the surface where "
-                           "no point is near (default 0.02; 0 keeps a closed mesh)")
-    mesh.add_argument("--voxel", type=_positive_float, metavar="MM",
-                      help="thin the cloud to one point per MM cube first")
-    mesh.add_argument("--no-clean", action="store_true",
-                      help="keep the table and outliers (only normals are estimated)")
+    add_mesh_options(mesh)
     mesh.add_argument("--preview", type=Path, metavar="FILE.png",
                       help="preview image (default: beside --out, .mesh.png)")
     mesh.set_defaults(func=cmd_mesh)
@@ -83,16 +142,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     merge.set_defaults(func=cmd_merge)
 
 
-def _check_out(out: Path, suffixes: tuple[str, ...], what: str) -> None:
-    """Check an ``--out`` path before any work is done."""
+def check_out(out: Path, suffixes: tuple[str, ...], what: str, option: str = "--out") -> None:
+    """Check an output path before any work is done (suffix, folder, not a directory)."""
     if out.suffix.lower() not in suffixes:
         kinds = suffixes[0] if len(suffixes) == 1 else \
             f"{', '.join(suffixes[:-1])} or {suffixes[-1]}"
-        raise InputError(f"--out {out}: {what} is written as {kinds}; use such a name")
+        raise InputError(f"{option} {out}: {what} is written as {kinds}; use such a name")
     if not out.parent.is_dir():
-        raise InputError(f"--out {out}: folder {out.parent} does not exist")
+        raise InputError(f"{option} {out}: folder {out.parent} does not exist")
     if out.is_dir():
-        raise InputError(f"--out {out}: it is a directory")
+        raise InputError(f"{option} {out}: it is a directory")
 
 
 def _check_preview(preview: Path) -> None:
@@ -100,52 +159,130 @@ def _check_preview(preview: Path) -> None:
         raise InputError(f"--preview {preview}: folder {preview.parent} does not exist")
 
 
+def mesh_cloud(cloud: PointCloud, options: MeshOptions, *, source: str,
+               say: Callable[[str], None]) -> tuple[Mesh, PointCloud]:
+    """Merge the lasers (saying how well they agree), clean, and mesh a cloud.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        Turntable frame, mm; ``cloud.laser`` tells the lasers apart.
+    options : MeshOptions
+    source : str
+        What the cloud is, for messages (a file name).
+    say : callable
+        Takes each line of the report (laser agreement, clean-up counts).
+
+    Returns
+    -------
+    mesh : Mesh
+        At least one triangle.
+    cleaned : PointCloud
+        The points the mesh was made from, with outward normals.
+
+    Raises
+    ------
+    InputError
+        Too few points (before or after cleaning), or no triangles.
+    """
+    from scanner.mesh import (
+        ball_pivot_mesh,
+        clean,
+        merge_lasers,
+        orient_normals,
+        poisson_mesh,
+        voxel_down,
+    )
+
+    n_in = len(cloud)
+    if n_in < 4:
+        raise InputError(f"{source} has {n_in} points: too few to mesh")
+    if len(set(cloud.laser.tolist())) > 1:
+        cloud, agreement = merge_lasers(cloud)
+        say(agreement.summary())
+    if not options.clean:
+        if options.voxel_mm:
+            cloud = voxel_down(cloud, options.voxel_mm)
+        if cloud.normals is None:
+            cloud = orient_normals(cloud)
+    else:
+        cloud, report = clean(cloud, voxel_mm=options.voxel_mm)
+        say(f"clean-up: {report.summary()}")
+        if len(cloud) < 4:
+            raise InputError(f"{source}: only {len(cloud)} of {n_in} points are left after "
+                             "cleaning (all table or outliers?); try --no-clean")
+    if options.method == "poisson":
+        mesh = poisson_mesh(cloud, depth=options.depth, density_quantile=options.trim)
+    else:
+        mesh = ball_pivot_mesh(cloud)
+    if len(mesh) == 0:
+        raise InputError(f"{source}: meshing gave no triangles")
+    return mesh, cloud
+
+
+def mesh_summary(mesh: Mesh) -> str:
+    """One line: triangles, vertices, watertight or how many open edges."""
+    closed = "watertight" if mesh.is_watertight() else f"{mesh.boundary_edges()} open edges"
+    return f"{len(mesh)} triangles, {len(mesh.vertices)} vertices, {closed}"
+
+
+def read_clouds(paths: Sequence[Path]) -> list[PointCloud]:
+    """Read and clean clouds for registration (the table and outliers would only confuse
+    the match, and land in the air once turned); an unusable file is named."""
+    from scanner.cloud import read_ply
+    from scanner.mesh import clean
+
+    cleaned = []
+    for path in paths:
+        cloud, _ = clean(read_ply(path))
+        if len(cloud) == 0:
+            raise InputError(f"{path}: no points left after cleaning")
+        cleaned.append(cloud)
+    return cleaned
+
+
+def register_and_join(clouds: Sequence[PointCloud], names: Sequence[str], *,
+                      voxel_mm: float | None = None, seed: int = 0,
+                      say: Callable[[str], None]) -> PointCloud:
+    """Register every cleaned cloud onto the first and join them in the first one's frame.
+
+    Raises
+    ------
+    InputError
+        ``NAME: registration onto FIRST failed: REASON`` for the first that fails.
+    """
+    from scanner.cloud import PointCloud
+    from scanner.register import register, transform_cloud
+
+    parts = [clouds[0]]
+    for name, cloud in zip(names[1:], clouds[1:], strict=True):
+        r = register(cloud, clouds[0], voxel_mm=voxel_mm, seed=seed)
+        if not r.ok:
+            raise InputError(f"{name}: registration onto {names[0]} failed: {r.reason}")
+        say(f"{name}: fitness {r.fitness:.3f}, RMSE {r.inlier_rmse_mm:.3f} mm; turned "
+            f"{r.rotation_deg:.2f} deg, moved {r.translation_mm:.2f} mm")
+        parts.append(transform_cloud(cloud, r.transform))
+    return PointCloud.concatenate(parts)
+
+
 def cmd_mesh(args: argparse.Namespace) -> int:
     """``triscan mesh IN.ply --out FILE``: read, clean, mesh, write, preview; one summary line."""
     from scanner.mesh import MESH_SUFFIXES
 
-    _check_out(args.out, MESH_SUFFIXES, "the mesh")
+    check_out(args.out, MESH_SUFFIXES, "the mesh")
     # Not OUT.png: for `scan --out v.ply` then `mesh v.ply --out v.stl` that is the scan's own.
     preview = args.preview or args.out.with_suffix(".mesh.png")
     _check_preview(preview)
     t0 = time.perf_counter()
     from scanner.cloud import read_ply
-    from scanner.mesh import (
-        ball_pivot_mesh,
-        clean,
-        orient_normals,
-        poisson_mesh,
-        render_mesh_preview,
-        voxel_down,
-        write_mesh,
-    )
+    from scanner.mesh import render_mesh_preview, write_mesh
 
     cloud = read_ply(args.cloud)
-    n_in = len(cloud)
-    if n_in < 4:
-        raise InputError(f"{args.cloud} has {n_in} points: too few to mesh")
-    if args.no_clean:
-        if args.voxel:
-            cloud = voxel_down(cloud, args.voxel)
-        if cloud.normals is None:
-            cloud = orient_normals(cloud)
-    else:
-        cloud, _ = clean(cloud, voxel_mm=args.voxel)
-        if len(cloud) < 4:
-            raise InputError(f"{args.cloud}: only {len(cloud)} of {n_in} points are left after "
-                             "cleaning (all table or outliers?); try --no-clean")
-    if args.method == "poisson":
-        mesh = poisson_mesh(cloud, depth=args.depth, density_quantile=args.trim)
-    else:
-        mesh = ball_pivot_mesh(cloud)
-    if len(mesh) == 0:
-        raise InputError(f"{args.cloud}: meshing gave no triangles")
+    mesh, kept = mesh_cloud(cloud, mesh_options(args), source=str(args.cloud), say=print)
     write_mesh(mesh, args.out)
     render_mesh_preview(mesh, preview)
-    watertight = "yes" if mesh.is_watertight() else "no"
-    print(f"{n_in} points in, {len(cloud)} kept; {len(mesh)} triangles, {len(mesh.vertices)} "
-          f"vertices, watertight {watertight}; written to {args.out}, preview {preview}; "
-          f"{time.perf_counter() - t0:.1f} s")
+    print(f"{len(cloud)} points in, {len(kept)} kept; {mesh_summary(mesh)}; written to "
+          f"{args.out}, preview {preview}; {time.perf_counter() - t0:.1f} s")
     return 0
 
 
@@ -153,31 +290,15 @@ def cmd_merge(args: argparse.Namespace) -> int:
     """``triscan merge A.ply B.ply ... --out FILE.ply``: register onto A, join, write, preview."""
     if len(args.clouds) < 2:
         raise InputError("merge needs at least two clouds (the first gives the frame)")
-    _check_out(args.out, (".ply",), "the merged cloud")
+    check_out(args.out, (".ply",), "the merged cloud")
     preview = args.out.with_suffix(".png")
     t0 = time.perf_counter()
-    from scanner.cloud import PointCloud, read_ply, render_preview, write_ply
-    from scanner.mesh import clean
-    from scanner.register import register, transform_cloud
+    from scanner.cloud import render_preview, write_ply
 
-    # Table and outliers would only confuse the match (and land in the air once turned).
-    cleaned = []
-    for path in args.clouds:
-        cloud, _ = clean(read_ply(path))
-        if len(cloud) == 0:
-            raise InputError(f"{path}: no points left after cleaning")
-        cleaned.append(cloud)
-    parts = [cleaned[0]]
-    for path, cloud in zip(args.clouds[1:], cleaned[1:], strict=True):
-        r = register(cloud, cleaned[0], voxel_mm=args.voxel, seed=args.seed)
-        if not r.ok:
-            raise InputError(f"{path}: registration onto {args.clouds[0]} failed: {r.reason}")
-        print(f"{path}: fitness {r.fitness:.3f}, RMSE {r.inlier_rmse_mm:.3f} mm; turned "
-              f"{r.rotation_deg:.2f} deg, moved {r.translation_mm:.2f} mm")
-        parts.append(transform_cloud(cloud, r.transform))
-    merged = PointCloud.concatenate(parts)
+    merged = register_and_join(read_clouds(args.clouds), [str(p) for p in args.clouds],
+                               voxel_mm=args.voxel, seed=args.seed, say=print)
     write_ply(merged, args.out)
     render_preview(merged, preview)
-    print(f"{len(merged)} points from {len(parts)} clouds written to {args.out}, preview "
+    print(f"{len(merged)} points from {len(args.clouds)} clouds written to {args.out}, preview "
           f"{preview}; {time.perf_counter() - t0:.1f} s")
     return 0

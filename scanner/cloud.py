@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ __all__ = [
     "estimate_normals",
     "read_ply",
     "render_preview",
+    "to_open3d",
     "write_ply",
 ]
 
@@ -205,7 +205,8 @@ def _quiet() -> o3d.utility.VerbosityContextManager:
     return o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error)
 
 
-def _to_o3d(cloud: PointCloud) -> o3d.geometry.PointCloud:
+def to_open3d(cloud: PointCloud) -> o3d.geometry.PointCloud:
+    """The cloud as an Open3D legacy point cloud (points, colours in [0, 1], normals if any)."""
     o3d = _open3d()
     pc = o3d.geometry.PointCloud()
     pc.points = o3d.utility.Vector3dVector(cloud.points)
@@ -275,11 +276,16 @@ def estimate_normals(
 
 
 def write_ply(cloud: PointCloud, path: PathLike) -> None:
-    """Write ``cloud`` as a binary PLY file (positions, RGB colours, normals if any).
+    """Write ``cloud`` as a binary PLY file.
 
-    Positions and normals are stored as doubles, so they read back exactly.
-    The file is written to a temporary name in the same directory and then
-    renamed, so a failed write never leaves a truncated file at ``path``.
+    Vertex properties: ``x y z`` (double, mm), ``nx ny nz`` (double, if the
+    cloud has normals), ``red green blue`` (uchar), then two of triscan's own
+    that other programs show as scalar fields and Open3D ignores: ``laser``
+    (char, the laser index that lit the point) and ``step`` (int, the
+    turntable step), so a cloud read back can still be split by laser.
+    Positions and normals read back exactly.  The file is written to a
+    temporary name in the same directory and then renamed, so a failed write
+    never leaves a truncated file at ``path``.
 
     Parameters
     ----------
@@ -293,60 +299,62 @@ def write_ply(cloud: PointCloud, path: PathLike) -> None:
         ``cannot write point cloud to <path>: <reason>`` when the directory
         does not exist, the path is a directory, or the file cannot be written.
     """
+    from scanner.fileio import atomic_write
+
     path = Path(path)
-    try:
-        fd, tmp_name = tempfile.mkstemp(suffix=".ply", prefix=".tmp-", dir=path.parent)
-    except OSError as exc:
-        reason = exc.strerror or str(exc)
-        if not path.parent.is_dir():
-            reason = f"directory {path.parent} does not exist"
-        raise InputError(f"cannot write point cloud to {path}: {reason}") from exc
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        if len(cloud) == 0:
-            # Open3D refuses to write an empty cloud; a header-only PLY is valid.
-            tmp.write_bytes(_empty_ply_header(cloud.normals is not None))
-        else:
-            with _quiet():
-                ok = _open3d().io.write_point_cloud(
-                    str(tmp), _to_o3d(cloud), write_ascii=False, compressed=False
-                )
-            if not ok:
-                raise InputError(f"cannot write point cloud to {path}: Open3D failed to write it")
-        # mkstemp makes the file private (0600); give it the usual permissions.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise InputError(
-            f"cannot write point cloud to {path}: {exc.strerror or exc}"
-        ) from exc
-    finally:
-        tmp.unlink(missing_ok=True)
+    if path.is_dir():
+        raise InputError(f"cannot write point cloud to {path}: it is a directory")
+    atomic_write(path, _ply_bytes(cloud), "point cloud")
 
 
-def _empty_ply_header(with_normals: bool) -> bytes:
-    props = ["x", "y", "z"] + (["nx", "ny", "nz"] if with_normals else [])
-    lines = ["ply", "format binary_little_endian 1.0", "comment Created by triscan",
-             "element vertex 0"]
-    lines += [f"property double {p}" for p in props]
-    lines += [f"property uchar {c}" for c in ("red", "green", "blue")]
-    lines.append("end_header")
-    return ("\n".join(lines) + "\n").encode("ascii")
+def _ply_fields(with_normals: bool) -> list[tuple[str, str, str]]:
+    """(name, PLY type, numpy type) of the vertex properties :func:`write_ply` writes."""
+    fields = [(c, "double", "<f8") for c in ("x", "y", "z")]
+    if with_normals:
+        fields += [(c, "double", "<f8") for c in ("nx", "ny", "nz")]
+    fields += [(c, "uchar", "u1") for c in ("red", "green", "blue")]
+    return [*fields, ("laser", "char", "i1"), ("step", "int", "<i4")]
 
 
-_PLY_SIZES = {
-    "char": 1, "int8": 1, "uchar": 1, "uint8": 1,
-    "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
-    "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4,
-    "double": 8, "float64": 8,
+def _ply_bytes(cloud: PointCloud) -> bytes:
+    fields = _ply_fields(cloud.normals is not None)
+    rows = np.empty(len(cloud), dtype=[(name, np_type) for name, _, np_type in fields])
+    for i, axis in enumerate("xyz"):
+        rows[axis] = cloud.points[:, i]
+        if cloud.normals is not None:
+            rows["n" + axis] = cloud.normals[:, i]
+    for i, channel in enumerate(("red", "green", "blue")):
+        rows[channel] = cloud.colors[:, i]
+    rows["laser"] = cloud.laser
+    rows["step"] = cloud.step
+    header = ["ply", "format binary_little_endian 1.0", "comment Created by triscan",
+              "comment laser: index of the laser that lit the point; step: turntable step",
+              f"element vertex {len(cloud)}"]
+    header += [f"property {ply_type} {name}" for name, ply_type, _ in fields]
+    header.append("end_header")
+    return ("\n".join(header) + "\n").encode("ascii") + rows.tobytes()
+
+
+_PLY_NUMPY = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "<i2", "int16": "<i2", "ushort": "<u2", "uint16": "<u2",
+    "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4",
+    "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8",
 }
+_PLY_SIZES = {name: np.dtype(t).itemsize for name, t in _PLY_NUMPY.items()}
 
 
-def _check_ply(path: Path) -> int:
-    """Check a PLY file's header against its size; return the declared vertex count.
+@dataclass(frozen=True)
+class _PlyLayout:
+    vertices: int
+    header_len: int
+    fmt: str
+    first: bool                       # the vertex element comes first
+    props: tuple[tuple[str, str], ...]  # the vertex element's (type, name); type "list" for lists
+
+
+def _check_ply(path: Path) -> _PlyLayout:
+    """Check a PLY file's header against its size; return the vertex layout.
 
     Open3D returns zero-filled points for a truncated file instead of failing,
     so truncation has to be caught here.
@@ -361,20 +369,21 @@ def _check_ply(path: Path) -> int:
             raise InputError(f"cannot read point cloud {path}: PLY header has no end_header")
         header_len = newline + 1
         fmt = ""
-        elements: list[list] = []  # [name, count, row size in bytes or None for lists]
+        elements: list[list] = []  # [name, count, row size in bytes or None for lists, props]
         for line in head[:end].decode("ascii", errors="replace").splitlines():
             parts = line.split()
             if len(parts) >= 2 and parts[0] == "format":
                 fmt = parts[1]
             elif len(parts) == 3 and parts[0] == "element":
                 try:
-                    elements.append([parts[1], int(parts[2]), 0])
+                    elements.append([parts[1], int(parts[2]), 0, []])
                 except ValueError:
                     break
             elif len(parts) >= 3 and parts[0] == "property" and elements:
                 size = None if parts[1] == "list" else _PLY_SIZES.get(parts[1])
                 row = elements[-1][2]
                 elements[-1][2] = None if size is None or row is None else row + size
+                elements[-1][3].append((parts[1], parts[-1]))
         names = [e[0] for e in elements]
         if "vertex" not in names:
             raise InputError(f"cannot read point cloud {path}: PLY header declares no vertices")
@@ -390,7 +399,37 @@ def _check_ply(path: Path) -> int:
             need = have = 0  # list properties before the vertices: leave it to Open3D
     if have < need:
         raise InputError(f"cannot read point cloud {path}: file is truncated")
-    return int(elements[names.index("vertex")][1])
+    vertex = elements[names.index("vertex")]
+    return _PlyLayout(int(vertex[1]), header_len, fmt, names[0] == "vertex", tuple(vertex[3]))
+
+
+def _read_ply_numpy(path: Path, layout: _PlyLayout) -> PointCloud | None:
+    """The cloud of a little-endian binary PLY with scalar x, y, z and uchar colours
+    (every file triscan writes), read directly; None for any other layout."""
+    types = {name: ply_type for ply_type, name in layout.props}
+    if (layout.fmt != "binary_little_endian" or not layout.first
+            or any(t not in _PLY_NUMPY for t in types.values())
+            or len(types) != len(layout.props) or not {"x", "y", "z"} <= types.keys()
+            or any(types.get(c, "uchar") not in ("uchar", "uint8")
+                   for c in ("red", "green", "blue"))):
+        return None
+    dtype = np.dtype([(name, _PLY_NUMPY[t]) for t, name in layout.props])
+    rows = np.fromfile(path, dtype=dtype, count=layout.vertices, offset=layout.header_len)
+    n = len(rows)
+    points = np.stack([rows[c] for c in "xyz"], axis=1).astype(np.float64)
+    if {"red", "green", "blue"} <= types.keys():
+        colors = np.stack([rows[c] for c in ("red", "green", "blue")], axis=1).astype(np.uint8)
+    else:
+        colors = np.zeros((n, 3), np.uint8)
+    normals = None
+    if {"nx", "ny", "nz"} <= types.keys():
+        normals = np.stack([rows[c] for c in ("nx", "ny", "nz")], axis=1).astype(np.float64)
+    laser = rows["laser"].astype(np.int8) if "laser" in types else np.zeros(n, np.int8)
+    step = rows["step"].astype(np.int32) if "step" in types else np.zeros(n, np.int32)
+    if not np.all(np.isfinite(points)):
+        raise InputError(f"cannot read point cloud {path}: non-finite coordinates")
+    return PointCloud(points=points, colors=colors, normals=normals,
+                      viewpoints=np.zeros((n, 3)), laser=laser, step=step)
 
 
 def read_ply(path: PathLike) -> PointCloud:
@@ -403,9 +442,10 @@ def read_ply(path: PathLike) -> PointCloud:
     Returns
     -------
     PointCloud
-        Points (mm), colours (zeros if the file has none) and normals (None if
-        the file has none).  ``viewpoints``, ``laser`` and ``step`` are not
-        stored in PLY and come back as zeros.
+        Points (mm), colours (zeros if the file has none), normals (None if
+        the file has none), and ``laser`` and ``step`` where the file has
+        them (as :func:`write_ply` writes), else zeros.  ``viewpoints`` are
+        not stored and come back as zeros.
 
     Raises
     ------
@@ -419,11 +459,15 @@ def read_ply(path: PathLike) -> PointCloud:
     if not path.is_file():
         raise InputError(f"cannot read point cloud {path}: not a regular file")
     try:
-        declared = _check_ply(path)
+        layout = _check_ply(path)
+        if layout.vertices == 0:
+            return PointCloud.empty()
+        cloud = _read_ply_numpy(path, layout)
     except OSError as exc:
         raise InputError(f"cannot read point cloud {path}: {exc.strerror or exc}") from exc
-    if declared == 0:
-        return PointCloud.empty()
+    if cloud is not None:
+        return cloud
+    declared = layout.vertices
     with _quiet():
         pc = _open3d().io.read_point_cloud(str(path), format="ply")
     points = np.asarray(pc.points, dtype=np.float64)

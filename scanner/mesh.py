@@ -37,6 +37,7 @@ from scanner.cloud import (
     _write_png,
     check_preview_args,
     estimate_normals,
+    to_open3d,
 )
 from scanner.errors import InputError
 
@@ -823,15 +824,6 @@ def _rows_in(rows: np.ndarray, keys: np.ndarray) -> np.ndarray:
     return np.isin(rows[:, 0] * big + rows[:, 1], keys[:, 0] * big + keys[:, 1])
 
 
-def _cloud_to_o3d(cloud: PointCloud) -> o3d.geometry.PointCloud:
-    o3d = _open3d()
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
-    pc.colors = o3d.utility.Vector3dVector(cloud.colors.astype(np.float64) / 255.0)
-    if cloud.normals is not None:
-        pc.normals = o3d.utility.Vector3dVector(cloud.normals)
-    return pc
-
-
 def _with_normals(cloud: PointCloud) -> PointCloud:
     if len(cloud) < 4:
         raise InputError(f"cannot mesh {len(cloud)} points: need at least 4")
@@ -916,7 +908,7 @@ def poisson_mesh(
     o3d = _open3d()
     with _quiet():
         raw, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-            _cloud_to_o3d(cloud), depth=depth, scale=scale, linear_fit=False, n_threads=1,
+            to_open3d(cloud), depth=depth, scale=scale, linear_fit=False, n_threads=1,
             samples_per_node=samples_per_node)
     if len(raw.triangles) == 0:
         raise InputError("Poisson reconstruction gave no surface (too few or unoriented points)")
@@ -1137,7 +1129,7 @@ def ball_pivot_mesh(cloud: PointCloud, radii_mm: Sequence[float] | None = None) 
     o3d = _open3d()
     with _quiet():
         mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting(
-            _cloud_to_o3d(cloud), o3d.utility.DoubleVector(radii))
+            to_open3d(cloud), o3d.utility.DoubleVector(radii))
     attrs = {"colors": np.asarray(mesh.vertex_colors, dtype=np.float64)}
     v, t, attrs = _repair(np.asarray(mesh.vertices), np.asarray(mesh.triangles), attrs,
                           1e-3 * radii[0])

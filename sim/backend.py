@@ -18,7 +18,7 @@ from scanner.geometry import Plane, rotation_z
 from sim.board import SimBoardPlacer
 from sim.camera import SimCamera
 from sim.firmware import VirtualFirmware
-from sim.objects import SimObject, load_object
+from sim.objects import SimObject, load_object, parse_pose, turn_object
 from sim.projector import SimProjector, default_projector
 from sim.render import Renderer
 from sim.rig import Rig, default_rig
@@ -116,6 +116,7 @@ class SimRig:
 def create_rig(
     *,
     object: str = "vase",
+    pose: str = "",
     seed: int = 0,
     width: int = 1280,
     height: int = 960,
@@ -136,6 +137,9 @@ def create_rig(
     ----------
     object : str
         Built-in object name or mesh file (millimetres).
+    pose : str
+        Turns of the object before it is placed on the table (:func:`sim.objects.parse_pose`,
+        e.g. ``"x90"``: on its side), for a second pose of a multi-pose scan.
     seed : int
         Seed for camera noise and firmware faults.
     width, height : int
@@ -172,6 +176,9 @@ def create_rig(
         For an unknown object or unreadable mesh file, or a bad setting.
     """
     obj = load_object(object)
+    if pose:
+        turned, _ = turn_object(obj, parse_pose(pose))
+        obj = replace(turned, name=f"{obj.name} in pose {pose}")
     if rig is None:
         rig = default_rig(width=width, height=height, noise=noise)
     if laser_turn_deg:

@@ -16,7 +16,7 @@ import open3d as o3d
 
 from scanner.errors import InputError
 
-__all__ = ["BUILTIN_OBJECTS", "SimObject", "albedo", "load_object"]
+__all__ = ["BUILTIN_OBJECTS", "SimObject", "albedo", "load_object", "parse_pose", "turn_object"]
 
 
 @dataclass(frozen=True)
@@ -194,6 +194,20 @@ def _cone():
     return _lathe(lambda z, phi: 45.0 - 0.3 * z, 90.0, n_z=40)
 
 
+def _block():
+    """A 60 x 40 x 30 mm block with a boss on top and a knob on one side: no symmetry at all,
+    so two poses of it register to one answer (the vase and the star turn into themselves)."""
+    block = o3d.geometry.TriangleMesh.create_box(60.0, 40.0, 30.0).subdivide_midpoint(3)
+    block.translate((-30.0, -20.0, 0.0))
+    boss = o3d.geometry.TriangleMesh.create_cylinder(radius=8.0, height=20.0, resolution=48,
+                                                     split=4)
+    boss.translate((14.0, 7.0, 38.0))
+    knob = o3d.geometry.TriangleMesh.create_sphere(radius=10.0, resolution=30)
+    knob.translate((-30.0, -6.0, 15.0))
+    mesh = block + boss + knob
+    return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+
+
 BUILTIN_OBJECTS: dict[str, Callable[[], tuple[np.ndarray, np.ndarray]]] = {
     "vase": _vase,
     "star": _star,
@@ -201,7 +215,77 @@ BUILTIN_OBJECTS: dict[str, Callable[[], tuple[np.ndarray, np.ndarray]]] = {
     "sphere": _sphere,
     "cylinder": _cylinder,
     "cone": _cone,
+    "block": _block,
 }
+
+
+def parse_pose(text: str) -> np.ndarray:
+    """The rotation of ``--sim-pose``: turns about the table's axes, applied left to right.
+
+    Parameters
+    ----------
+    text : str
+        Comma-separated turns ``AXIS DEGREES``, e.g. ``"x90"`` (laid on its
+        side) or ``"x90,z30"``; AXIS is x, y or z.
+
+    Returns
+    -------
+    (3, 3) array
+        The rotation matrix.
+
+    Raises
+    ------
+    InputError
+        Naming the part that is not a turn.
+    """
+    rot = np.eye(3)
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        axis, deg = part[:1].lower(), part[1:]
+        try:
+            angle = np.deg2rad(float(deg))
+        except ValueError:
+            angle = float("nan")
+        if axis not in ("x", "y", "z") or not np.isfinite(angle):
+            raise InputError(f"object pose {text!r}: {part!r} is not a turn such as x90 "
+                             "(axis x, y or z, then degrees)")
+        c, s = np.cos(angle), np.sin(angle)
+        i, j = {"x": (1, 2), "y": (2, 0), "z": (0, 1)}[axis]
+        step = np.eye(3)
+        step[i, i] = step[j, j] = c
+        step[i, j], step[j, i] = -s, s
+        rot = step @ rot
+    return rot
+
+
+def turn_object(obj: SimObject, rotation: np.ndarray) -> tuple[SimObject, np.ndarray]:
+    """The object turned and placed on the table again (a second pose of the same object).
+
+    Parameters
+    ----------
+    obj : SimObject
+        As placed by :func:`load_object`.
+    rotation : (3, 3) array
+        Rotation about the origin, e.g. from :func:`parse_pose`.
+
+    Returns
+    -------
+    turned : SimObject
+        Its vertices rotated, then re-centred on the axis with the lowest point at z = 0.
+    transform : (4, 4) array
+        ``p_turned = transform @ p_obj`` (homogeneous): the true pose of the
+        second scan relative to the first, for registration.
+    """
+    rotation = np.asarray(rotation, dtype=np.float64)
+    if rotation.shape != (3, 3) or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-9):
+        raise ValueError(f"rotation must be a (3, 3) rotation matrix, got {rotation.shape}")
+    rotated = obj.vertices @ rotation.T
+    placed = place_on_table(rotated)
+    transform = np.eye(4)
+    transform[:3, :3] = rotation
+    transform[:3, 3] = placed[0] - rotated[0]
+    return SimObject(obj.name, placed, obj.triangles, obj.texture), transform
 
 
 def load_object(name_or_path: str) -> SimObject:

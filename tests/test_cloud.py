@@ -179,8 +179,35 @@ def test_ply_round_trip(sphere_with_normals: PointCloud, tmp_path: Path) -> None
     np.testing.assert_array_equal(back.colors, sphere_with_normals.colors)
     assert back.normals is not None
     np.testing.assert_allclose(back.normals, sphere_with_normals.normals, atol=1e-6)
-    assert not back.viewpoints.any() and not back.laser.any() and not back.step.any()
+    np.testing.assert_array_equal(back.laser, sphere_with_normals.laser)
+    np.testing.assert_array_equal(back.step, sphere_with_normals.step)
+    assert not back.viewpoints.any()
     assert not list(tmp_path.glob(".tmp-*"))  # temporary file renamed away
+
+
+def test_ply_keeps_laser_and_step_and_other_readers_still_read_it(tmp_path: Path) -> None:
+    import open3d as o3d
+
+    rng = np.random.default_rng(3)
+    n = 500
+    cloud = PointCloud(points=rng.normal(size=(n, 3)) * 20, colors=rng.integers(0, 256, (n, 3),
+                       dtype=np.uint8), normals=None, viewpoints=np.zeros((n, 3)),
+                       laser=rng.integers(0, 2, n).astype(np.int8),
+                       step=rng.integers(0, 200, n).astype(np.int32))
+    write_ply(cloud, tmp_path / "c.ply")
+    back = read_ply(tmp_path / "c.ply")
+    np.testing.assert_array_equal(back.points, cloud.points)  # doubles: exact
+    np.testing.assert_array_equal(back.laser, cloud.laser)
+    np.testing.assert_array_equal(back.step, cloud.step)
+    # A program that knows nothing of triscan's fields (Open3D here) reads the same points.
+    pc = o3d.io.read_point_cloud(str(tmp_path / "c.ply"))
+    np.testing.assert_array_equal(np.asarray(pc.points), cloud.points)
+    np.testing.assert_allclose(np.asarray(pc.colors) * 255, cloud.colors, atol=1e-6)
+    # And a PLY written by another program (Open3D, no triscan fields) reads with zeros there.
+    o3d.io.write_point_cloud(str(tmp_path / "o.ply"), pc)
+    other = read_ply(tmp_path / "o.ply")
+    np.testing.assert_allclose(other.points, cloud.points)
+    assert not other.laser.any() and not other.step.any()
 
 
 def test_ply_round_trip_without_normals_and_empty(

@@ -389,9 +389,11 @@ def test_mesh_command(tmp_path, vase, capsys) -> None:
     write_ply(estimate_normals(cloud), src)  # as `triscan scan` writes it
     out = tmp_path / "vase.stl"
     assert run_cli("mesh", str(src), "--out", str(out), "--depth", "6") == 0
-    line = capsys.readouterr().out.strip()
-    assert "\n" not in line
-    assert f"{len(cloud)} points in" in line and "watertight yes" in line
+    agreement, cleanup, line = capsys.readouterr().out.strip().splitlines()
+    # The PLY keeps each point's laser, so the lasers' agreement is measured from the file.
+    assert agreement.startswith("laser agreement over") and "RMS" in agreement
+    assert cleanup.startswith(f"clean-up: {len(cloud)} points in")
+    assert f"{len(cloud)} points in" in line and ", watertight;" in line
     mesh = read_mesh(out)
     assert mesh.is_watertight()
     assert (tmp_path / "vase.mesh.png").is_file()

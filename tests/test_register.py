@@ -23,39 +23,13 @@ from scanner.mesh import clean
 from scanner.register import merge_poses, register, rotation_angle_deg, transform_cloud
 from scanner.scan import ScanSettings, run_scan
 from sim.backend import create_rig
-from sim.objects import SimObject, load_object, place_on_table
+from sim.objects import SimObject, load_object, parse_pose, turn_object
 from sim.truth import surface_distances
 
-# 90 degrees about +x: y -> z, z -> -y.
-TURN = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
-
-def _asymmetric_mesh() -> tuple[np.ndarray, np.ndarray]:
-    import open3d as o3d
-
-    block = o3d.geometry.TriangleMesh.create_box(60.0, 40.0, 30.0).subdivide_midpoint(3)
-    block.translate((-30.0, -20.0, 0.0))
-    boss = o3d.geometry.TriangleMesh.create_cylinder(radius=8.0, height=20.0, resolution=48,
-                                                     split=4)
-    boss.translate((14.0, 7.0, 38.0))
-    knob = o3d.geometry.TriangleMesh.create_sphere(radius=10.0, resolution=30)
-    knob.translate((-30.0, -6.0, 15.0))
-    mesh = block + boss + knob
-    return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
-
-
-def _write_stl(vertices: np.ndarray, triangles: np.ndarray, path) -> None:
-    import open3d as o3d
-
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices),
-                                     o3d.utility.Vector3iVector(triangles))
-    mesh.compute_triangle_normals()
-    assert o3d.io.write_triangle_mesh(str(path), mesh)
-
-
-def _scan(path, seed: int) -> tuple[SimObject, PointCloud]:
+def _scan(pose: str, seed: int) -> tuple[SimObject, PointCloud]:
     # 640 x 480: at 320 x 240 the scans' own systematic error is near the 0.2 degree bar.
-    rig = create_rig(object=str(path), width=640, height=480, seed=seed)
+    rig = create_rig(object="block", pose=pose, width=640, height=480, seed=seed)
     try:
         with Controller(rig.port) as ctl:
             ctl.set_setting("speed", 36000)  # the table's real-time motion is not under test
@@ -70,22 +44,13 @@ def _scan(path, seed: int) -> tuple[SimObject, PointCloud]:
 def two_poses(tmp_path_factory):
     """Scans upright (A) and turned (B), and the true transform from B's frame to A's."""
     folder = tmp_path_factory.mktemp("poses")
-    v, t = _asymmetric_mesh()
-    upright = place_on_table(v)
-    _write_stl(upright, t, folder / "a.stl")
-    turned = upright @ TURN.T
-    _write_stl(turned, t, folder / "b.stl")
-    # The simulator re-places B: p_B = TURN p_A + shift, so p_A = TURN^T (p_B - shift).
-    shift = place_on_table(turned)[0] - turned[0]
-    truth = np.eye(4)
-    truth[:3, :3] = TURN.T
-    truth[:3, 3] = -TURN.T @ shift
-    obj_a, cloud_a = _scan(folder / "a.stl", seed=1)
-    obj_b, cloud_b = _scan(folder / "b.stl", seed=2)
-    # The STL is float32; the simulator's placement must agree with the rule used above.
-    assert np.allclose(obj_b.vertices.min(axis=0)[2], 0.0)
-    return {"a": clean(cloud_a)[0], "b": clean(cloud_b)[0], "obj_a": obj_a, "truth": truth,
-            "folder": folder}
+    obj_a, cloud_a = _scan("", seed=1)
+    obj_b, cloud_b = _scan("x90", seed=2)
+    # The simulator re-places B: p_B = T p_A, so B's frame to A's is T^-1.
+    _, a_to_b = turn_object(obj_a, parse_pose("x90"))
+    assert np.allclose(obj_b.vertices, obj_a.vertices @ a_to_b[:3, :3].T + a_to_b[:3, 3])
+    return {"a": clean(cloud_a)[0], "b": clean(cloud_b)[0], "obj_a": obj_a,
+            "truth": np.linalg.inv(a_to_b), "folder": folder}
 
 
 def _pose_error(found: np.ndarray, truth: np.ndarray, points: np.ndarray) -> tuple[float, float]:
