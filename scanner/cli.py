@@ -12,8 +12,12 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from scanner.errors import InputError, TriscanError
+
+if TYPE_CHECKING:
+    from scanner.cli_models import ModelSteps
 
 log = logging.getLogger("triscan")
 
@@ -138,6 +142,12 @@ def build_parser() -> argparse.ArgumentParser:
     scan.add_argument("--keep-frames", action="store_true",
                       help="with --session: also keep the raw frames (PNG), so reconstruct "
                            "can extract the stripes again with other settings")
+    scan.add_argument("--sim-pose", default="", metavar="TURNS",
+                      help="simulator: turn the object before it is placed, e.g. x90 (on its "
+                           "side) or x90,z30: a second pose for --merge-with")
+    from scanner.cli_models import add_model_options
+
+    add_model_options(scan)
     scan.add_argument("--no-progress", action="store_true", help="no progress bar")
     scan.set_defaults(func=cmd_scan)
 
@@ -256,16 +266,22 @@ def cmd_scan(args: argparse.Namespace) -> int:
     """``triscan scan``: the simulator (``--sim``) or the devices of the profile."""
     # Heavy imports here, so that --help and argument errors are instant.
     from calibration.file import Calibration
+    from scanner.cli_models import ModelSteps
     from scanner.controller import Controller
     from scanner.plugins import load_backend, register_serial_url_handlers
 
     out = _output(args.out, ".ply", "the point cloud is written as PLY")
     preview = args.preview or out.with_suffix(".png")
+    # Before any scanning: a typo in a model option must not cost a whole scan.
+    models = ModelSteps.from_args(args, out)
     register_serial_url_handlers()
     structured = args.mode == "structured"
     if not args.sim:
         from scanner.hardware import open_hardware, print_notes
 
+        if getattr(args, "sim_pose", ""):
+            raise InputError("--sim-pose turns the simulator's object; on a real scanner, "
+                             "turn the object by hand")
         if args.calibration is None:
             raise InputError("--calibration FILE is needed for a real scanner (make one with "
                              "`triscan calibrate`)")
@@ -279,12 +295,13 @@ def cmd_scan(args: argparse.Namespace) -> int:
                 else ({}, {})
             return _scan_and_write(args, hw.controller, hw.camera, hw.projector, calibration,
                                    out, preview, controls, Path(args.calibration),
-                                   hw.profile_path)
+                                   hw.profile_path, models)
     if args.port or args.video:
         raise InputError("--port and --video cannot be combined with --sim (the simulator has "
                          "its own board and camera)")
     rig = load_backend("sim")(
-        object=args.object, seed=args.seed, width=args.resolution[0],
+        object=args.object, pose=getattr(args, "sim_pose", ""), seed=args.seed,
+        width=args.resolution[0],
         height=args.resolution[1], noise=not args.no_noise, firmware=args.firmware,
         **({"projector": True} if structured else {}), **_sim_faults(args.sim_faults),
     )
@@ -314,15 +331,17 @@ def cmd_scan(args: argparse.Namespace) -> int:
             info = controller.identify()
             log.info("firmware %s %s, protocol %s", info.name, info.version, info.protocol)
             return _scan_and_write(args, controller, rig.camera, rig.projector, calibration,
-                                   out, preview, ({}, {}), cal_path, args.profile)
+                                   out, preview, ({}, {}), cal_path, args.profile, models)
     finally:
         rig.close()
 
 
 def _scan_and_write(args: argparse.Namespace, controller, camera, projector, calibration,
                     out: Path, preview: Path, controls: tuple[dict, dict],
-                    calibration_path: Path, profile_path: Path | None) -> int:
-    """Run the laser or structured scan and write the cloud (partial if it stopped).
+                    calibration_path: Path, profile_path: Path | None,
+                    models: ModelSteps) -> int:
+    """Run the laser or structured scan and write the cloud (partial if it stopped), then
+    the merged cloud and mesh that were asked for (only of a complete scan).
 
     With a session (new or resumed) every completed step is on disk before the
     next begins, and the cloud written is built from all of the session's steps.
@@ -373,17 +392,33 @@ def _scan_and_write(args: argparse.Namespace, controller, camera, projector, cal
     target = out if result.complete else out.with_suffix(".partial.ply")
     write_ply(cloud, target)
     render_preview(cloud, preview)
-    if sink is not None:
-        from scanner.cli_session import write_session_report
 
-        write_session_report(sink.folder, sink.folder / "report.html", cloud, calibration,
-                             preview, title=f"triscan scan {sink.folder}")
+    def report(mesh=None) -> None:
+        if sink is not None:
+            from scanner.cli_session import write_session_report
+
+            write_session_report(sink.folder, sink.folder / "report.html", cloud, calibration,
+                                 preview, title=f"triscan scan {sink.folder}", mesh=mesh)
+
+    report()  # now, so that a failed merge or mesh still leaves the cloud's report
     render_s = getattr(camera, "render_seconds", None)
     timing = f"{elapsed:.1f} s" + ("" if render_s is None else
                                    f" (rendering {render_s:.1f} s, triscan "
                                    f"{elapsed - render_s:.1f} s)")
     print(f"{len(cloud)} points from {result.steps_done} of {result.steps_total} steps written "
           f"to {target}; preview {preview}; {timing}", file=sys.stderr)
+
+    def say(line: str) -> None:
+        print(line, file=sys.stderr)
+
+    if result.complete:
+        mesh, _ = models.run(cloud, out, say)
+        if mesh is not None:
+            report(mesh)
+    elif models.merge_paths or models.mesh_path:
+        say("note: no merge or mesh of an incomplete scan (" + (
+            f"`triscan resume {sink.folder}` finishes the scan and then makes them)"
+            if sink is not None else "scan again, with --session to be able to resume)"))
     if result.stopped_by:
         again = f"; `triscan resume {sink.folder}` continues it" if sink is not None else ""
         print(f"triscan: error: scan stopped: {result.stopped_by}{again}", file=sys.stderr)

@@ -13,6 +13,7 @@ commands, so ``--help`` and argument errors stay instant.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -25,9 +26,9 @@ if TYPE_CHECKING:
     from scanner.cloud import PointCloud
     from scanner.mesh import Mesh
 
-__all__ = ["MeshOptions", "add_mesh_options", "add_parser", "check_out", "cmd_merge",
-           "cmd_mesh", "mesh_cloud", "mesh_options", "mesh_summary", "read_clouds",
-           "register_and_join"]
+__all__ = ["MeshOptions", "ModelSteps", "add_mesh_options", "add_model_options", "add_parser",
+           "check_out", "cmd_merge", "cmd_mesh", "mesh_cloud", "mesh_options", "mesh_summary",
+           "read_clouds", "register_and_join"]
 
 
 def _positive_float(text: str) -> float:
@@ -76,6 +77,10 @@ class MeshOptions:
         Thin to one point per cube of this edge first, mm.
     clean : bool
         Remove the table and outliers first.
+    keep_base : bool
+        With ``clean``: keep the points near z = 0 (a cloud merged from
+        several poses has the object's underside there, and its table was
+        removed before the merge).
     """
 
     method: str = "poisson"
@@ -83,6 +88,7 @@ class MeshOptions:
     trim: float = 0.02
     voxel_mm: float | None = None
     clean: bool = True
+    keep_base: bool = False
 
 
 def add_mesh_options(parser: argparse.ArgumentParser, prefix: str = "") -> None:
@@ -106,6 +112,9 @@ def add_mesh_options(parser: argparse.ArgumentParser, prefix: str = "") -> None:
                         metavar="MM", help="thin the cloud to one point per MM cube first")
     parser.add_argument(f"{flag}no-clean", dest=f"{dest}no_clean", action="store_true",
                         help="keep the table and outliers (only normals are estimated)")
+    parser.add_argument(f"{flag}keep-base", dest=f"{dest}keep_base", action="store_true",
+                        help="clean, but keep the points near the table top (for a cloud from "
+                             "`triscan merge`: the underside lies there)")
 
 
 def mesh_options(args: argparse.Namespace, prefix: str = "") -> MeshOptions:
@@ -116,7 +125,8 @@ def mesh_options(args: argparse.Namespace, prefix: str = "") -> MeshOptions:
                        depth=getattr(args, f"{dest}depth", d.depth),
                        trim=getattr(args, f"{dest}trim", d.trim),
                        voxel_mm=getattr(args, f"{dest}voxel", d.voxel_mm),
-                       clean=not getattr(args, f"{dest}no_clean", False))
+                       clean=not getattr(args, f"{dest}no_clean", False),
+                       keep_base=getattr(args, f"{dest}keep_base", False))
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -206,7 +216,8 @@ def mesh_cloud(cloud: PointCloud, options: MeshOptions, *, source: str,
         if cloud.normals is None:
             cloud = orient_normals(cloud)
     else:
-        cloud, report = clean(cloud, voxel_mm=options.voxel_mm)
+        cloud, report = clean(cloud, voxel_mm=options.voxel_mm,
+                              table_mm=None if options.keep_base else 0.5)
         say(f"clean-up: {report.summary()}")
         if len(cloud) < 4:
             raise InputError(f"{source}: only {len(cloud)} of {n_in} points are left after "
@@ -265,6 +276,81 @@ def register_and_join(clouds: Sequence[PointCloud], names: Sequence[str], *,
     return PointCloud.concatenate(parts)
 
 
+def add_model_options(parser: argparse.ArgumentParser) -> None:
+    """Add ``--merge-with``, ``--mesh`` and the ``--mesh-*`` options (``scan``, ``reconstruct``)."""
+    parser.add_argument("--merge-with", type=Path, action="append", metavar="FILE.ply",
+                        help="a scan of the same object in another pose (repeatable): this "
+                             "cloud is registered onto the first and all are joined into "
+                             "OUT.merged.ply (the files are read first)")
+    parser.add_argument("--mesh", type=Path, metavar="FILE",
+                        help="also make a mesh (.stl, .obj or .ply) of the cloud (of the "
+                             "merged one with --merge-with), like `triscan mesh`")
+    add_mesh_options(parser, "mesh-")
+
+
+class ModelSteps:
+    """What ``--merge-with`` and ``--mesh`` of ``scan`` and ``reconstruct`` do after the
+    cloud is written; :meth:`from_args` checks the options and reads the other poses'
+    clouds before any scanning, so a typo never costs a scan."""
+
+    def __init__(self, merge_paths: list[Path], merge_clouds: list[PointCloud],
+                 mesh_path: Path | None, mesh_options: MeshOptions) -> None:
+        self.merge_paths, self.merge_clouds = merge_paths, merge_clouds
+        self.mesh_path, self.mesh_options = mesh_path, mesh_options
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, out: Path) -> ModelSteps:
+        mesh_path = getattr(args, "mesh", None)
+        if mesh_path is not None:
+            from scanner.mesh import MESH_SUFFIXES
+
+            mesh_path = Path(mesh_path)
+            check_out(mesh_path, MESH_SUFFIXES, "the mesh", "--mesh")
+        merge_paths = [Path(p) for p in (getattr(args, "merge_with", None) or [])]
+        clouds = []
+        if merge_paths:
+            if out.resolve() in [p.resolve() for p in merge_paths]:
+                raise InputError(f"--merge-with {out}: that is the cloud being written (--out)")
+            clouds = read_clouds(merge_paths)
+        return cls(merge_paths, clouds, mesh_path, mesh_options(args, "mesh-"))
+
+    def run(self, cloud: PointCloud, out: Path, say: Callable[[str], None]
+            ) -> tuple[Mesh | None, list[Path]]:
+        """Merge and mesh; return the mesh (or None) and the files written."""
+        written: list[Path] = []
+        if self.merge_paths:
+            from scanner.cloud import render_preview, write_ply
+            from scanner.mesh import clean
+
+            mine, _ = clean(cloud)
+            if len(mine) == 0:
+                raise InputError(f"{out}: no points left after cleaning, nothing to merge")
+            cloud = register_and_join([*self.merge_clouds, mine],
+                                      [*map(str, self.merge_paths), str(out)], say=say)
+            merged = out.with_suffix(".merged.ply")
+            write_ply(cloud, merged)
+            render_preview(cloud, merged.with_suffix(".png"))
+            say(f"{len(cloud)} points from {len(self.merge_paths) + 1} poses written to "
+                f"{merged}, preview {merged.with_suffix('.png')}")
+            written.append(merged)
+        mesh = None
+        if self.mesh_path is not None:
+            from scanner.mesh import render_mesh_preview, write_mesh
+
+            options = self.mesh_options
+            if written:  # merged: the clouds lost their tables before, the underside stays
+                options = dataclasses.replace(options, keep_base=True)
+            mesh, kept = mesh_cloud(cloud, options, source=str(written[-1] if written else out),
+                                    say=say)
+            write_mesh(mesh, self.mesh_path)
+            mesh_preview = self.mesh_path.with_suffix(".mesh.png")
+            render_mesh_preview(mesh, mesh_preview)
+            say(f"mesh of {len(kept)} points: {mesh_summary(mesh)}; written to "
+                f"{self.mesh_path}, preview {mesh_preview}")
+            written.append(self.mesh_path)
+        return mesh, written
+
+
 def cmd_mesh(args: argparse.Namespace) -> int:
     """``triscan mesh IN.ply --out FILE``: read, clean, mesh, write, preview; one summary line."""
     from scanner.mesh import MESH_SUFFIXES
@@ -300,5 +386,6 @@ def cmd_merge(args: argparse.Namespace) -> int:
     write_ply(merged, args.out)
     render_preview(merged, preview)
     print(f"{len(merged)} points from {len(args.clouds)} clouds written to {args.out}, preview "
-          f"{preview}; {time.perf_counter() - t0:.1f} s")
+          f"{preview}; {time.perf_counter() - t0:.1f} s (mesh it with `triscan mesh {args.out} "
+          "--keep-base --out FILE`: its underside lies on the table plane)")
     return 0

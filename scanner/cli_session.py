@@ -19,7 +19,7 @@ from scanner.errors import InputError
 
 __all__ = ["add_parser", "scan_sink"]
 
-_PATH_ARGS = ("out", "preview", "calibration", "profile", "session")
+_PATH_ARGS = ("out", "preview", "calibration", "profile", "session", "mesh")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -55,6 +55,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     rec.add_argument("--max-error", type=float, metavar="PX",
                      help="structured scans: the reprojection gate")
     rec.add_argument("--stride", type=int, help="structured scans: every N-th pixel")
+    from scanner.cli_models import add_model_options
+
+    add_model_options(rec)
     rec.add_argument("--no-progress", action="store_true", help="no progress bar")
     rec.set_defaults(func=cmd_reconstruct)
 
@@ -65,8 +68,14 @@ def scan_args_to_json(args: argparse.Namespace) -> dict[str, Any]:
     for key, value in vars(args).items():
         if key in ("func", "resume_writer"):
             continue
-        keep[key] = str(value) if isinstance(value, Path) else value
-    return json.loads(json.dumps(keep))  # tuples to lists, and proof it is JSON
+        keep[key] = value
+    # Paths (also in lists, --merge-with) to strings, tuples to lists, and proof it is JSON.
+    return json.loads(json.dumps(keep, default=lambda v: str(v) if isinstance(v, Path) else
+                                 _not_json(v)))
+
+
+def _not_json(value: object) -> object:
+    raise TypeError(f"scan argument {value!r} cannot be kept in session.json")
 
 
 def scan_sink(args: argparse.Namespace, mode: str, settings: object, calibration_path: Path,
@@ -94,9 +103,14 @@ def scan_sink(args: argparse.Namespace, mode: str, settings: object, calibration
     return writer
 
 
+REPORT_MAX_TRIANGLES = 150_000
+"""Most triangles of a mesh shown in the HTML report (a larger one is decimated for the page)."""
+
+
 def write_session_report(session_dir: Path, html_path: Path, cloud, calibration,
                          preview: Path, *, title: str, mesh=None) -> Path:
-    """The session's HTML report: settings, calibration quality, points per step, views."""
+    """The session's HTML report: settings, calibration quality, points per step, views
+    (the cloud, and the :class:`~scanner.mesh.Mesh` ``mesh`` if one was made)."""
     import numpy as np
 
     from scanner.report_html import write_html_report
@@ -117,7 +131,19 @@ def write_session_report(session_dir: Path, html_path: Path, cloud, calibration,
                              calibration_quality=dict(calibration.quality) or None,
                              step_counts=[int(c) for c in counts[:session.steps]],
                              preview_png=preview if preview.exists() else None, cloud=cloud,
-                             mesh=mesh, notes=notes)
+                             mesh=_report_mesh(mesh, notes), notes=notes)
+
+
+def _report_mesh(mesh, notes: list[str]):
+    if mesh is None:
+        return None
+    from scanner.mesh import simplify
+
+    shown = simplify(mesh, REPORT_MAX_TRIANGLES)
+    if len(shown) < len(mesh):
+        notes.append(f"the 3D view shows the mesh decimated to {len(shown):,} of its "
+                     f"{len(mesh):,} triangles; the mesh file has them all")
+    return shown.vertices, shown.triangles, shown.vertex_colors
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
@@ -163,6 +189,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     """``triscan reconstruct DIR``: points from the recorded steps, with new settings."""
     from calibration.file import Calibration
     from scanner.cli import _output, _progress_bar
+    from scanner.cli_models import ModelSteps
     from scanner.cloud import estimate_normals, render_preview, write_ply
     from scanner.reprocess import session_cloud, settings_from_dict
     from scanner.scan import laser_names
@@ -174,6 +201,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     out = _output(args.out or args.session / "reconstructed.ply", ".ply",
                   "the point cloud is written as PLY")
     preview = args.preview or out.with_suffix(".png")
+    models = ModelSteps.from_args(args, out)
     calibration = Calibration.load(args.calibration or session.calibration_path)
     changes: dict[str, Any] = {}
     for opt, name in (("min_z", "min_z_mm"), ("max_radius", "max_radius_mm"),
@@ -211,9 +239,16 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     cloud = estimate_normals(cloud)
     write_ply(cloud, out)
     render_preview(cloud, preview)
-    report = write_session_report(args.session, out.with_suffix(".html"), cloud, calibration,
-                                  preview, title=f"triscan reconstruct {args.session}")
     print(f"{len(cloud)} points from {len(session.records)} of {session.steps} steps written "
-          f"to {out}; preview {preview}; report {report}; {time.perf_counter() - t0:.1f} s",
+          f"to {out}; preview {preview}; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+
+    def report(mesh=None) -> Path:
+        return write_session_report(args.session, out.with_suffix(".html"), cloud,
+                                    calibration, preview,
+                                    title=f"triscan reconstruct {args.session}", mesh=mesh)
+
+    report()  # first, so that a failed merge or mesh still leaves the cloud's report
+    mesh, _ = models.run(cloud, out, lambda line: print(line, file=sys.stderr))
+    print(f"report {report(mesh) if mesh is not None else out.with_suffix('.html')}",
           file=sys.stderr)
     return 0

@@ -57,6 +57,7 @@ __all__ = [
     "poisson_mesh",
     "read_mesh",
     "render_mesh_preview",
+    "simplify",
     "voxel_down",
     "write_mesh",
 ]
@@ -530,16 +531,18 @@ def voxel_down(cloud: PointCloud, voxel_mm: float) -> PointCloud:
 def orient_normals(cloud: PointCloud, *, radius_mm: float = 2.0, max_nn: int = 30) -> PointCloud:
     """Estimate normals and orient them outward, with whatever the cloud knows.
 
-    * If the cloud has viewpoints (any non-zero), each normal is turned toward
-      the camera that saw its point (:func:`scanner.cloud.estimate_normals`).
-    * Else, if it has normals (e.g. read from a PLY file written by ``triscan
-      scan``), each new normal is turned to agree with the old one.
+    * Where a point has a viewpoint (non-zero), its normal is turned toward
+      the camera that saw it (:func:`scanner.cloud.estimate_normals`).
+    * Elsewhere, if the cloud has normals (e.g. read from a PLY file written
+      by ``triscan scan``, which keeps no viewpoints), each new normal is
+      turned to agree with the old one.
     * Else the orientation is propagated over the surface (along a minimum
       spanning tree of the 10-nearest-neighbour graph weighted by how much
       neighbouring normals differ, Hoppe et al. 1992), starting in each
       connected piece from the point farthest from the centroid, whose
       normal is turned away from it: right for a closed object, not for
-      every open shape.
+      every open shape.  (Viewpoints are then ignored: a cloud with neither
+      for some points is not something triscan writes.)
 
     Parameters
     ----------
@@ -555,12 +558,17 @@ def orient_normals(cloud: PointCloud, *, radius_mm: float = 2.0, max_nn: int = 3
     PointCloud
         A copy with unit ``normals`` (N, 3).
     """
-    if len(cloud) == 0 or np.any(cloud.viewpoints):
+    seen = np.any(cloud.viewpoints != 0.0, axis=1)
+    if len(cloud) == 0 or seen.all():
         return estimate_normals(cloud, radius_mm=radius_mm, max_nn=max_nn)
-    est = estimate_normals(cloud, radius_mm=radius_mm, max_nn=max_nn)  # toward the origin
+    # Toward the viewpoint where there is one, else toward the origin (to be fixed below).
+    est = estimate_normals(cloud, radius_mm=radius_mm, max_nn=max_nn)
     normals = est.normals.copy()
     if cloud.normals is not None:
-        normals[np.einsum("ij,ij->i", normals, cloud.normals) < 0] *= -1.0
+        # A scan joined with one read from PLY (no viewpoints there): trust the old normals
+        # only where no viewpoint says better.
+        flip = ~seen & (np.einsum("ij,ij->i", normals, cloud.normals) < 0)
+        normals[flip] *= -1.0
     elif len(cloud) >= 2:
         normals = _propagate_orientation(cloud.points, normals)
     return PointCloud(points=cloud.points, colors=cloud.colors, normals=normals,
@@ -1138,6 +1146,34 @@ def ball_pivot_mesh(cloud: PointCloud, radii_mm: Sequence[float] | None = None) 
 
 
 # --------------------------------------------------------------------------- files
+
+
+def simplify(mesh: Mesh, max_triangles: int) -> Mesh:
+    """The mesh with at most ``max_triangles`` triangles (quadric decimation, Open3D).
+
+    For display (the HTML report's viewer), not for printing: decimation may
+    open small holes.  A mesh already small enough is returned as it is.
+
+    Parameters
+    ----------
+    mesh : Mesh
+    max_triangles : int
+        At least 4.
+
+    Returns
+    -------
+    Mesh
+        Vertex colours kept (interpolated), normals recomputed.
+    """
+    if max_triangles < 4:
+        raise ValueError(f"max_triangles must be at least 4, got {max_triangles}")
+    if len(mesh) <= max_triangles:
+        return mesh
+    with _quiet():
+        small = mesh.to_open3d().simplify_quadric_decimation(int(max_triangles))
+        small.remove_unreferenced_vertices()
+        small.compute_vertex_normals()
+    return Mesh.from_open3d(small)
 
 
 def _mesh_suffix(path: Path, verb: str) -> str:

@@ -272,7 +272,8 @@ def turn_object(obj: SimObject, rotation: np.ndarray) -> tuple[SimObject, np.nda
     Returns
     -------
     turned : SimObject
-        Its vertices rotated, then re-centred on the axis with the lowest point at z = 0.
+        Its vertices rotated, then re-centred on the axis with the lowest point at z = 0;
+        its colours turn with it.
     transform : (4, 4) array
         ``p_turned = transform @ p_obj`` (homogeneous): the true pose of the
         second scan relative to the first, for registration.
@@ -285,7 +286,13 @@ def turn_object(obj: SimObject, rotation: np.ndarray) -> tuple[SimObject, np.nda
     transform = np.eye(4)
     transform[:3, :3] = rotation
     transform[:3, 3] = placed[0] - rotated[0]
-    return SimObject(obj.name, placed, obj.triangles, obj.texture), transform
+    shift = transform[:3, 3]
+
+    def texture(points: np.ndarray, footprint_mm: np.ndarray) -> np.ndarray:
+        # The paint stays on the body: look the colour up where the point was before the turn.
+        return obj.colour((points - shift) @ rotation, footprint_mm)
+
+    return SimObject(obj.name, placed, obj.triangles, texture), transform
 
 
 def load_object(name_or_path: str) -> SimObject:

@@ -26,6 +26,7 @@ from scanner.mesh import (
     poisson_mesh,
     read_mesh,
     render_mesh_preview,
+    simplify,
     voxel_down,
     write_mesh,
 )
@@ -198,6 +199,18 @@ def test_normals_outward_without_viewpoints() -> None:
     assert np.all(np.einsum("ij,ij->i", inward.normals, d) < 0)
 
 
+def test_normals_of_a_scan_joined_with_a_cloud_read_from_ply() -> None:
+    """Half the points have viewpoints (this scan), half only normals (a PLY): both halves
+    end up outward (toward the origin would turn the PLY half inward)."""
+    rng = np.random.default_rng(4)
+    d = rng.normal(size=(4000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    pts = 30.0 * d
+    viewpoints = np.where((np.arange(4000) % 2 == 0)[:, None], 300.0 * d, 0.0)
+    joined = orient_normals(_cloud(pts, normals=d, viewpoints=viewpoints), radius_mm=6.0)
+    assert np.all(np.einsum("ij,ij->i", joined.normals, d) > 0)
+
+
 # --------------------------------------------------------------------------- meshing
 
 
@@ -265,6 +278,18 @@ def test_ball_pivoting_interpolates_the_points(vase, vase_clean) -> None:
 def test_too_few_points_is_an_input_error() -> None:
     with pytest.raises(InputError, match="need at least 4"):
         poisson_mesh(_cloud(np.zeros((3, 3))))
+
+
+def test_simplify_for_display_keeps_the_shape(vase, vase_mesh) -> None:
+    obj, _ = vase
+    small = simplify(vase_mesh, len(vase_mesh) // 10)
+    assert 0 < len(small) <= len(vase_mesh) // 10
+    assert small.vertex_colors is not None and small.normals is not None
+    err = surface_distances(obj, small.vertices)
+    assert np.percentile(err, 95) < 0.5  # a tenth of the triangles, still on the vase
+    assert simplify(vase_mesh, len(vase_mesh)) is vase_mesh
+    with pytest.raises(ValueError, match="max_triangles"):
+        simplify(vase_mesh, 3)
 
 
 def test_watertight_needs_no_self_intersection_and_one_orientation() -> None:

@@ -16,6 +16,7 @@ import pytest
 from cliutil import assert_one_line_error, triscan
 
 from scanner.cloud import read_ply
+from scanner.mesh import read_mesh
 from scanner.session import SessionWriter, read_session
 
 SMALL = ["--sim", "--resolution", "320x240", "--no-progress", "--seed", "3"]
@@ -234,12 +235,18 @@ def test_every_session_scan_writes_its_html_report(reference: Path) -> None:
 def test_a_board_that_hangs_stops_the_scan_and_resume_finishes_it(reference: Path,
                                                                  tmp_path: Path) -> None:
     proc = triscan("scan", *SMALL, "--steps", str(STEPS), "--session", "s", "--out", "h.ply",
-                   "--timeout", "0.5", "--sim-faults", "stall_after=120", cwd=tmp_path)
+                   "--timeout", "0.5", "--sim-faults", "stall_after=120", "--mesh", "h.stl",
+                   "--mesh-depth", "6", cwd=tmp_path)
     assert proc.returncode == 1
     assert "scan stopped" in proc.stderr and "triscan resume s" in proc.stderr
     assert (tmp_path / "h.partial.ply").exists()
+    # No mesh of a part of the object; resuming makes it.
+    assert "no merge or mesh of an incomplete scan" in proc.stderr
+    assert not (tmp_path / "h.stl").exists()
     done = len(read_session(tmp_path / "s").records)
     assert 0 < done < STEPS
     res = triscan("resume", "s", "--no-progress", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     _same_cloud(reference / "ref.ply", tmp_path / "h.ply")
+    assert read_mesh(tmp_path / "h.stl").is_watertight()
+    assert '"triangle_count"' in (tmp_path / "s" / "report.html").read_text()
