@@ -14,8 +14,10 @@ table positions; the table turned fast, since motion is not under test), then
 
 Then the two-pose registration: the asymmetric built-in ``block`` scanned standing
 and turned 90 degrees about x (``pose="x90"``, re-placed on the table by the
-simulator's rule), registered
-(:func:`scanner.register.register`); the error of the recovered relative pose.
+simulator's rule), registered (:func:`scanner.register.register`); the error of
+the recovered relative pose; then the finished model, Poisson meshes of both
+poses joined (closed, ``trim 0``, and trimmed), measured like the above against
+the block's outer surface (underside included, now that it was seen).
 
 Run: ``python bench/bench_mesh.py [--objects vase,star] [--steps 200] [--depths 8,9]``.
 """
@@ -30,11 +32,11 @@ import numpy as np
 from scanner.cloud import PointCloud
 from scanner.controller import Controller
 from scanner.mesh import Mesh, ball_pivot_mesh, clean, merge_lasers, poisson_mesh, voxel_down
-from scanner.register import register, rotation_angle_deg
+from scanner.register import register, rotation_angle_deg, transform_cloud
 from scanner.scan import ScanSettings, run_scan
 from sim.backend import create_rig
 from sim.objects import SimObject, parse_pose, turn_object
-from sim.truth import surface_distances
+from sim.truth import outer_surface_samples, surface_distances
 
 
 def scan(obj: str, steps: int, seed: int, size: tuple[int, int], pose: str = ""
@@ -51,29 +53,6 @@ def scan(obj: str, steps: int, seed: int, size: tuple[int, int], pose: str = ""
         rig.close()
 
 
-def sample_mesh(vertices: np.ndarray, triangles: np.ndarray, count: int,
-                rng: np.random.Generator) -> np.ndarray:
-    """Points (count, 3) spread uniformly by area over a triangle mesh."""
-    tri = vertices[triangles]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    face = rng.choice(len(tri), size=count, p=area / area.sum())
-    r1, r2 = np.sqrt(rng.random(count)), rng.random(count)
-    t = tri[face]
-    return ((1 - r1)[:, None] * t[:, 0] + (r1 * (1 - r2))[:, None] * t[:, 1]
-            + (r1 * r2)[:, None] * t[:, 2])
-
-
-def distances_to(mesh: Mesh, points: np.ndarray) -> np.ndarray:
-    """Unsigned distance (N,) mm from points (N, 3) to a reconstructed mesh."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-                        o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
-    d = scene.compute_distance(o3d.core.Tensor(points.astype(np.float32)), nthreads=0)
-    return d.numpy().astype(np.float64)
-
-
 def figures(d: np.ndarray) -> str:
     return (f"max {d.max():.3f}  mean {d.mean():.3f}  RMS {np.sqrt(np.mean(d ** 2)):.3f}  "
             f"p95 {np.percentile(d, 95):.3f} mm")
@@ -81,11 +60,11 @@ def figures(d: np.ndarray) -> str:
 
 def hausdorff_report(mesh: Mesh, obj: SimObject, samples: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
-    recon = np.concatenate([mesh.vertices, sample_mesh(mesh.vertices, mesh.triangles, samples,
-                                                       rng)])
+    as_object = SimObject("mesh", mesh.vertices, mesh.triangles)
+    recon = np.concatenate([mesh.vertices, as_object.sample_surface(samples, rng)[0]])
     to_true = surface_distances(obj, recon)
-    truth, _ = obj.sample_surface(samples, rng)
-    to_recon = distances_to(mesh, truth)
+    truth, _ = outer_surface_samples(obj, samples, rng)
+    to_recon = surface_distances(as_object, truth)
     above = truth[:, 2] > 0.6  # the base on the table is seen by no laser
     print(f"      mesh -> true:       {figures(to_true)}")
     print(f"      true -> mesh:       {figures(to_recon)}")
@@ -145,6 +124,17 @@ def bench_registration(args: argparse.Namespace) -> None:
         print(f"  pose error: rotation {rotation_angle_deg(err):.4f} deg, translation "
               f"{np.linalg.norm(err[:3, 3]):.4f} mm, largest displacement over the object "
               f"{np.linalg.norm(moved, axis=1).max():.4f} mm (bar: 0.2 deg, 0.2 mm)")
+        # The finished model: both poses joined in the standing frame (the tables were cleaned
+        # off before registration, so the underside stays), meshed closed and trimmed.
+        merged = PointCloud.concatenate([clouds[0], transform_cloud(clouds[1], r.transform)])
+        merged, report = clean(merged, table_mm=None)
+        print(f"  merged: {report.summary()}")
+        for depth in args.depths:
+            for trim in (0.0, 0.02):
+                t0 = time.perf_counter()
+                mesh = poisson_mesh(merged, depth=depth, density_quantile=trim)
+                report_mesh(f"both poses, Poisson depth {depth}, trim {trim:g}", mesh,
+                            time.perf_counter() - t0, objs[0], args.samples)
 
 
 def main() -> None:

@@ -26,6 +26,7 @@ from sim.rig import Rig
 __all__ = [
     "Accuracy",
     "evaluate",
+    "outer_surface_samples",
     "scannable_samples",
     "stripe_coverage",
     "stripe_truth",
@@ -69,6 +70,29 @@ def surface_distances(obj: SimObject, points: np.ndarray) -> np.ndarray:
     scene = _scene(obj)
     d = scene.compute_distance(o3d.core.Tensor(np.asarray(points, np.float32)), nthreads=0)
     return d.numpy().astype(np.float64)
+
+
+def outer_surface_samples(obj: SimObject, count: int, rng: np.random.Generator
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Points spread by area over the object's outer surface only.
+
+    A mesh made of closed parts that overlap (the ``block``: a box, a cylinder
+    and a sphere) has faces inside other parts, which no scanner can see and
+    no reconstruction should have; a sample is kept when a point 0.05 mm out
+    along its normal is outside the solid (an even number of surface
+    crossings, Open3D's occupancy).  For a single closed part this keeps all.
+
+    Returns
+    -------
+    points : (M, 3) array
+        Millimetres, ``M <= count`` (about ``count`` unless most of the surface is inside).
+    normals : (M, 3) array
+        Unit outward normals.
+    """
+    pts, normals = obj.sample_surface(2 * count, rng)
+    probe = o3d.core.Tensor((pts + 0.05 * normals).astype(np.float32))
+    outside = _scene(obj).compute_occupancy(probe).numpy() < 0.5
+    return pts[outside][:count], normals[outside][:count]
 
 
 def _unblocked(scene, start: np.ndarray, target: np.ndarray) -> np.ndarray:

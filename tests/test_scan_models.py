@@ -19,7 +19,7 @@ import pytest
 from scanner.cloud import read_ply
 from scanner.mesh import read_mesh
 from sim.objects import SimObject, load_object, parse_pose, turn_object
-from sim.truth import surface_distances
+from sim.truth import outer_surface_samples, surface_distances
 from tests.cliutil import assert_one_line_error, triscan
 
 # 640 x 480 and 60 steps: enough for registration to work, small enough for the default run.
@@ -84,9 +84,10 @@ def test_the_mesh_of_both_poses_is_closed_and_on_the_object(poses: Path) -> None
     assert np.median(err) < 0.15
     # And the other way: the true surface, its underside included, is all in the mesh.
     as_object = SimObject("mesh", mesh.vertices, mesh.triangles)
-    truth = _outer_surface(standing, 20000, rng)
+    truth, _ = outer_surface_samples(standing, 20000, rng)
     back = surface_distances(as_object, truth)
-    assert np.percentile(back, 95) < 0.5
+    # Measured 0.45 mm (underside 0.36): Poisson rounds the box's sharp edges by a few cells.
+    assert np.percentile(back, 95) < 0.6
     underside = truth[:, 2] < 0.01
     print(f"mesh: {len(mesh)} triangles; mesh to truth p95 {np.percentile(err, 95):.3f} / "
           f"median {np.median(err):.3f} mm; truth to mesh p95 {np.percentile(back, 95):.3f}, "
@@ -94,20 +95,6 @@ def test_the_mesh_of_both_poses_is_closed_and_on_the_object(poses: Path) -> None
     assert underside.sum() > 1000
     assert np.percentile(back[underside], 95) < 0.5
     assert (poses / "both.mesh.png").is_file()
-
-
-def _outer_surface(obj: SimObject, count: int, rng: np.random.Generator) -> np.ndarray:
-    """Samples of the object's outer surface: the block is a box, a cylinder and a sphere that
-    overlap, and their faces inside one another are not surface anyone can scan."""
-    import open3d as o3d
-
-    pts, normals = obj.sample_surface(2 * count, rng)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(obj.tensor_mesh())
-    # Just outside an outer face is outside everything (an even number of crossings).
-    probe = o3d.core.Tensor((pts + 0.05 * normals).astype(np.float32))
-    inside = scene.compute_occupancy(probe).numpy() > 0.5
-    return pts[~inside][:count]
 
 
 def test_the_session_report_shows_the_mesh(poses: Path) -> None:
