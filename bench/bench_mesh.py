@@ -148,7 +148,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     args.depths = [int(d) for d in args.depths.split(",") if d]
-    for name in args.objects.split(","):
+    for name in filter(None, args.objects.split(",")):
         bench_object(name, args)
     bench_registration(args)
 

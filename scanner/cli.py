@@ -393,12 +393,13 @@ def _scan_and_write(args: argparse.Namespace, controller, camera, projector, cal
     write_ply(cloud, target)
     render_preview(cloud, preview)
 
-    def report(mesh=None) -> None:
+    def report(mesh=None, shown=None) -> None:
         if sink is not None:
             from scanner.cli_session import write_session_report
 
             write_session_report(sink.folder, sink.folder / "report.html", cloud, calibration,
-                                 preview, title=f"triscan scan {sink.folder}", mesh=mesh)
+                                 preview, title=f"triscan scan {sink.folder}", mesh=mesh,
+                                 shown=shown)
 
     report()  # now, so that a failed merge or mesh still leaves the cloud's report
     render_s = getattr(camera, "render_seconds", None)
@@ -412,9 +413,9 @@ def _scan_and_write(args: argparse.Namespace, controller, camera, projector, cal
         print(line, file=sys.stderr)
 
     if result.complete:
-        mesh, _ = models.run(cloud, out, say)
-        if mesh is not None:
-            report(mesh)
+        mesh, model_cloud = models.run(cloud, out, say)
+        if mesh is not None or model_cloud is not cloud:
+            report(mesh, model_cloud)
     elif models.merge_paths or models.mesh_path:
         say("note: no merge or mesh of an incomplete scan (" + (
             f"`triscan resume {sink.folder}` finishes the scan and then makes them)"

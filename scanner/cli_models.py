@@ -315,8 +315,9 @@ class ModelSteps:
         return cls(merge_paths, clouds, mesh_path, mesh_options(args, "mesh-"))
 
     def run(self, cloud: PointCloud, out: Path, say: Callable[[str], None]
-            ) -> tuple[Mesh | None, list[Path]]:
-        """Merge and mesh; return the mesh (or None) and the files written."""
+            ) -> tuple[Mesh | None, PointCloud]:
+        """Merge and mesh; return the mesh (or None) and the cloud the model is of (the
+        merged one, in the first pose's frame, or ``cloud``)."""
         written: list[Path] = []
         if self.merge_paths:
             from scanner.cloud import render_preview, write_ply
@@ -348,7 +349,7 @@ class ModelSteps:
             say(f"mesh of {len(kept)} points: {mesh_summary(mesh)}; written to "
                 f"{self.mesh_path}, preview {mesh_preview}")
             written.append(self.mesh_path)
-        return mesh, written
+        return mesh, cloud
 
 
 def cmd_mesh(args: argparse.Namespace) -> int:

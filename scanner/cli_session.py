@@ -108,9 +108,11 @@ REPORT_MAX_TRIANGLES = 150_000
 
 
 def write_session_report(session_dir: Path, html_path: Path, cloud, calibration,
-                         preview: Path, *, title: str, mesh=None) -> Path:
-    """The session's HTML report: settings, calibration quality, points per step, views
-    (the cloud, and the :class:`~scanner.mesh.Mesh` ``mesh`` if one was made)."""
+                         preview: Path, *, title: str, mesh=None, shown=None) -> Path:
+    """The session's HTML report: settings, calibration quality, points per step (of
+    ``cloud``), and the 3D view of ``shown`` (default ``cloud``; the merged cloud of a
+    multi-pose model, in the frame of its mesh) with the :class:`~scanner.mesh.Mesh`
+    ``mesh`` if one was made."""
     import numpy as np
 
     from scanner.report_html import write_html_report
@@ -120,6 +122,9 @@ def write_session_report(session_dir: Path, html_path: Path, cloud, calibration,
     counts = np.bincount(cloud.step, minlength=session.steps) if len(cloud) else \
         np.zeros(session.steps, int)
     notes = list(session.problems)
+    if shown is not None and shown is not cloud:
+        notes.append(f"the 3D view shows this scan joined with the other poses "
+                     f"({len(shown):,} points, in the first pose's frame)")
     missing = [k for k in range(session.steps) if k not in session.records]
     if missing:
         notes.append(f"{len(missing)} of {session.steps} steps not recorded (first: step "
@@ -130,7 +135,8 @@ def write_session_report(session_dir: Path, html_path: Path, cloud, calibration,
     return write_html_report(html_path, title=title, settings=settings,
                              calibration_quality=dict(calibration.quality) or None,
                              step_counts=[int(c) for c in counts[:session.steps]],
-                             preview_png=preview if preview.exists() else None, cloud=cloud,
+                             preview_png=preview if preview.exists() else None,
+                             cloud=cloud if shown is None else shown,
                              mesh=_report_mesh(mesh, notes), notes=notes)
 
 
@@ -242,13 +248,15 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     print(f"{len(cloud)} points from {len(session.records)} of {session.steps} steps written "
           f"to {out}; preview {preview}; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
 
-    def report(mesh=None) -> Path:
+    def report(mesh=None, shown=None) -> Path:
         return write_session_report(args.session, out.with_suffix(".html"), cloud,
                                     calibration, preview,
-                                    title=f"triscan reconstruct {args.session}", mesh=mesh)
+                                    title=f"triscan reconstruct {args.session}", mesh=mesh,
+                                    shown=shown)
 
-    report()  # first, so that a failed merge or mesh still leaves the cloud's report
-    mesh, _ = models.run(cloud, out, lambda line: print(line, file=sys.stderr))
-    print(f"report {report(mesh) if mesh is not None else out.with_suffix('.html')}",
-          file=sys.stderr)
+    page = report()  # first, so that a failed merge or mesh still leaves the cloud's report
+    mesh, model_cloud = models.run(cloud, out, lambda line: print(line, file=sys.stderr))
+    if mesh is not None or model_cloud is not cloud:
+        page = report(mesh, model_cloud)
+    print(f"report {page}", file=sys.stderr)
     return 0

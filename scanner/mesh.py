@@ -876,7 +876,8 @@ def poisson_mesh(
        pieces smaller than 1 % of the largest dropped, triangles oriented
        consistently and outward (agreeing with the cloud's normals).  With
        ``close``, triangles folding through others are cut out and the spot
-       closed again.
+       closed again; when nothing was trimmed, every hole the repairs left is
+       closed, so the mesh is watertight.
 
     Parameters
     ----------
@@ -949,6 +950,7 @@ def poisson_mesh(
         tm = tm.fill_holes(hole_size=1e9).clone()
     v, t, attrs = _arrays(tm, attrs)
 
+    trimmed = False
     if density_quantile > 0:
         threshold = np.quantile(dens, density_quantile)
         tol = 1e-6 * max(cell, 1e-9)
@@ -967,7 +969,8 @@ def poisson_mesh(
         near, _ = tree.query(probe, distance_upper_bound=max(3.0 * cell, 2.0 * spacing))
         drop = (attrs["density"] < threshold) & ~on_box & ~np.isfinite(near)
         t = t[~drop[t].any(axis=1)]
-        if close and drop.any():
+        trimmed = bool(drop.any())
+        if close and trimmed:
             tm = _tensor_mesh(*_compact(v, t, attrs))
             v, t, attrs = _arrays(tm.fill_holes(hole_size=4.0 * cell).clone(), attrs)
     v, t, attrs = _repair(v, t, attrs, 1e-2 * cell)
@@ -977,14 +980,16 @@ def poisson_mesh(
         for attempt in range(3):
             und, counts = np.unique(np.sort(_edges(t), axis=1), axis=0, return_counts=True)
             bad = _self_intersections(v, t, und)
-            if bad.size == 0 and (attempt > 0 or np.all(counts == 2)):
+            if bad.size == 0 and ((attempt > 0 and trimmed) or np.all(counts == 2)):
                 break  # holes left after one try are trimmed areas, open on purpose
             # With the triangles around them, so that each hole has one simple border.
             ring = np.zeros(len(v), bool)
             ring[t[bad].ravel()] = True
             keep = ~ring[t].any(axis=1)
             tm = _tensor_mesh(*_compact(v, t[keep], attrs))
-            v, t, attrs = _arrays(tm.fill_holes(hole_size=4.0 * cell).clone(), attrs)
+            # Untrimmed, every hole is a repair's (even a long sliver on a cap): close them all.
+            hole = 4.0 * cell if trimmed else 1e9
+            v, t, attrs = _arrays(tm.fill_holes(hole_size=hole).clone(), attrs)
             v, t, attrs = _repair(v, t, attrs, 1e-2 * cell)
     colors = np.clip(np.rint(attrs["colors"] * 255.0), 0, 255).astype(np.uint8)
     return _finish(v, t, colors, cloud)

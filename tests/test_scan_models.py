@@ -101,7 +101,12 @@ def test_the_session_report_shows_the_mesh(poses: Path) -> None:
     data = _viewer_data((poses / "sb" / "report.html").read_text())
     assert data["mesh"] is not None
     assert data["mesh"]["triangle_count"] == len(read_mesh(poses / "both.stl"))
-    assert data["cloud"]["total"] == len(read_ply(poses / "b.ply"))
+    # The view shows the model's own cloud (both poses, in the mesh's frame); the chart
+    # counts this scan's points per step.
+    assert data["cloud"]["total"] == len(read_ply(poses / "b.merged.ply"))
+    page = (poses / "sb" / "report.html").read_text()
+    assert "joined with the other poses" in page
+    assert page.count('class="bar') == 60
 
 
 def test_reconstruct_merges_and_meshes_too(poses: Path) -> None:
