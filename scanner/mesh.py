@@ -991,8 +991,66 @@ def poisson_mesh(
             hole = 4.0 * cell if trimmed else 1e9
             v, t, attrs = _arrays(tm.fill_holes(hole_size=hole).clone(), attrs)
             v, t, attrs = _repair(v, t, attrs, 1e-2 * cell)
+        # What Open3D's filler leaves (a border that touches itself at a vertex): fans.
+        t = _fan_fill(v, t, 12.0 * cell if trimmed else np.inf)
+        v, t, attrs = _repair(v, t, attrs, 1e-2 * cell)
     colors = np.clip(np.rint(attrs["colors"] * 255.0), 0, 255).astype(np.uint8)
     return _finish(v, t, colors, cloud)
+
+
+def _fan_fill(v: np.ndarray, t: np.ndarray, max_perimeter: float) -> np.ndarray:
+    """Close each hole whose border is at most ``max_perimeter`` mm with a fan of triangles.
+
+    The border is walked along boundary edges whatever their direction (the
+    triangles around a repaired spot may disagree; :func:`_finish` orients
+    everything afterwards); a vertex where the border touches itself splits it
+    into simple loops.
+    """
+    if len(t) == 0:
+        return t
+    directed = _edges(t)
+    _, inv, counts = np.unique(np.sort(directed, axis=1), axis=0, return_inverse=True,
+                               return_counts=True)
+    border = directed[counts[inv.ravel()] == 1]
+    if len(border) == 0:
+        return t
+    big = int(t.max()) + 1
+
+    def _key(a: int, b: int) -> int:
+        return min(a, b) * big + max(a, b)
+
+    edges = set((np.sort(directed, axis=1) @ np.array([big, 1])).tolist())
+    around: dict[int, set[int]] = {}
+    for a, b in border.tolist():
+        around.setdefault(a, set()).add(b)
+        around.setdefault(b, set()).add(a)
+    new = []
+    for start in list(around):
+        while around[start]:
+            loop, here = [start], around[start].pop()
+            around[here].discard(start)
+            while here != start and around[here]:
+                loop.append(here)
+                nxt = around[here].pop()
+                around[nxt].discard(here)
+                here = nxt
+            if here != start or len(loop) < 3:
+                continue  # an open chain (a non-manifold border): leave it
+            ring = v[loop]
+            if np.linalg.norm(ring - np.roll(ring, -1, axis=0), axis=1).sum() > max_perimeter:
+                continue
+            # The fan's apex: one whose chords are not edges already (a third triangle on an
+            # edge would be cut out again by the repairs).
+            n = len(loop)
+            for r in range(n):
+                fan = loop[r:] + loop[:r]
+                if not any(_key(fan[0], fan[i]) in edges for i in range(2, n - 1)):
+                    new += [(fan[0], fan[i], fan[i + 1]) for i in range(1, n - 1)]
+                    edges.update(_key(fan[0], fan[i]) for i in range(2, n - 1))
+                    break
+    if not new:
+        return t
+    return np.concatenate([t, np.asarray(new, dtype=t.dtype)])
 
 
 def _tensor_mesh(v: np.ndarray, t: np.ndarray,

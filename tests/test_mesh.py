@@ -280,6 +280,30 @@ def test_too_few_points_is_an_input_error() -> None:
         poisson_mesh(_cloud(np.zeros((3, 3))))
 
 
+def test_small_holes_are_closed_even_among_flipped_triangles() -> None:
+    """A hole of two triangles whose neighbours disagree in orientation (what Open3D's own
+    filler gives up on) is closed with a fan whose chords are not edges already."""
+    import open3d as o3d
+
+    from scanner.mesh import _fan_fill
+
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=20.0, resolution=20)
+    v, t = np.asarray(sphere.vertices), np.asarray(sphere.triangles)
+    # Two triangles sharing an edge: a four-edge hole; flip a neighbour of it.
+    e0 = {frozenset(p) for p in ((t[100][0], t[100][1]), (t[100][1], t[100][2]),
+                                 (t[100][2], t[100][0]))}
+    other = next(i for i in range(len(t)) if i != 100 and any(
+        frozenset(p) in e0 for p in ((t[i][0], t[i][1]), (t[i][1], t[i][2]), (t[i][2], t[i][0]))))
+    holed = np.delete(t, [100, other], axis=0)
+    holed[5] = holed[5][::-1]
+    assert Mesh(v, holed).boundary_edges() == 4
+    closed = _fan_fill(v, holed, np.inf)
+    assert len(closed) == len(t) and Mesh(v, closed).boundary_edges() == 0
+    assert Mesh(v, closed).is_edge_manifold()
+    # A perimeter limit leaves a larger hole open.
+    assert len(_fan_fill(v, holed, 1.0)) == len(holed)
+
+
 def test_simplify_for_display_keeps_the_shape(vase, vase_mesh) -> None:
     obj, _ = vase
     small = simplify(vase_mesh, len(vase_mesh) // 10)
