@@ -69,6 +69,13 @@ def scan_args_to_json(args: argparse.Namespace) -> dict[str, Any]:
         if key in ("func", "resume_writer"):
             continue
         keep[key] = value
+    # Files the scan still writes or reads at its end: absolute, so that `triscan resume`
+    # from another folder finds and writes the same ones.
+    for key in ("preview", "mesh"):
+        if keep.get(key) is not None:
+            keep[key] = Path(keep[key]).resolve()
+    if keep.get("merge_with"):
+        keep["merge_with"] = [Path(p).resolve() for p in keep["merge_with"]]
     # Paths (also in lists, --merge-with) to strings, tuples to lists, and proof it is JSON.
     return json.loads(json.dumps(keep, default=lambda v: str(v) if isinstance(v, Path) else
                                  _not_json(v)))

@@ -245,8 +245,11 @@ def test_a_board_that_hangs_stops_the_scan_and_resume_finishes_it(reference: Pat
     assert not (tmp_path / "h.stl").exists()
     done = len(read_session(tmp_path / "s").records)
     assert 0 < done < STEPS
-    res = triscan("resume", "s", "--no-progress", cwd=tmp_path)
+    # Resumed from another folder: the files named at the start are still the ones written.
+    (tmp_path / "elsewhere").mkdir()
+    res = triscan("resume", str(tmp_path / "s"), "--no-progress", cwd=tmp_path / "elsewhere")
     assert res.returncode == 0, res.stderr
     _same_cloud(reference / "ref.ply", tmp_path / "h.ply")
     assert read_mesh(tmp_path / "h.stl").is_watertight()
+    assert (tmp_path / "h.png").is_file() and not list((tmp_path / "elsewhere").iterdir())
     assert '"triangle_count"' in (tmp_path / "s" / "report.html").read_text()
