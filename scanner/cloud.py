@@ -301,9 +301,6 @@ def write_ply(cloud: PointCloud, path: PathLike) -> None:
     """
     from scanner.fileio import atomic_write
 
-    path = Path(path)
-    if path.is_dir():
-        raise InputError(f"cannot write point cloud to {path}: it is a directory")
     atomic_write(path, _ply_bytes(cloud), "point cloud")
 
 

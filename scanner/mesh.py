@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -1268,23 +1267,16 @@ def write_mesh(mesh: Mesh, path: PathLike) -> None:
     Raises
     ------
     InputError
-        ``cannot write mesh <path>: <reason>`` for an unknown suffix, a
+        ``cannot write mesh <path>: unknown file type ...`` for an unknown suffix, and
+        ``cannot write mesh to <path>: <reason>`` for a
         missing folder, a directory at ``path`` or a failed write.
     """
+    from scanner.fileio import atomic_write_with
+
     path = Path(path)
     suffix = _mesh_suffix(path, "write")
-    if path.is_dir():
-        raise InputError(f"cannot write mesh {path}: it is a directory")
-    try:
-        fd, tmp_name = tempfile.mkstemp(suffix=suffix, prefix=".tmp-", dir=path.parent)
-    except OSError as exc:
-        reason = exc.strerror or str(exc)
-        if not path.parent.is_dir():
-            reason = f"folder {path.parent} does not exist"
-        raise InputError(f"cannot write mesh {path}: {reason}") from exc
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
+
+    def write(tmp: Path) -> None:
         if suffix == ".stl":
             _write_stl(mesh, tmp)
         elif suffix == ".obj":
@@ -1294,15 +1286,9 @@ def write_mesh(mesh: Mesh, path: PathLike) -> None:
                 ok = _open3d().io.write_triangle_mesh(str(tmp), mesh.to_open3d(),
                                                       write_ascii=False, compressed=False)
             if not ok:
-                raise InputError(f"cannot write mesh {path}: Open3D failed to write it")
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise InputError(f"cannot write mesh {path}: {exc.strerror or exc}") from exc
-    finally:
-        tmp.unlink(missing_ok=True)
+                raise InputError(f"cannot write mesh to {path}: Open3D failed to write it")
+
+    atomic_write_with(path, write, "mesh")
 
 
 def _write_stl(mesh: Mesh, path: Path) -> None:

@@ -66,7 +66,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,6 +74,7 @@ import cv2
 import numpy as np
 
 from scanner.errors import InputError
+from scanner.fileio import atomic_write
 
 __all__ = [
     "REASONS",
@@ -951,29 +951,6 @@ def _colour_map(values: np.ndarray, size: int) -> np.ndarray:
     return img
 
 
-def _write_atomic(path: Path, data: bytes, what: str) -> None:
-    try:
-        fd, tmp_name = tempfile.mkstemp(suffix=path.suffix, prefix=".tmp-", dir=path.parent)
-    except OSError as exc:
-        reason = exc.strerror or str(exc)
-        if not path.parent.is_dir():
-            reason = f"directory {path.parent} does not exist"
-        raise InputError(f"cannot write {what} to {path}: {reason}") from exc
-    tmp = Path(tmp_name)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        # mkstemp makes the file private (0600); give it the usual permissions.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise InputError(f"cannot write {what} to {path}: {exc.strerror or exc}") from exc
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def write_maps(result: DecodeResult, path_npz: str | os.PathLike[str],
                path_png: str | os.PathLike[str]) -> None:
     """Save decoded maps: data for programs and a picture for people.
@@ -1009,8 +986,8 @@ def write_maps(result: DecodeResult, path_npz: str | os.PathLike[str],
     ok, png = cv2.imencode(".png", picture)
     if not ok:  # pragma: no cover - OpenCV always encodes a uint8 BGR image
         raise InputError(f"cannot encode the map picture for {path_png}")
-    _write_atomic(Path(path_npz), buf.getvalue(), "decoded maps")
-    _write_atomic(Path(path_png), png.tobytes(), "map picture")
+    atomic_write(Path(path_npz), buf.getvalue(), "decoded maps")
+    atomic_write(Path(path_png), png.tobytes(), "map picture")
 
 
 def parse_projector_size(text: str) -> tuple[int, int]:
