@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from scanner.cli import number_type
 from scanner.errors import InputError
 
 if TYPE_CHECKING:
@@ -31,34 +32,9 @@ __all__ = ["MeshOptions", "ModelSteps", "add_mesh_options", "add_model_options",
            "read_clouds", "register_and_join"]
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return value
-
-
-def _fraction(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0.0 <= value < 1.0:
-        raise argparse.ArgumentTypeError(f"must lie in [0, 1), got {text}")
-    return value
-
-
-def _depth(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if not 4 <= value <= 12:
-        raise argparse.ArgumentTypeError(f"octree depth must lie in 4..12, got {value}")
-    return value
+_positive_float = number_type(float, lambda v: 0 < v < float("inf"), "must be a positive number")
+_fraction = number_type(float, lambda v: 0.0 <= v < 1.0, "must lie in [0, 1)")
+_depth = number_type(int, lambda v: 4 <= v <= 12, "octree depth must lie in 4..12")
 
 
 @dataclass(frozen=True)
