@@ -27,9 +27,9 @@ from calibration.board import BoardSpec
 from calibration.laser_plane import board_points
 from calibration.routine import CalibrationSettings, Observations, capture, solve
 from calibration.turntable import solve_board_pose
-from scanner.controller import Controller
-from scanner.geometry import Plane
-from scanner.scan import ScanSettings, run_scan
+from scanner.devices.controller import Controller
+from scanner.pipeline.laser_scan import ScanSettings, run_scan
+from scanner.processing.geometry import Plane
 from sim.backend import create_rig
 from sim.truth import evaluate, laser_agreement
 

@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from linuxpy.video import device as lp
 from linuxpy.video import raw
 
-from scanner.camera_v4l2 import DECODABLE, V4L2Camera
+from scanner.devices.v4l2 import DECODABLE, V4L2Camera
 
 
 def _level(img: np.ndarray) -> float:

@@ -3,7 +3,7 @@
 Run ``python bench/bench_decode.py`` from the repository root.  On one core
 (``cv2.setNumThreads(1)``, BLAS/OpenMP pools at one thread) it prints:
 
-* the time of :func:`scanner.structured.decode_gray` (robust and sign-only),
+* the time of :func:`scanner.processing.structured.decode_gray` (robust and sign-only),
   median and best of several runs, images already in memory;
 * the time of OpenCV's decoding of the same capture in the same process:
   ``GrayCodePattern.getProjPixel`` called for every camera pixel (OpenCV's
@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from scanner.structured import GrayCodeSpec, decode_gray, read_capture  # noqa: E402
+from scanner.processing.structured import GrayCodeSpec, decode_gray, read_capture  # noqa: E402
 
 DEFAULT_CAPTURE = (Path(__file__).resolve().parents[1] / ".." / "shared" / "realdata"
                    / "procam-graycode" / "capture_0")

@@ -1,8 +1,8 @@
 """Benchmark of laser stripe extraction on synthetic 1280x960 BGR frame pairs.
 
 Run ``python bench/bench_extract.py`` from the repository root.  Prints, for
-:func:`scanner.laser.extract_line` and the Horus-style
-:func:`scanner.laser.extract_line_baseline`, the frames per second on one core
+:func:`scanner.processing.laser.extract_line` and the Horus-style
+:func:`scanner.processing.laser.extract_line_baseline`, the frames per second on one core
 (median of several repetitions) and the sub-pixel error against the known
 stripe centres, with the ratios.
 
@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from scanner.laser import LaserLine, extract_line, extract_line_baseline  # noqa: E402
+from scanner.processing.laser import LaserLine, extract_line, extract_line_baseline  # noqa: E402
 
 H, W = 960, 1280
 

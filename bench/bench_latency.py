@@ -1,7 +1,7 @@
 """Camera frame-time lag: measured against the truth, and what it does to a scan.
 
 The simulator's late-stamping camera (``stamp_lag_s``: frames stamped that long
-after their exposure) is measured with :func:`scanner.latency.measure_camera_lag`;
+after their exposure) is measured with :func:`scanner.devices.latency.measure_camera_lag`;
 then a short scan runs uncorrected and with the measured lag, and the points are
 compared with the true surface::
 
@@ -21,9 +21,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from scanner.controller import Controller
-from scanner.latency import measure_camera_lag
-from scanner.scan import ScanSettings, run_scan
+from scanner.devices.controller import Controller
+from scanner.devices.latency import measure_camera_lag
+from scanner.pipeline.laser_scan import ScanSettings, run_scan
 from sim.backend import create_rig
 from sim.truth import surface_distances
 

@@ -3,8 +3,8 @@
 For each object: a full-size laser scan (1280x960 camera, noise on, ``--steps``
 table positions; the table turned fast, since motion is not under test), then
 
-* the two lasers' agreement (:func:`scanner.mesh.merge_lasers`);
-* cleaning (:func:`scanner.mesh.clean`), with what each stage removed;
+* the two lasers' agreement (:func:`scanner.models.mesh.merge_lasers`);
+* cleaning (:func:`scanner.models.mesh.clean`), with what each stage removed;
 * screened Poisson at each ``--depths`` and ball pivoting on the cloud thinned
   to ``--ball-voxel`` mm: points, triangles, watertight, time, and the
   distance between the mesh and the true one in both directions: samples of
@@ -14,7 +14,7 @@ table positions; the table turned fast, since motion is not under test), then
 
 Then the two-pose registration: the asymmetric built-in ``block`` scanned standing
 and turned 90 degrees about x (``pose="x90"``, re-placed on the table by the
-simulator's rule), registered (:func:`scanner.register.register`); the error of
+simulator's rule), registered (:func:`scanner.models.register.register`); the error of
 the recovered relative pose; then the finished model, Poisson meshes of both
 poses joined (closed, ``trim 0``, and trimmed), measured like the above against
 the block's outer surface (underside included, now that it was seen).
@@ -29,11 +29,11 @@ import time
 
 import numpy as np
 
-from scanner.cloud import PointCloud
-from scanner.controller import Controller
-from scanner.mesh import Mesh, ball_pivot_mesh, clean, merge_lasers, poisson_mesh, voxel_down
-from scanner.register import register, rotation_angle_deg, transform_cloud
-from scanner.scan import ScanSettings, run_scan
+from scanner.devices.controller import Controller
+from scanner.models.cloud import PointCloud
+from scanner.models.mesh import Mesh, ball_pivot_mesh, clean, merge_lasers, poisson_mesh, voxel_down
+from scanner.models.register import register, rotation_angle_deg, transform_cloud
+from scanner.pipeline.laser_scan import ScanSettings, run_scan
 from sim.backend import create_rig
 from sim.objects import SimObject, parse_pose, turn_object
 from sim.truth import outer_surface_samples, surface_distances

@@ -24,11 +24,11 @@ import time
 import cv2
 import numpy as np
 
-from scanner.controller import Controller
-from scanner.geometry import CameraModel
-from scanner.laser import extract_line, extract_line_baseline
-from scanner.scan import ScanSettings, run_scan
-from scanner.triangulate import camera_to_object, triangulate_laser
+from scanner.devices.controller import Controller
+from scanner.pipeline.laser_scan import ScanSettings, run_scan
+from scanner.processing.geometry import CameraModel
+from scanner.processing.laser import extract_line, extract_line_baseline
+from scanner.processing.triangulate import camera_to_object, triangulate_laser
 from sim.backend import create_rig
 from sim.truth import evaluate, surface_distances
 

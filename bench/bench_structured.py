@@ -23,12 +23,12 @@ import time
 import numpy as np
 
 from calibration.board import BoardSpec
-from calibration.file import ProjectorCalibration
 from calibration.procam_routine import capture_procam, solve_procam
 from calibration.routine import CalibrationSettings, capture, solve
-from scanner.controller import Controller
-from scanner.scan_structured import StructuredSettings, run_structured_scan
-from scanner.structured import GrayCodeSpec
+from scanner.devices.controller import Controller
+from scanner.io.calibration_file import ProjectorCalibration
+from scanner.pipeline.structured_scan import StructuredSettings, run_structured_scan
+from scanner.processing.structured import GrayCodeSpec
 from sim.backend import create_rig
 from sim.truth import evaluate
 

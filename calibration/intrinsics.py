@@ -7,7 +7,7 @@ module fits the OpenCV pinhole model with five distortion coefficients
 that do not fit (a misdetected board, a blurred frame), refuses degenerate
 sets of views, and reports where in the image corners are still missing.
 
-Conventions are those of `scanner.geometry`: pixels with centres at integer
+Conventions are those of `scanner.processing.geometry`: pixels with centres at integer
 ``(u, v)``, board points in millimetres on the board plane ``z = 0``, and poses
 mapping board coordinates to camera coordinates.
 """
@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from scanner.errors import CalibrationError
-from scanner.geometry import CameraModel, RigidTransform
+from scanner.processing.geometry import CameraModel, RigidTransform
 
 __all__ = [
     "MIN_CORNERS",

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from scanner.geometry import CameraModel, Plane, RigidTransform, intersect_rays_plane
+from scanner.processing.geometry import CameraModel, Plane, RigidTransform, intersect_rays_plane
 
 __all__ = ["PlaneFit", "board_points", "fit_plane", "uniform_background"]
 

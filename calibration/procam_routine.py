@@ -1,7 +1,7 @@
 """Projector calibration: a board in several poses, photographed under the Gray-code patterns.
 
 Per pose (a *capture*: one folder of frames in the order of
-:meth:`scanner.structured.GrayCodeSpec.patterns`, the all-white frame second to
+:meth:`scanner.processing.structured.GrayCodeSpec.patterns`, the all-white frame second to
 last): decode the patterns into projector coordinates per camera pixel, find
 the board corners in the all-white frame, and give each corner projector
 coordinates by a robust local fit of the decoded maps around it
@@ -25,7 +25,6 @@ import cv2
 import numpy as np
 
 from calibration.board import BoardSpec, Detection
-from calibration.file import Calibration, ProjectorCalibration
 from calibration.intrinsics import calibrate_camera
 from calibration.projector import (
     CornerProjection,
@@ -34,11 +33,12 @@ from calibration.projector import (
     corner_projector_points,
 )
 from calibration.routine import BoardPlacer
-from scanner.camera import Camera
+from scanner.devices.camera import Camera
+from scanner.devices.projector import Projector
 from scanner.errors import CalibrationError, DeviceError, InputError
-from scanner.geometry import RigidTransform
-from scanner.projector import Projector
-from scanner.structured import GrayCodeSpec, decode_gray, read_capture
+from scanner.io.calibration_file import Calibration, ProjectorCalibration
+from scanner.processing.geometry import RigidTransform
+from scanner.processing.structured import GrayCodeSpec, decode_gray, read_capture
 
 log = logging.getLogger(__name__)
 

@@ -7,7 +7,7 @@ correspondence maps into the projector coordinates of each board corner with a
 robust local fit, and `calibrate_projector` fits the projector's intrinsics and
 its pose relative to the (already calibrated) camera.
 
-Conventions are those of `scanner.geometry`: pixels of both devices with
+Conventions are those of `scanner.processing.geometry`: pixels of both devices with
 centres at integer ``(u, v)`` (``u`` the column), board points in millimetres
 on the plane ``z = 0``, and rigid transforms mapping ``p_dst = R @ p_src + t``.
 """
@@ -22,7 +22,7 @@ import numpy as np
 from scipy.linalg import rq
 
 from scanner.errors import CalibrationError
-from scanner.geometry import CameraModel, RigidTransform
+from scanner.processing.geometry import CameraModel, RigidTransform
 
 __all__ = [
     "CornerProjection",

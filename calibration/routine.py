@@ -38,16 +38,16 @@ import cv2
 import numpy as np
 
 from calibration.board import BoardSpec, Detection
-from calibration.file import Calibration, LaserCalibration
 from calibration.intrinsics import IntrinsicsResult, calibrate_camera, coverage_grid, coverage_hint
 from calibration.laser_plane import PlaneFit, board_points, fit_plane, uniform_background
 from calibration.report import ReportData
 from calibration.turntable import TurntableFit, fit_turntable
-from scanner.camera import Camera
-from scanner.controller import Controller
+from scanner.devices.camera import Camera
+from scanner.devices.controller import Controller
 from scanner.errors import CalibrationError, InputError
-from scanner.geometry import CameraModel, Plane
-from scanner.laser import LineParams, extract_line
+from scanner.io.calibration_file import Calibration, LaserCalibration
+from scanner.processing.geometry import CameraModel, Plane
+from scanner.processing.laser import LineParams, extract_line
 
 log = logging.getLogger(__name__)
 

@@ -24,7 +24,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from scanner.errors import CalibrationError
-from scanner.geometry import CameraModel, RigidTransform, rotation_z
+from scanner.processing.geometry import CameraModel, RigidTransform, rotation_z
 
 __all__ = ["TurntableFit", "fit_turntable", "solve_board_pose"]
 

@@ -75,3 +75,94 @@ class ProtocolError(DeviceError):
 class CameraError(DeviceError):
     """Raised when a camera cannot be opened, delivers no frame within its
     deadline, delivers a frame of the wrong size, or is disconnected."""
+
+
+# Camera failures a program tells apart (doctor and the UI choose the fix by type).
+
+
+class CameraNotFound(CameraError):
+    """Raised when the camera node does not exist (unplugged, wrong ``--video``)."""
+
+
+class CameraPermission(CameraError):
+    """Raised when the camera node exists but may not be opened (not in the ``video`` group)."""
+
+
+class CameraBusy(CameraError):
+    """Raised when another program holds the camera."""
+
+
+class CameraGone(CameraError):
+    """Raised when the camera disappears while in use (cable pulled, driver reset)."""
+
+
+class CameraFormatUnavailable(CameraError):
+    """Raised when the camera cannot deliver the pixel format or frame size asked for
+    (the message names both and what the camera offers)."""
+
+
+class CameraControlMissing(CameraError):
+    """Raised when a camera control does not exist on the camera, or a value is outside
+    its range (the message lists what the camera has)."""
+
+
+class CameraFrameTimeout(CameraError):
+    """Raised when no fresh frame arrives within the deadline."""
+
+
+# Serial board failures a program tells apart.
+
+
+class PortNotFound(PortError):
+    """Raised when the serial port does not exist (board unplugged, wrong ``--port``)."""
+
+
+class PortPermission(PortError):
+    """Raised when the serial port may not be opened (not in the ``dialout`` group)."""
+
+
+class PortBusy(PortError):
+    """Raised when another program holds the serial port (ModemManager, a serial monitor)."""
+
+
+class PortGone(PortError):
+    """Raised when the serial port is lost while in use (cable pulled)."""
+
+
+class NoTriscanFirmware(ProtocolError):
+    """Raised when something answers on the port but not triscan's firmware (GRBL from
+    Horus, Marlin, another sketch); ``firmware`` names it when it could be recognised."""
+
+    def __init__(self, message: str, firmware: str | None = None) -> None:
+        self.firmware = firmware
+        super().__init__(message)
+
+
+class WrongBaud(ProtocolError):
+    """Raised when the port answers only with bytes that fit no line at this baud rate
+    (the board runs at another one)."""
+
+
+# Files.
+
+
+class BadFile(InputError):
+    """Raised when a file exists but is not what it should be: unreadable, of another
+    format, of an unknown version, or damaged; the message names the file and, where
+    one is to blame, the field or byte."""
+
+
+class StorageError(TriscanError):
+    """Raised when writing to disk fails (full disk, I/O error, read-only filesystem).
+
+    ``path`` is what was being written; ``errno`` the operating system's error number.
+    """
+
+    def __init__(self, message: str, path: object = None, errno: int | None = None) -> None:
+        self.path = path
+        self.errno = errno
+        super().__init__(message)
+
+
+class DiskFull(StorageError):
+    """Raised when the disk (or quota) is full while writing."""

@@ -2,7 +2,7 @@
 
 ``scanner`` finds this through the ``triscan.backends`` entry point and uses
 it exactly like real hardware: a serial port object for the controller and a
-:class:`~scanner.camera.Camera`.  The ground-truth calibration and mesh are
+:class:`~scanner.devices.camera.Camera`.  The ground-truth calibration and mesh are
 exposed for tests and benchmarks.
 """
 
@@ -12,9 +12,9 @@ import math
 from dataclasses import dataclass, replace
 
 from calibration.board import BoardSpec
-from calibration.file import Calibration
 from scanner.errors import InputError
-from scanner.geometry import Plane, rotation_z
+from scanner.io.calibration_file import Calibration
+from scanner.processing.geometry import Plane, rotation_z
 from sim.board import SimBoardPlacer
 from sim.camera import SimCamera
 from sim.firmware import VirtualFirmware

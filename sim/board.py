@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from calibration.board import BoardSpec
-from scanner.geometry import CameraModel, RigidTransform, rotation_z
+from scanner.processing.geometry import CameraModel, RigidTransform, rotation_z
 from sim.camera import BoardState
 from sim.objects import SimObject
 from sim.render import Renderer

@@ -18,7 +18,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from scanner.camera import Camera, Control, FormatInfo
+from scanner.devices.camera import Camera, Control, FormatInfo
 from scanner.errors import CameraError
 from sim.firmware import FirmwareState
 from sim.projector import SimProjector
@@ -59,7 +59,7 @@ class SimCamera(Camera):
         Fault: reported frame times are this much later than the true exposure
         (what ``timestamp_lag_s``, measured by ``triscan devices latency``, corrects).
     timestamp_lag_s : float
-        The correction the host applies (see :class:`scanner.camera.Camera`).
+        The correction the host applies (see :class:`scanner.devices.camera.Camera`).
     drop_every : int or None
         Every n-th frame never arrives (the capture times out).
     disconnect_after : int or None

@@ -1,7 +1,7 @@
 """A Python implementation of the turntable firmware's serial protocol.
 
 `VirtualFirmware` speaks protocol 1 exactly as ``firmware/PROTOCOL.md``
-describes it, so the host driver (`scanner.controller.Controller`) can be
+describes it, so the host driver (`scanner.devices.controller.Controller`) can be
 developed and tested without a board.  It also simulates the motion of the
 table in real time (trapezoidal velocity profile, quantised to microsteps),
 the laser outputs and the laser watchdog, so that a simulated camera in the

@@ -3,7 +3,7 @@
 :class:`ProjectorSpec` is a projector as the renderer sees it: an inverse camera
 (OpenCV pinhole model with distortion, the lens shifted so the image is thrown
 upward as a real projector's is), its pose, and how a pattern value becomes light.
-:class:`SimProjector` is the :class:`scanner.projector.Projector` backend: it
+:class:`SimProjector` is the :class:`scanner.devices.projector.Projector` backend: it
 keeps the time-stamped history of shown patterns so a :class:`sim.camera.SimCamera`
 renders the one on screen at each exposure.
 """
@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from scanner.geometry import CameraModel, RigidTransform
-from scanner.projector import Projector
+from scanner.devices.projector import Projector
+from scanner.processing.geometry import CameraModel, RigidTransform
 
 __all__ = ["ProjectorSpec", "SimProjector", "default_projector"]
 
@@ -147,7 +147,7 @@ class SimProjector(Projector):
         Fault knob: seconds from :meth:`show` until the pattern is really on
         screen (the physical delay).  The host's own estimate,
         ``Projector.latency_s``, starts at the same value unless
-        ``host_latency_s`` is given; :func:`scanner.projector_pygame.measure_latency`
+        ``host_latency_s`` is given; :func:`scanner.devices.projector_pygame.measure_latency`
         finds the physical one whatever the host believes.
     host_latency_s : float or None
         What the host is told the latency is (None: ``latency_s``).

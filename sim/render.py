@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from scanner.geometry import rotation_z
+from scanner.processing.geometry import rotation_z
 from sim.objects import SimObject
 from sim.projector import ProjectorSpec
 from sim.rig import Rig

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from calibration.file import Calibration, LaserCalibration
-from scanner.geometry import CameraModel, Plane, RigidTransform
+from scanner.io.calibration_file import Calibration, LaserCalibration
+from scanner.processing.geometry import CameraModel, Plane, RigidTransform
 from sim.projector import ProjectorSpec, default_projector
 
 __all__ = ["CameraOptics", "LaserSpec", "Rig", "default_rig"]

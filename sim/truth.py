@@ -17,8 +17,8 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from scanner.cloud import PointCloud, estimate_normals
-from scanner.geometry import rotation_z
+from scanner.models.cloud import PointCloud, estimate_normals
+from scanner.processing.geometry import rotation_z
 from sim.objects import SimObject
 from sim.render import Renderer
 from sim.rig import Rig

@@ -18,7 +18,7 @@ from calibration.routine import (
     observe_folder,
     parse_lasers,
 )
-from scanner.controller import Controller
+from scanner.devices.controller import Controller
 from scanner.errors import CameraError, InputError
 from sim.backend import create_rig
 

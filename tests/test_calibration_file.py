@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calibration.file import Calibration
 from scanner.errors import CalibrationError
+from scanner.io.calibration_file import Calibration
 from sim.rig import default_rig
 
 
@@ -83,8 +83,8 @@ def test_missing_and_unreadable_files(tmp_path: Path) -> None:
 def test_projector_block_round_trips_and_is_validated(tmp_path: Path) -> None:
     import dataclasses
 
-    from calibration.file import ProjectorCalibration
-    from scanner.geometry import CameraModel, RigidTransform
+    from scanner.io.calibration_file import ProjectorCalibration
+    from scanner.processing.geometry import CameraModel, RigidTransform
 
     base = default_rig().calibration()
     model = CameraModel(np.array([[1500.0, 0, 512], [0, 1500.0, 690], [0, 0, 1]]),

@@ -8,7 +8,7 @@ import pytest
 from calibration.laser_plane import board_points, fit_plane, uniform_background
 from calibration.turntable import fit_turntable
 from scanner.errors import CalibrationError
-from scanner.geometry import CameraModel, Plane, RigidTransform, rotation_z
+from scanner.processing.geometry import CameraModel, Plane, RigidTransform, rotation_z
 
 CAMERA = CameraModel(np.array([[1350.0, 0.0, 646.5], [0.0, 1350.0, 476.0], [0.0, 0.0, 1.0]]),
                      np.array([-0.09, 0.14, 0.0006, -0.0004, -0.05]), (1280, 960))

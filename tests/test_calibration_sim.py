@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 
 from calibration.board import BoardSpec
-from calibration.file import Calibration
 from calibration.report import write_report
 from calibration.routine import CalibrationSettings, capture, solve
-from scanner.controller import Controller
-from scanner.scan import ScanSettings, run_scan
+from scanner.devices.controller import Controller
+from scanner.io.calibration_file import Calibration
+from scanner.pipeline.laser_scan import ScanSettings, run_scan
 from sim.backend import create_rig
 from sim.truth import evaluate, laser_agreement
 

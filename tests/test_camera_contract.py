@@ -5,7 +5,7 @@
 ``sim``
     the simulated camera (:class:`sim.camera.SimCamera`) on a small rendered rig;
 ``v4l2``
-    the V4L2 backend (:class:`scanner.camera_v4l2.V4L2Camera`) on the device in
+    the V4L2 backend (:class:`scanner.devices.v4l2.V4L2Camera`) on the device in
     ``$TRISCAN_V4L2_DEVICE`` (the ``vivid`` virtual camera inside the qemu guest
     that ``tests/test_vivid.py`` boots) or given with ``--hardware-camera DEVICE``.
 
@@ -26,8 +26,8 @@ import cv2
 import numpy as np
 import pytest
 
-from scanner.camera import Camera, Control
-from scanner.camera_v4l2 import DECODABLE, V4L2Camera
+from scanner.devices.camera import Camera, Control
+from scanner.devices.v4l2 import DECODABLE, V4L2Camera
 from scanner.errors import CameraError
 
 

@@ -1,4 +1,4 @@
-"""Tests of scanner.cloud: the container, normals, PLY round trip and the preview."""
+"""Tests of scanner.models.cloud: the container, normals, PLY round trip and the preview."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from scanner.cloud import (
+from scanner.errors import InputError
+from scanner.models.cloud import (
     PREVIEW_BACKGROUND_RGB,
     PointCloud,
     estimate_normals,
@@ -16,7 +17,6 @@ from scanner.cloud import (
     render_preview,
     write_ply,
 )
-from scanner.errors import InputError
 
 CENTRE = np.array([0.0, 0.0, 30.0])  # sphere centre above the table, mm
 RADIUS = 25.0  # mm

@@ -1,4 +1,4 @@
-"""The host driver `scanner.controller.Controller` against the virtual firmware.
+"""The host driver `scanner.devices.controller.Controller` against the virtual firmware.
 
 Through ``sim://`` URLs and through an injected `VirtualSerial`, with faults:
 garbage before replies, lost replies, a hung board, a pulled cable, a board
@@ -17,7 +17,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from scanner.controller import ArgumentError, Controller, FirmwareInfo
+from scanner.devices.controller import ArgumentError, Controller, FirmwareInfo
 from scanner.errors import (
     DeviceTimeout,
     FirmwareError,
@@ -260,7 +260,7 @@ def test_lasers_go_off_even_when_replies_are_lost(caplog: pytest.LogCaptureFixtu
         fw = firmware_of(ctl)
         ctl.set_laser(1, True)
         fw.drop_reply = 1.0  # the board executes commands but every reply is lost
-        with caplog.at_level(logging.WARNING, logger="scanner.controller"), \
+        with caplog.at_level(logging.WARNING, logger="scanner.devices.controller"), \
                 pytest.raises(DeviceTimeout):
             ctl.position()
         assert fw.state_at().lasers == (False, False)
@@ -342,7 +342,7 @@ def test_board_restart_is_resynchronised(
     with Controller(port, **FAST) as ctl:
         assert ctl.move_to(10) == 10.0125
         fw.restart()  # e.g. a brown-out: line numbers start again at 1
-        with caplog.at_level(logging.WARNING, logger="scanner.controller"):
+        with caplog.at_level(logging.WARNING, logger="scanner.devices.controller"):
             assert ctl.position() == 0.0
         assert "restart" in caplog.text
         assert ctl.move_by(10) == 10.0125

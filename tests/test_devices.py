@@ -9,7 +9,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from scanner import devices
+from scanner.devices import discovery as devices
 
 
 def test_querycap_struct_is_decoded() -> None:

@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 from cliutil import triscan
 
-from scanner import doctor
-from scanner.devices import KNOWN_BOARDS, SerialPortInfo
+from scanner.devices import doctor
+from scanner.devices.discovery import KNOWN_BOARDS, SerialPortInfo
+from scanner.devices.profile import CameraProfile, DeviceProfile, SerialProfile
 from scanner.errors import CameraError, DeviceTimeout, PortError, ProtocolError
-from scanner.profile import CameraProfile, DeviceProfile, SerialProfile
 
 UNO = SerialPortInfo("/dev/ttyACM0", "Arduino Uno", 0x2341, 0x0043, "Arduino")
 CH340 = SerialPortInfo("/dev/ttyUSB0", "USB2.0-Serial", 0x1A86, 0x7523, "CH340 (Arduino clone)")

@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 import serial
 
-from scanner.controller import Controller
+from scanner.devices.controller import Controller
 from sim.simavr import SimavrBoard
 
 SPD = 3200 / 360  # microsteps per degree, the factory steps_per_deg

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from scanner.geometry import (
+from scanner.processing.geometry import (
     CameraModel,
     Plane,
     RigidTransform,
@@ -14,7 +14,7 @@ from scanner.geometry import (
     rotation_z,
     undistort_normalized,
 )
-from scanner.triangulate import camera_to_object, sample_bilinear, triangulate_laser
+from scanner.processing.triangulate import camera_to_object, sample_bilinear, triangulate_laser
 
 K = np.array([[1350.0, 0.0, 646.5], [0.0, 1350.0, 476.0], [0.0, 0.0, 1.0]])
 DIST = np.array([-0.09, 0.14, 0.0006, -0.0004, -0.05])

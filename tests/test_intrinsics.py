@@ -19,7 +19,7 @@ from calibration.intrinsics import (
     view_errors,
 )
 from scanner.errors import CalibrationError
-from scanner.geometry import CameraModel, RigidTransform
+from scanner.processing.geometry import CameraModel, RigidTransform
 
 SIZE = (1280, 960)
 K_TRUE = np.array([[1350.0, 0.0, 646.5], [0.0, 1350.0, 476.0], [0.0, 0.0, 1.0]])

@@ -1,11 +1,11 @@
-"""Tests of scanner.laser on synthetic frames with known stripe centres."""
+"""Tests of scanner.processing.laser on synthetic frames with known stripe centres."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from scanner.laser import LaserLine, LineParams, extract_line, extract_line_baseline
+from scanner.processing.laser import LaserLine, LineParams, extract_line, extract_line_baseline
 
 H, W = 240, 320
 

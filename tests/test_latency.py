@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 from cliutil import assert_one_line_error, triscan
 
-from scanner.controller import Controller
+from scanner.devices.controller import Controller
+from scanner.devices.latency import measure_camera_lag
 from scanner.errors import CameraError
-from scanner.latency import measure_camera_lag
-from scanner.scan import ScanSettings, run_scan
+from scanner.pipeline.laser_scan import ScanSettings, run_scan
 from sim.backend import SimRig, create_rig
 
 LAG = 0.15

@@ -1,4 +1,5 @@
-"""Laser agreement, cleaning, meshing, mesh files and the mesh preview (scanner.mesh, cli_models).
+"""Laser agreement, cleaning, meshing, mesh files and the mesh preview (scanner.models.mesh,
+scanner.cli.models).
 
 The scans are small simulated ones (320 x 240 camera, 120 steps, the table
 turned fast) checked against the simulator's true mesh.
@@ -13,11 +14,11 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from scanner.cli_models import add_parser
-from scanner.cloud import PREVIEW_BACKGROUND_RGB, PointCloud, write_ply
-from scanner.controller import Controller
+from scanner.cli.models import add_parser
+from scanner.devices.controller import Controller
 from scanner.errors import InputError
-from scanner.mesh import (
+from scanner.models.cloud import PREVIEW_BACKGROUND_RGB, PointCloud, write_ply
+from scanner.models.mesh import (
     Mesh,
     ball_pivot_mesh,
     clean,
@@ -30,7 +31,7 @@ from scanner.mesh import (
     voxel_down,
     write_mesh,
 )
-from scanner.scan import ScanSettings, run_scan
+from scanner.pipeline.laser_scan import ScanSettings, run_scan
 from sim.backend import create_rig
 from sim.objects import SimObject
 from sim.truth import surface_distances
@@ -285,7 +286,7 @@ def test_small_holes_are_closed_even_among_flipped_triangles() -> None:
     filler gives up on) is closed with a fan whose chords are not edges already."""
     import open3d as o3d
 
-    from scanner.mesh import _fan_fill
+    from scanner.models.mesh import _fan_fill
 
     sphere = o3d.geometry.TriangleMesh.create_sphere(radius=20.0, resolution=20)
     v, t = np.asarray(sphere.vertices), np.asarray(sphere.triangles)
@@ -432,7 +433,7 @@ def run_cli(*argv: str) -> int:
 
 def test_mesh_command(tmp_path, vase, capsys) -> None:
     _, cloud = vase
-    from scanner.cloud import estimate_normals
+    from scanner.models.cloud import estimate_normals
 
     src = tmp_path / "vase.ply"
     write_ply(estimate_normals(cloud), src)  # as `triscan scan` writes it

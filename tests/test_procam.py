@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calibration.file import ProjectorCalibration
-from scanner.geometry import CameraModel, RigidTransform
-from scanner.procam import points_from_maps, triangulate_columns, triangulate_rays
+from scanner.io.calibration_file import ProjectorCalibration
+from scanner.processing.geometry import CameraModel, RigidTransform
+from scanner.processing.procam import points_from_maps, triangulate_columns, triangulate_rays
 
 CAMERA = CameraModel(np.array([[1400.0, 0, 640], [0, 1400.0, 512], [0, 0, 1]]),
                      np.array([-0.08, 0.12, 0.0005, -0.0003, -0.03]), (1280, 1024))

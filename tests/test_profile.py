@@ -7,14 +7,14 @@ from pathlib import Path
 
 import pytest
 
-from scanner.errors import InputError
-from scanner.profile import (
+from scanner.devices.profile import (
     CameraProfile,
     DeviceProfile,
     ProjectorProfile,
     SerialProfile,
     default_profile_path,
 )
+from scanner.errors import InputError
 
 
 def _profile() -> DeviceProfile:

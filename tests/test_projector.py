@@ -7,8 +7,8 @@ import os
 import numpy as np
 import pytest
 
+from scanner.devices.projector import Projector, ProjectorError
 from scanner.errors import InputError
-from scanner.projector import Projector, ProjectorError
 
 
 class _Recorder(Projector):
@@ -48,7 +48,7 @@ def dummy_video(monkeypatch: pytest.MonkeyPatch):
 def test_pygame_projector_shows_exact_pixels(dummy_video) -> None:
     import pygame
 
-    from scanner.projector_pygame import PygameProjector
+    from scanner.devices.projector_pygame import PygameProjector
 
     pygame.display.init()
     size = tuple(pygame.display.get_desktop_sizes()[0])
@@ -69,7 +69,7 @@ def test_pygame_projector_shows_exact_pixels(dummy_video) -> None:
 
 
 def test_pygame_projector_refuses_a_missing_display_or_wrong_size(dummy_video) -> None:
-    from scanner.projector_pygame import PygameProjector
+    from scanner.devices.projector_pygame import PygameProjector
 
     with pytest.raises(InputError, match="--display 5: there are 1 displays"):
         PygameProjector(display=5)

@@ -24,7 +24,7 @@ from calibration.projector import (
     corner_projector_points,
 )
 from scanner.errors import CalibrationError
-from scanner.geometry import CameraModel, Plane, RigidTransform, intersect_rays_plane
+from scanner.processing.geometry import CameraModel, Plane, RigidTransform, intersect_rays_plane
 
 CAMERA = CameraModel(
     np.array([[1400.0, 0.0, 636.5], [0.0, 1400.0, 515.2], [0.0, 0.0, 1.0]]),

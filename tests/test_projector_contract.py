@@ -1,4 +1,4 @@
-"""The projector contract: every :class:`scanner.projector.Projector` backend behaves alike.
+"""The projector contract: every :class:`scanner.devices.projector.Projector` backend behaves alike.
 
 After python-microscope's ``testsuite/test_devices.py``: :class:`TestProjectorContract`
 is written against the interface only and runs on every backend through the
@@ -7,7 +7,7 @@ is written against the interface only and runs on every backend through the
 ``sim``
     :class:`sim.projector.SimProjector`, read back with ``pattern_at``;
 ``pygame``
-    :class:`scanner.projector_pygame.PygameProjector` headless
+    :class:`scanner.devices.projector_pygame.PygameProjector` headless
     (``SDL_VIDEODRIVER=dummy``), read back from the window surface;
 ``hardware``
     a ``PygameProjector`` on the real display given with ``--hardware-display N``
@@ -29,8 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from scanner.geometry import CameraModel
-from scanner.projector import Projector, ProjectorError
+from scanner.devices.projector import Projector, ProjectorError
+from scanner.processing.geometry import CameraModel
 from sim.projector import ProjectorSpec, SimProjector, default_projector
 from sim.rig import default_rig
 
@@ -92,7 +92,7 @@ def _sim_backend() -> Backend:
 
 
 def _pygame_backend(kind: str, display: int) -> Backend:
-    from scanner.projector_pygame import PygameProjector
+    from scanner.devices.projector_pygame import PygameProjector
 
     def make(latency_s: float) -> PygameProjector:
         return PygameProjector(display=display, latency_s=latency_s)

@@ -1,4 +1,4 @@
-"""Registration of two simulated scans of one object in two poses (scanner.register).
+"""Registration of two simulated scans of one object in two poses (scanner.models.register).
 
 The object is asymmetric (a block with a boss on top and a knob on one side),
 so its pose is unique.  It is scanned standing, and again turned 90 degrees
@@ -15,13 +15,13 @@ import math
 import numpy as np
 import pytest
 
-from scanner.cli_models import add_parser
-from scanner.cloud import PointCloud, read_ply, write_ply
-from scanner.controller import Controller
+from scanner.cli.models import add_parser
+from scanner.devices.controller import Controller
 from scanner.errors import InputError
-from scanner.mesh import clean
-from scanner.register import merge_poses, register, rotation_angle_deg, transform_cloud
-from scanner.scan import ScanSettings, run_scan
+from scanner.models.cloud import PointCloud, read_ply, write_ply
+from scanner.models.mesh import clean
+from scanner.models.register import merge_poses, register, rotation_angle_deg, transform_cloud
+from scanner.pipeline.laser_scan import ScanSettings, run_scan
 from sim.backend import create_rig
 from sim.objects import SimObject, load_object, parse_pose, turn_object
 from sim.truth import surface_distances

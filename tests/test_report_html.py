@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scanner.cloud import PointCloud
 from scanner.errors import InputError
-from scanner.report_html import PNG_SIGNATURE, subsample_indices, write_html_report
+from scanner.models.cloud import PointCloud
+from scanner.report.html import PNG_SIGNATURE, subsample_indices, write_html_report
 
 # A valid 1x1 PNG, so these tests need no image library.
 TINY_PNG = base64.b64decode(

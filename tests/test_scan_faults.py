@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scanner.camera import Camera
-from scanner.controller import Controller
-from scanner.scan import ScanSettings, run_scan
+from scanner.devices.camera import Camera
+from scanner.devices.controller import Controller
+from scanner.pipeline.laser_scan import ScanSettings, run_scan
 from sim.backend import create_rig
 from sim.truth import surface_distances
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scanner.controller import Controller
-from scanner.scan import ScanSettings, process_laser_frame, run_scan
+from scanner.devices.controller import Controller
+from scanner.pipeline.laser_scan import ScanSettings, process_laser_frame, run_scan
 from sim.backend import create_rig
 from sim.truth import evaluate, stripe_coverage, stripe_truth, surface_distances
 
@@ -77,7 +77,7 @@ def test_wrong_calibration_is_visible_in_accuracy() -> None:
     """The accuracy check can fail: a plane 1 mm off gives millimetre errors."""
     from dataclasses import replace
 
-    from scanner.geometry import Plane
+    from scanner.processing.geometry import Plane
 
     rig = create_rig(object="cylinder", seed=1, noise=False)
     cal = rig.ground_truth

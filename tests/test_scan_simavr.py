@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scanner.controller import Controller
-from scanner.scan import ScanSettings, run_scan
+from scanner.devices.controller import Controller
+from scanner.pipeline.laser_scan import ScanSettings, run_scan
 from sim.backend import create_rig
 from sim.truth import surface_distances
 

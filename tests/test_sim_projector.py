@@ -10,8 +10,8 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from scanner.geometry import rotation_z
-from scanner.projector import ProjectorError
+from scanner.devices.projector import ProjectorError
+from scanner.processing.geometry import rotation_z
 from sim.backend import create_rig
 from sim.objects import load_object
 from sim.projector import ProjectorSpec, SimProjector

@@ -1,4 +1,4 @@
-"""Tests of scanner.structured: patterns, Gray-code and phase-shift decoding, files.
+"""Tests of scanner.processing.structured: patterns, Gray-code and phase-shift decoding, files.
 
 Synthetic scenes project the patterns through a known smooth camera-to-projector
 warp (supersampled, blurred, with ambient and global light, noise), so the true
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from scanner.errors import InputError
-from scanner.structured import (
+from scanner.processing.structured import (
     REASONS,
     DecodeResult,
     GrayCodeSpec,

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from calibration.board import BoardSpec
-from calibration.file import ProjectorCalibration
 from calibration.procam_routine import capture_procam, solve_procam
-from scanner.controller import Controller
-from scanner.projector_pygame import measure_latency
-from scanner.scan_structured import StructuredSettings, run_structured_scan
-from scanner.structured import GrayCodeSpec
+from scanner.devices.controller import Controller
+from scanner.devices.projector_pygame import measure_latency
+from scanner.io.calibration_file import ProjectorCalibration
+from scanner.pipeline.structured_scan import StructuredSettings, run_structured_scan
+from scanner.processing.structured import GrayCodeSpec
 from sim.backend import create_rig
 from sim.truth import evaluate
 

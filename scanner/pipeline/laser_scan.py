@@ -1,0 +1,382 @@
+"""The laser-turntable scan loop.
+
+For each step: move the table (and read back where it really is), capture a
+laser-off frame, then one frame per laser with only that laser on; extract
+the stripe, triangulate it against that laser's plane, turn it into the object
+frame by the table angle and take its colour from the laser-off frame.  Only
+points are kept, never images, so memory does not grow with the frame count.
+
+Every way out of the loop (done, Ctrl-C, a device error) switches the lasers
+off and returns the points captured so far.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from scanner.devices.camera import Camera, Frame
+from scanner.devices.controller import Controller
+from scanner.errors import CalibrationError, DeviceError, InputError
+from scanner.io.calibration_file import Calibration, LaserCalibration
+from scanner.models.cloud import PointCloud
+from scanner.processing.geometry import rotation_z
+from scanner.processing.laser import LineParams, extract_line
+from scanner.processing.triangulate import camera_to_object, sample_bilinear, triangulate_laser
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ScanResult", "ScanSettings", "StepSink", "extract_laser_step", "laser_step_cloud",
+           "laser_step_points", "process_laser_frame", "run_scan"]
+
+
+@dataclass(frozen=True)
+class ScanSettings:
+    """What to scan and how.
+
+    Parameters
+    ----------
+    steps : int
+        Table positions over a full turn (360 / steps degrees apart).
+    lasers : tuple of str
+        Names (from the calibration) of the lasers to use, in capture order.
+    line : LineParams
+        Stripe extraction parameters.
+    start_deg : float
+        Table angle of the first step, degrees.
+    min_z_mm : float
+        Points lower than this above the table top are dropped (the table itself).
+    max_radius_mm : float
+        Points farther than this from the axis are dropped (off the table).
+    max_height_mm : float
+        Points higher than this above the table are dropped.
+    capture_timeout_s : float
+        Deadline for each frame.
+    laser_controls : dict
+        Camera controls (name -> value) for the laser-on and laser-off frames
+        (short exposure: a thin, unsaturated stripe).
+    texture_controls : dict
+        Camera controls for the colour frame (longer exposure); when given, each
+        step captures a separate colour frame with them, else the laser-off
+        frame gives the colour.
+    """
+
+    steps: int = 200
+    lasers: tuple[str, ...] = ("left", "right")
+    line: LineParams = field(default_factory=LineParams)
+    start_deg: float = 0.0
+    min_z_mm: float = 0.5
+    max_radius_mm: float = 100.0
+    max_height_mm: float = 300.0
+    capture_timeout_s: float = 5.0
+    laser_controls: dict[str, int | bool | str] = field(default_factory=dict)
+    texture_controls: dict[str, int | bool | str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise InputError(f"steps must be at least 1, got {self.steps}")
+        if not self.lasers:
+            raise InputError("at least one laser must be chosen")
+        if len(set(self.lasers)) != len(self.lasers):
+            raise InputError(f"laser listed twice in {','.join(self.lasers)}")
+
+
+@dataclass
+class ScanResult:
+    """Points and figures of a scan, complete or not.
+
+    Attributes
+    ----------
+    cloud : PointCloud
+        Object-frame points (mm) with colours, viewpoints, laser and step.
+    steps_done, steps_total : int
+        Completed steps and requested steps.
+    stopped_by : str or None
+        Why the scan ended early (one line), or None if it completed.
+    seconds : dict of str to float
+        Wall time spent moving, capturing and processing.
+    """
+
+    cloud: PointCloud
+    steps_done: int
+    steps_total: int
+    stopped_by: str | None = None
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def complete(self) -> bool:
+        """True when every step was scanned."""
+        return self.stopped_by is None and self.steps_done == self.steps_total
+
+
+def extract_laser_step(on: np.ndarray, off: np.ndarray, settings: ScanSettings,
+                       colour: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The stripe of one laser-on / laser-off pair, with its colours: what a session keeps.
+
+    Parameters
+    ----------
+    on, off : (H, W, 3) uint8 arrays
+        BGR frames with the laser on and all lasers off, same table angle.
+    settings : ScanSettings
+        Its ``line`` parameters are used.
+    colour : (H, W, 3) uint8 array or None
+        BGR colour frame (texture settings); None: ``off``.
+
+    Returns
+    -------
+    pixels : (N, 2) float64 array
+        Sub-pixel stripe centres ``(u, v)``, pixels (distorted image coordinates).
+    colors : (N, 3) uint8 array
+        RGB colour at each centre.
+    """
+    line = extract_line(on, off, settings.line)
+    if len(line) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 3), np.uint8)
+    pixels = line.pixels
+    bgr = sample_bilinear(off if colour is None else colour, pixels)
+    return pixels, np.clip(np.rint(bgr[:, ::-1]), 0, 255).astype(np.uint8)
+
+
+def laser_step_points(pixels: np.ndarray, colors: np.ndarray, calibration: Calibration,
+                      laser: LaserCalibration, angle_deg: float,
+                      settings: ScanSettings) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate one laser's stripe pixels into object-frame points inside the working volume.
+
+    Parameters
+    ----------
+    pixels : (N, 2) float array
+        Stripe centres ``(u, v)``, pixels, as :func:`extract_laser_step` gives.
+    colors : (N, 3) uint8 array
+        Their RGB colours.
+    calibration : Calibration
+        Camera, turntable pose and laser planes.
+    laser : LaserCalibration
+        The laser that was on.
+    angle_deg : float
+        Table angle of the frames, degrees.
+    settings : ScanSettings
+        The working volume.
+
+    Returns
+    -------
+    points : (M, 3) float64 array
+        Object-frame points, millimetres (M <= N).
+    colors : (M, 3) uint8 array
+    """
+    if len(pixels) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    cam_pts = triangulate_laser(np.asarray(pixels, np.float64), calibration.camera, laser.plane)
+    obj = camera_to_object(cam_pts, calibration.table_to_camera, angle_deg)
+    radius = np.hypot(obj[:, 0], obj[:, 1])
+    keep = (
+        np.isfinite(obj).all(axis=1)
+        & (obj[:, 2] >= settings.min_z_mm)
+        & (obj[:, 2] <= settings.max_height_mm)
+        & (radius <= settings.max_radius_mm)
+    )
+    return obj[keep], colors[keep]
+
+
+def process_laser_frame(
+    on: np.ndarray,
+    off: np.ndarray,
+    calibration: Calibration,
+    laser: LaserCalibration,
+    angle_deg: float,
+    settings: ScanSettings,
+    colour: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Turn one laser-on / laser-off frame pair into object-frame points.
+
+    :func:`extract_laser_step` then :func:`laser_step_points`.
+
+    Returns
+    -------
+    points : (N, 3) float64 array
+        Object-frame points, millimetres.
+    colors : (N, 3) uint8 array
+        RGB colour of each point from the colour (else laser-off) frame.
+    """
+    pixels, colors = extract_laser_step(on, off, settings, colour)
+    return laser_step_points(pixels, colors, calibration, laser, angle_deg, settings)
+
+
+def laser_step_cloud(record: dict[str, np.ndarray], step: int, calibration: Calibration,
+                     settings: ScanSettings) -> PointCloud:
+    """The points of one recorded step (see :data:`StepSink`), for the chosen lasers.
+
+    ``record`` holds ``angle`` and, per laser name, ``NAME/pixels`` and
+    ``NAME/colors``; lasers of ``settings`` missing from it give no points.
+    """
+    angle = float(record["angle"])
+    centre = calibration.camera_center_table
+    parts = []
+    for name in settings.lasers:
+        if f"{name}/pixels" not in record:
+            continue
+        las = calibration.laser(name)
+        pts, cols = laser_step_points(record[f"{name}/pixels"], record[f"{name}/colors"],
+                                      calibration, las, angle, settings)
+        # The camera centre as seen from the object at this angle orients normals later.
+        view = np.tile(rotation_z(-angle) @ centre, (len(pts), 1))
+        parts.append(PointCloud(points=pts, colors=cols, normals=None, viewpoints=view,
+                                laser=np.full(len(pts), las.output, np.int8),
+                                step=np.full(len(pts), step, np.int32)))
+    return PointCloud.concatenate(parts) if parts else PointCloud.empty()
+
+
+class StepSink(Protocol):
+    """Where a scan puts each completed step (a session on disk).
+
+    ``done`` lists the steps already recorded (a resumed scan skips them);
+    ``record(step, data, frames)`` is called once per completed step with its
+    extracted data (arrays by name) and, if ``keep_frames``, its raw frames.
+    """
+
+    done: set[int]
+    keep_frames: bool
+
+    def record(self, step: int, data: dict[str, np.ndarray],
+               frames: dict[str, np.ndarray]) -> None: ...
+
+
+def run_scan(
+    controller: Controller,
+    camera: Camera,
+    calibration: Calibration,
+    settings: ScanSettings,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+    frame_hook: Callable[[int, float, Frame, list[tuple[LaserCalibration, Frame]]], None]
+    | None = None,
+    sink: StepSink | None = None,
+) -> ScanResult:
+    """Scan a full turn.
+
+    Parameters
+    ----------
+    controller : Controller
+        The turntable and laser board.
+    camera : Camera
+        The camera; its frame size must match the calibration.
+    calibration : Calibration
+        Camera, turntable pose, laser planes.
+    settings : ScanSettings
+        Steps, lasers, extraction, working volume.
+    progress : callable or None
+        Called as ``progress(steps_done, steps_total)`` after each step.
+    frame_hook : callable or None
+        Called as ``frame_hook(step, angle_deg, off_frame, [(laser, on_frame), ...])``
+        with each step's frames before they are dropped (saving raw frames, benchmarks).
+    sink : StepSink or None
+        Receives each completed step (a session); steps in ``sink.done`` are
+        skipped, so the same call resumes an interrupted scan.
+
+    Returns
+    -------
+    ScanResult
+        Always returned, also when a device fails or the user presses Ctrl-C:
+        ``stopped_by`` then says why and the cloud holds every completed step.
+
+    Raises
+    ------
+    CalibrationError
+        If the calibration does not fit the camera or lacks a chosen laser
+        (checked before anything moves).
+    """
+    if tuple(camera.size) != calibration.camera.size:
+        raise CalibrationError(
+            f"calibration is for a {calibration.camera.width}x{calibration.camera.height} image "
+            f"but camera {camera.name} delivers {camera.size[0]}x{camera.size[1]}"
+        )
+    lasers = [calibration.laser(name) for name in settings.lasers]
+    parts: list[PointCloud] = []
+    seconds = {"move": 0.0, "capture": 0.0, "process": 0.0}
+    done = 0
+    stopped_by: str | None = None
+    texture = dict(settings.texture_controls)
+    try:
+        controller.lasers_off()
+        if settings.laser_controls:
+            camera.set_controls(settings.laser_controls)
+        laser_values = {k: c.value for k, c in camera.controls().items()} if texture else {}
+        todo = [k for k in range(settings.steps) if sink is None or k not in sink.done]
+        done = settings.steps - len(todo)
+        for step in todo:
+            t0 = time.perf_counter()
+            angle = controller.move_to(settings.start_deg + step * 360.0 / settings.steps)
+            t1 = time.perf_counter()
+            colour = None
+            if texture:
+                # set_controls makes frames exposed before the change stale, like a move does.
+                changed = camera.set_controls(texture)  # with any automatic mode it switched
+                colour = camera.capture(timeout=settings.capture_timeout_s,
+                                        not_before=time.monotonic()).image
+                camera.set_controls({k: laser_values[k] for k in changed
+                                     if laser_values.get(k) is not None})
+            # Frames exposed before the table stopped may show it moving: never use them.
+            off = camera.capture(timeout=settings.capture_timeout_s, not_before=time.monotonic())
+            frames = []
+            for las in lasers:
+                controller.set_laser(las.output, True)
+                switched = time.monotonic()
+                try:
+                    frames.append(camera.capture(timeout=settings.capture_timeout_s,
+                                                 not_before=switched))
+                finally:
+                    controller.set_laser(las.output, False)
+            t2 = time.perf_counter()
+            if frame_hook is not None:
+                frame_hook(step, angle, off, list(zip(lasers, frames, strict=True)))
+            record: dict[str, np.ndarray] = {"angle": np.array(angle)}
+            for las, on in zip(lasers, frames, strict=True):
+                pixels, cols = extract_laser_step(on.image, off.image, settings, colour)
+                record[f"{las.name}/pixels"] = pixels
+                record[f"{las.name}/colors"] = cols
+            parts.append(laser_step_cloud(record, step, calibration, settings))
+            if sink is not None:
+                raw = {"off": off.image, **{las.name: f.image for las, f in
+                                            zip(lasers, frames, strict=True)}}
+                if colour is not None:
+                    raw["colour"] = colour
+                sink.record(step, record, raw if sink.keep_frames else {})
+            t3 = time.perf_counter()
+            seconds["move"] += t1 - t0
+            seconds["capture"] += t2 - t1
+            seconds["process"] += t3 - t2
+            done += 1
+            if progress is not None:
+                progress(done, settings.steps)
+    except KeyboardInterrupt:
+        stopped_by = f"interrupted by the user after {done} of {settings.steps} steps"
+    except DeviceError as exc:
+        stopped_by = f"{exc} (after {done} of {settings.steps} steps)"
+    finally:
+        controller.lasers_off(quiet=True)
+    if stopped_by:
+        log.info("scan stopped: %s", stopped_by)
+    cloud = PointCloud.concatenate(parts) if parts else PointCloud.empty()
+    return ScanResult(cloud, done, settings.steps, stopped_by, seconds)
+
+
+def laser_names(text: str, available: Sequence[str]) -> tuple[str, ...]:
+    """Parse ``--lasers left,right`` against the calibration's laser names.
+
+    Raises
+    ------
+    InputError
+        Naming an unknown laser.
+    """
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    for n in names:
+        if n not in available:
+            raise InputError(f"unknown laser {n!r} in --lasers (calibration has: "
+                             f"{', '.join(available)})")
+    if not names:
+        raise InputError("--lasers names no laser")
+    return names

@@ -1,0 +1,255 @@
+"""The structured-light scan loop: one pattern sequence per table angle.
+
+For each step: move the table, show each pattern and capture it (waiting for
+the projector's latency through ``not_before``, never a fixed guess), decode
+the sequence into projector coordinates per camera pixel, triangulate camera
+rays against projector rays, turn the points into the object frame by the
+table angle and colour them from the all-white frame.  The frames of one step
+are dropped once it is decoded, so memory does not grow with the steps.
+
+Every way out of the loop (done, Ctrl-C, a device error) blanks the projector
+and returns the points captured so far, like the laser scan.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from scanner.devices.camera import Camera
+from scanner.devices.controller import Controller
+from scanner.devices.projector import Projector
+from scanner.errors import CalibrationError, DeviceError, InputError
+from scanner.io.calibration_file import Calibration
+from scanner.models.cloud import PointCloud
+from scanner.pipeline.laser_scan import ScanResult, StepSink
+from scanner.processing.geometry import rotation_z
+from scanner.processing.procam import consistent_mask, depth_edges, points_from_maps
+from scanner.processing.structured import GrayCodeSpec, PhaseGraySpec, decode_gray, decode_phase
+from scanner.processing.triangulate import camera_to_object, sample_bilinear
+
+log = logging.getLogger(__name__)
+
+__all__ = ["StructuredSettings", "decode_step", "run_structured_scan", "structured_step_cloud"]
+
+#: Marks projector points in ``PointCloud.laser`` (laser outputs are 0..3).
+PROJECTOR_SOURCE = -1
+
+
+@dataclass(frozen=True)
+class StructuredSettings:
+    """What to scan and how, with a projector.
+
+    Parameters
+    ----------
+    steps : int
+        Table positions over a full turn.
+    start_deg : float
+        Table angle of the first step, degrees.
+    patterns : str
+        ``"phase"``: Gray code plus 4-step phase shift on both axes (subpixel
+        projector coordinates; the default), or ``"gray"``: Gray code alone
+        (integer projector pixels, fewer frames).
+    centred : bool
+        Centred Gray code (for projector sizes that are not powers of two).
+    min_z_mm, max_radius_mm, max_height_mm : float
+        The working volume in the turntable frame, mm (the table top and
+        whatever is off the table are dropped).
+    max_gap_mm, max_error_px : float
+        Triangulation gate: rays that miss by more, or reproject worse, are
+        wrongly decoded pixels.
+    stride : int
+        Use every ``stride``-th camera pixel in each direction (1: all).
+    capture_timeout_s : float
+        Deadline for each frame, seconds.
+    """
+
+    steps: int = 12
+    start_deg: float = 0.0
+    patterns: str = "phase"
+    centred: bool = False
+    # Higher than the laser scan's 0.5 mm: every view decodes some 10^5 table-top
+    # pixels, so the table's own noise tail reaches past 0.5 mm.
+    min_z_mm: float = 1.0
+    max_radius_mm: float = 100.0
+    max_height_mm: float = 300.0
+    max_gap_mm: float = 0.5
+    max_error_px: float = 1.5
+    stride: int = 1
+    capture_timeout_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise InputError(f"steps must be at least 1, got {self.steps}")
+        if self.stride < 1:
+            raise InputError(f"stride must be at least 1, got {self.stride}")
+        if self.patterns not in ("phase", "gray"):
+            raise InputError(f"patterns must be 'phase' or 'gray', got {self.patterns!r}")
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
+
+
+def run_structured_scan(
+    controller: Controller,
+    camera: Camera,
+    projector: Projector,
+    calibration: Calibration,
+    settings: StructuredSettings,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+    sink: StepSink | None = None,
+) -> ScanResult:
+    """Scan a full turn with the projector.
+
+    Parameters
+    ----------
+    controller : Controller
+        The turntable board.
+    camera : Camera
+        Its frame size must match the calibration.
+    projector : Projector
+        Its size must match the calibration's projector.
+    calibration : Calibration
+        Camera, turntable pose and projector.
+    settings : StructuredSettings
+    progress : callable or None
+        Called as ``progress(steps_done, steps_total)`` after each step.
+    sink : StepSink or None
+        Receives each completed step's decoded maps (a session); steps in
+        ``sink.done`` are skipped, so the same call resumes an interrupted scan.
+
+    Returns
+    -------
+    ScanResult
+        Always returned, also on Ctrl-C or a device error (``stopped_by`` says why).
+
+    Raises
+    ------
+    CalibrationError
+        If the calibration has no projector or does not fit the devices.
+    """
+    proj = calibration.projector
+    if proj is None:
+        raise CalibrationError("the calibration has no projector: calibrate one with "
+                               "'triscan calibrate projector'")
+    if tuple(camera.size) != calibration.camera.size:
+        raise CalibrationError(
+            f"calibration is for a {calibration.camera.width}x{calibration.camera.height} image "
+            f"but camera {camera.name} delivers {camera.size[0]}x{camera.size[1]}")
+    if tuple(projector.size) != proj.model.size:
+        raise CalibrationError(
+            f"calibration is for a {proj.model.width}x{proj.model.height} projector but "
+            f"projector {projector.name} is {projector.size[0]}x{projector.size[1]}")
+    w, h = projector.size
+    spec: GrayCodeSpec | PhaseGraySpec = (
+        PhaseGraySpec(w, h, centred=settings.centred) if settings.patterns == "phase"
+        else GrayCodeSpec(w, h, centred=settings.centred))
+    patterns = spec.patterns()
+    white_index = spec.gray.white_index if isinstance(spec, PhaseGraySpec) else spec.white_index
+    parts: list[PointCloud] = []
+    seconds = {"move": 0.0, "capture": 0.0, "process": 0.0}
+    done = 0
+    stopped_by: str | None = None
+    try:
+        controller.lasers_off()
+        todo = [k for k in range(settings.steps) if sink is None or k not in sink.done]
+        done = settings.steps - len(todo)
+        for step in todo:
+            t0 = time.perf_counter()
+            angle = controller.move_to(settings.start_deg + step * 360.0 / settings.steps)
+            t1 = time.perf_counter()
+            frames = []
+            colour = None
+            for k, pattern in enumerate(patterns):
+                on_screen = projector.show(pattern)
+                frame = camera.capture(timeout=settings.capture_timeout_s, not_before=on_screen)
+                if k == white_index:  # the all-white frame gives the colours
+                    colour = frame.image
+                frames.append(_grey(frame.image))
+            projector.blank()
+            t2 = time.perf_counter()
+            record = decode_step(frames, colour, spec, angle)
+            parts.append(structured_step_cloud(record, step, calibration, settings))
+            if sink is not None:
+                raw = {f"pattern_{k:02d}": f for k, f in enumerate(frames)} \
+                    if sink.keep_frames else {}
+                sink.record(step, record, raw)
+            del frames
+            seconds["move"] += t1 - t0
+            seconds["capture"] += t2 - t1
+            seconds["process"] += time.perf_counter() - t2
+            done += 1
+            if progress is not None:
+                progress(done, settings.steps)
+    except KeyboardInterrupt:
+        stopped_by = f"interrupted by the user after {done} of {settings.steps} steps"
+    except DeviceError as exc:
+        stopped_by = f"{exc} (after {done} of {settings.steps} steps)"
+    finally:
+        try:
+            projector.blank()
+        except DeviceError:
+            log.warning("could not blank projector %s", projector.name)
+        controller.lasers_off(quiet=True)
+    cloud = PointCloud.concatenate(parts) if parts else PointCloud.empty()
+    return ScanResult(cloud, done, settings.steps, stopped_by, seconds)
+
+
+def decode_step(frames: list[np.ndarray], colour: np.ndarray | None,
+                spec: GrayCodeSpec | PhaseGraySpec, angle: float) -> dict[str, np.ndarray]:
+    """Decode one step's frames: what a session keeps of it.
+
+    Returns
+    -------
+    dict
+        ``angle`` (degrees), ``proj_x``, ``proj_y`` ((H, W) float32 projector
+        pixels, NaN where invalid), ``mask`` ((H, W) bool) and ``colour``
+        ((H, W, 3) uint8 BGR from the white frame; absent if there was none).
+    """
+    dec = decode_phase(frames, spec) if isinstance(spec, PhaseGraySpec) else \
+        decode_gray(frames, spec)
+    record = {"angle": np.array(angle), "proj_x": dec.proj_x.astype(np.float32),
+              "proj_y": dec.proj_y.astype(np.float32), "mask": dec.mask}
+    if colour is not None:
+        record["colour"] = colour
+    return record
+
+
+def structured_step_cloud(record: dict[str, np.ndarray], step: int, calibration: Calibration,
+                          settings: StructuredSettings) -> PointCloud:
+    """Triangulate one recorded step (see :func:`decode_step`) into object-frame points."""
+    angle = float(record["angle"])
+    proj_x, proj_y = record["proj_x"], record["proj_y"]
+    # Wrong periods along the epipolar line pass the ray gate: the neighbours catch them.
+    mask = consistent_mask(proj_x, proj_y, record["mask"])
+    if settings.stride > 1:
+        keep = np.zeros_like(mask)
+        keep[::settings.stride, ::settings.stride] = True
+        mask = mask & keep
+    pix, pts_cam = points_from_maps(proj_x, proj_y, mask, calibration.camera,
+                                    calibration.projector, max_gap_mm=settings.max_gap_mm,
+                                    max_error_px=settings.max_error_px)
+    edge = depth_edges(pix, pts_cam, mask.shape)
+    pix, pts_cam = pix[~edge], pts_cam[~edge]
+    obj = camera_to_object(pts_cam, calibration.table_to_camera, angle)
+    radius = np.hypot(obj[:, 0], obj[:, 1])
+    ok = ((obj[:, 2] >= settings.min_z_mm) & (obj[:, 2] <= settings.max_height_mm)
+          & (radius <= settings.max_radius_mm))
+    pix, obj = pix[ok], obj[ok]
+    colour = record.get("colour")
+    if colour is not None and len(pix):
+        bgr = sample_bilinear(colour, pix)
+        colors = np.clip(np.rint(bgr[:, ::-1]), 0, 255).astype(np.uint8)
+    else:
+        colors = np.zeros((len(pix), 3), np.uint8)
+    view = np.tile(rotation_z(-angle) @ calibration.camera_center_table, (len(obj), 1))
+    return PointCloud(points=obj, colors=colors, normals=None, viewpoints=view,
+                      laser=np.full(len(obj), PROJECTOR_SOURCE, np.int8),
+                      step=np.full(len(obj), step, np.int32))
