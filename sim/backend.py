@@ -9,11 +9,13 @@ exposed for tests and benchmarks.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 from calibration.board import BoardSpec
+from scanner.devices.controller import Controller
+from scanner.devices.rig import Rig, SimulatorOptions
 from scanner.errors import InputError
-from scanner.io.calibration_file import Calibration
+from scanner.io.calibration_file import Calibration, ProjectorCalibration
 from scanner.processing.geometry import Plane, rotation_z
 from sim.board import SimBoardPlacer
 from sim.camera import SimCamera
@@ -21,64 +23,107 @@ from sim.firmware import VirtualFirmware
 from sim.objects import SimObject, load_object, parse_pose, turn_object
 from sim.projector import SimProjector, default_projector
 from sim.render import Renderer
-from sim.rig import Rig, default_rig
+from sim.rig import Rig as SimGeometry
+from sim.rig import default_rig
 from sim.simavr import SimavrBoard
 from sim.transport import VirtualSerial
 
-__all__ = ["SimRig", "create_rig"]
+__all__ = ["SimRig", "create_rig", "open_simulator"]
 
 
-@dataclass
-class SimRig:
-    """A complete simulated scanner.
+class SimRig(Rig):
+    """A complete simulated scanner, behind the same :class:`~scanner.devices.rig.Rig`
+    contract as real hardware.
 
     Attributes
     ----------
     port : VirtualSerial or str
         Open serial port to the virtual firmware, or the pty path of the real
-        firmware under simavr (give either to ``Controller``).
-    camera : SimCamera
-        The camera.
+        firmware under simavr (:attr:`controller` talks to it).
     firmware : VirtualFirmware or SimavrBoard
         The board whose state the camera shows (fault knobs live on VirtualFirmware).
-    rig : Rig
+    rig : sim.rig.Rig
         Exact geometry and optics.
     obj : SimObject
         The exact object mesh (turntable frame at angle 0).
     renderer : Renderer
         The renderer behind the camera.
-    projector : SimProjector or None
-        The projector lighting the scene (its ground truth is
-        ``rig.projector_truth()``), or None.
     """
 
-    port: VirtualSerial | str
-    camera: SimCamera
-    firmware: VirtualFirmware | SimavrBoard
-    rig: Rig
-    obj: SimObject
-    renderer: Renderer
-    projector: SimProjector | None = None
+    def __init__(self, port: VirtualSerial | str, camera: SimCamera,
+                 firmware: VirtualFirmware | SimavrBoard, rig: SimGeometry, obj: SimObject,
+                 renderer: Renderer, projector: SimProjector | None = None,
+                 options: SimulatorOptions | None = None) -> None:
+        self.port = port
+        self._camera = camera
+        self.firmware = firmware
+        self.rig = rig
+        self.obj = obj
+        self.renderer = renderer
+        self._projector = projector
+        self._controller: Controller | None = None
+        self.options = options or SimulatorOptions(width=camera.size[0], height=camera.size[1])
+
+    @property
+    def camera(self) -> SimCamera:
+        """The simulated camera."""
+        return self._camera
+
+    @property
+    def projector(self) -> SimProjector | None:
+        """The projector lighting the scene (ground truth ``rig.projector_truth()``), or None."""
+        return self._projector
+
+    @property
+    def controller(self) -> Controller:
+        """The board, opened on :attr:`port` and identified on first use."""
+        if self._controller is None:
+            controller = Controller(self.port, timeout=self.options.timeout_s)
+            try:
+                controller.identify()
+            except BaseException:
+                controller.close()
+                raise
+            self._controller = controller
+        return self._controller
+
+    def board_if_open(self) -> Controller | None:
+        """The board if :attr:`controller` has opened it (tests may talk to :attr:`port`
+        with their own)."""
+        return self._controller
 
     @property
     def ground_truth(self) -> Calibration:
-        """The exact calibration of the simulated scanner."""
+        """The exact calibration of the simulated scanner (camera, turntable, lasers)."""
         return self.rig.calibration()
+
+    def exact_calibration(self) -> Calibration:
+        """The exact calibration, with the projector when the rig has one."""
+        truth = self.ground_truth
+        if self._projector is not None:
+            model, cam_to_proj = self.rig.projector_truth()
+            truth = replace(truth, projector=ProjectorCalibration(model, cam_to_proj, 0.0))
+        return truth
+
+    @property
+    def simulation_seconds(self) -> float:
+        """Seconds the camera spent rendering."""
+        return float(self._camera.render_seconds)
 
     def describe(self) -> str:
         """One line saying what is simulated."""
         w, h = self.rig.camera.size
         board = "real firmware under simavr" if isinstance(self.port, str) else "virtual firmware"
         text = f"simulated scanner: {w}x{h} camera, object {self.obj.name}, {board}"
-        if self.projector is not None:
-            pw, ph = self.projector.size
+        if self._projector is not None:
+            pw, ph = self._projector.size
             text += f", {pw}x{ph} projector"
         return text
 
     def board_placer(self, spec: BoardSpec, *, views: int = 16,
+                     for_projector: bool = False,
                      board_at: tuple[float, float] | None = None,
-                     printed: BoardSpec | None = None,
-                     for_projector: bool = False) -> SimBoardPlacer:
+                     printed: BoardSpec | None = None) -> SimBoardPlacer:
         """The simulated person who moves a calibration board for ``triscan calibrate``.
 
         Parameters
@@ -87,15 +132,15 @@ class SimRig:
             The printed board.
         views : int
             Hand-held views for the camera intrinsics.
+        for_projector : bool
+            Hold the board where the projector lights it whole (projector
+            calibration; the rig must have a projector).
         board_at : (float, float) or None
             ``(face_y_mm, x_mm)``: where the board stands on the table (default
             22 mm in front of the axis, 6 mm to the side).
         printed : BoardSpec or None
             The board actually held, when it is not the one the user named (a
             wrong ``--board``).
-        for_projector : bool
-            Hold the board where the projector lights it whole (projector
-            calibration; the rig must have a projector).
         """
         kw: dict = {} if board_at is None else {"face_y_mm": board_at[0], "x_mm": board_at[1]}
         if for_projector:
@@ -103,14 +148,39 @@ class SimRig:
         return SimBoardPlacer(self.renderer, self.firmware, printed or spec,
                               table_to_camera=self.rig.table_to_camera, views=views, **kw)
 
-    def close(self) -> None:
-        """Close camera, projector, port and firmware."""
-        self.camera.close()
-        if self.projector is not None:
-            self.projector.close()
+    def release(self) -> None:
+        """Close board, camera, projector, port and firmware."""
+        if self._controller is not None:
+            self._controller.close()
+            self._controller = None
+        self._camera.close()
+        if self._projector is not None:
+            self._projector.close()
         if not isinstance(self.port, str):
             self.port.close()
         self.firmware.close()
+
+
+def open_simulator(options: SimulatorOptions) -> SimRig:
+    """The ``triscan.backends`` entry point: the simulator that ``options`` describe.
+
+    Raises
+    ------
+    InputError
+        For an unknown object, unreadable mesh file or a bad setting.
+    """
+    faults = dict(options.faults)
+    camera_faults = {k: float(faults.pop(k)) for k in ("latency_s", "stamp_lag_s")
+                     if k in faults}
+    rig = create_rig(object=options.object, pose=options.pose, seed=options.seed,
+                     width=options.width, height=options.height, noise=options.noise,
+                     firmware=options.firmware, light=options.light,
+                     laser_turn_deg=options.laser_turn_deg, projector=options.projector,
+                     **camera_faults, **faults)
+    rig.options = options
+    if options.camera_lag_s is not None:
+        rig.camera.timestamp_lag_s = options.camera_lag_s
+    return rig
 
 
 def create_rig(
@@ -121,7 +191,7 @@ def create_rig(
     width: int = 1280,
     height: int = 960,
     noise: bool = True,
-    rig: Rig | None = None,
+    rig: SimGeometry | None = None,
     latency_s: float = 0.0,
     stamp_lag_s: float = 0.0,
     firmware: str = "virtual",
@@ -146,7 +216,7 @@ def create_rig(
         Camera resolution in pixels.
     noise : bool
         Camera shot and read noise.
-    rig : Rig or None
+    rig : sim.rig.Rig or None
         A custom rig instead of :func:`sim.rig.default_rig`.
     latency_s : float
         Camera latency, seconds.
@@ -214,4 +284,11 @@ def create_rig(
     camera = SimCamera(renderer, board, latency_s=latency_s + stamp_lag_s,
                        stamp_lag_s=stamp_lag_s,
                        projector=sim_projector)
-    return SimRig(port, camera, board, rig, obj, renderer, sim_projector)
+    faults = dict(firmware_faults)
+    for key, value in (("latency_s", latency_s), ("stamp_lag_s", stamp_lag_s)):
+        if value:
+            faults[key] = value
+    options = SimulatorOptions(object=object, pose=pose, seed=seed, width=width, height=height,
+                               noise=noise, firmware=firmware, projector=projector, light=light,
+                               laser_turn_deg=laser_turn_deg, faults=faults)
+    return SimRig(port, camera, board, rig, obj, renderer, sim_projector, options)

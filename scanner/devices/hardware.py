@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import logging
 import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 
 from scanner.devices.camera import Camera
 from scanner.devices.controller import Controller
 from scanner.devices.profile import DeviceProfile, default_profile_path
 from scanner.devices.projector import Projector
+from scanner.devices.rig import HardwareOptions, Rig
 from scanner.errors import DeviceError, InputError
 
 log = logging.getLogger(__name__)
@@ -44,49 +44,84 @@ def load_profile(path: str | Path | None) -> tuple[DeviceProfile, Path]:
     return DeviceProfile(), default
 
 
-@dataclass
-class Hardware:
+class Hardware(Rig):
     """The open devices of a real scanner; close (or use as a context manager) to release.
 
     Attributes
     ----------
-    controller : Controller or None
-        The board, identified (None when it was not asked for).
-    camera : Camera
-    projector : Projector or None
     profile : DeviceProfile
     profile_path : Path
-    notes : list of str
+    notes_list : list of str
         Things the user should know (an unmeasured latency, another camera on the node).
     """
 
-    controller: Controller | None
-    camera: Camera
-    projector: Projector | None
-    profile: DeviceProfile
-    profile_path: Path
-    notes: list[str] = field(default_factory=list)
+    def __init__(self, controller: Controller | None, camera: Camera,
+                 projector: Projector | None, profile: DeviceProfile, profile_path: Path,
+                 notes: list[str] | None = None,
+                 options: HardwareOptions | None = None) -> None:
+        self._controller = controller
+        self._camera = camera
+        self._projector = projector
+        self.profile = profile
+        self.profile_path = profile_path
+        self.notes_list = list(notes or [])
+        self.options = options or HardwareOptions(profile=profile_path)
 
-    def close(self) -> None:
-        """Lasers off, projector blanked, everything released; never raises for a lost device."""
-        if self.controller is not None:
+    @property
+    def camera(self) -> Camera:
+        """The camera (V4L2)."""
+        return self._camera
+
+    @property
+    def controller(self) -> Controller:
+        """The board, identified."""
+        if self._controller is None:
+            raise DeviceError("this rig was opened without a board (no turntable or lasers)")
+        return self._controller
+
+    @property
+    def has_board(self) -> bool:
+        """True when the board was opened."""
+        return self._controller is not None
+
+    @property
+    def projector(self) -> Projector | None:
+        """The projector window, or None."""
+        return self._projector
+
+    def describe(self) -> str:
+        """One line: the board's port, the camera and the projector."""
+        parts = []
+        if self._controller is not None:
+            parts.append(f"board on {self._controller.port}")
+        parts.append(f"camera {self._camera.name} {self._camera.size[0]}x{self._camera.size[1]}")
+        if self._projector is not None:
+            parts.append(f"projector {self._projector.name}")
+        return ", ".join(parts)
+
+    def notes(self) -> list[str]:
+        """Things the user should know (an unmeasured latency, another camera on the node)."""
+        return list(self.notes_list)
+
+    def laser_controls(self) -> tuple[dict, dict]:
+        """The profile's camera controls for laser frames and for the colour frame, when the
+        profile's camera is the one open (else none)."""
+        cp = self.profile.camera
+        if cp is not None and cp.path == self._camera.name:
+            return dict(cp.controls), dict(cp.texture_controls)
+        return {}, {}
+
+    def release(self) -> None:
+        """Everything released; never raises for a lost device."""
+        try:
+            if self._controller is not None:
+                self._controller.close()
+        finally:
             try:
-                self.controller.lasers_off(quiet=True)
+                if self._projector is not None:
+                    self._projector.close()
             finally:
-                self.controller.close()
-        if self.projector is not None:
-            try:
-                self.projector.blank()
-            except DeviceError:
-                pass  # a projector that is gone is dark
-            self.projector.close()
-        self.camera.close()
-
-    def __enter__(self) -> Hardware:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+                self._camera.close()
 
 
 def open_hardware(profile_path: str | Path | None = None, *, port: str | None = None,
@@ -171,7 +206,10 @@ def open_hardware(profile_path: str | Path | None = None, *, port: str | None = 
                              f"{cp.card!r}: check the calibration still fits")
         else:
             cam = V4L2Camera(node, timestamp_lag_s=lag)
-        return Hardware(controller, cam, proj, profile, path, notes)
+        options = HardwareOptions(profile=None if profile_path is None else Path(profile_path),
+                                  port=port, video=video, display=display,
+                                  projector=projector, board=board, timeout_s=timeout_s)
+        return Hardware(controller, cam, proj, profile, path, notes, options)
     except BaseException:
         if controller is not None:
             try:
@@ -187,5 +225,5 @@ def open_hardware(profile_path: str | Path | None = None, *, port: str | None = 
 
 def print_notes(hw: Hardware) -> None:
     """Write the hardware's notes to stderr, one ``note:`` line each."""
-    for note in hw.notes:
+    for note in hw.notes():
         print(f"note: {note}", file=sys.stderr)

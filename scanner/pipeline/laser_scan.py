@@ -22,9 +22,10 @@ import numpy as np
 
 from scanner.devices.camera import Camera, Frame
 from scanner.devices.controller import Controller
-from scanner.errors import CalibrationError, DeviceError, InputError
+from scanner.errors import CalibrationError, DeviceError, InputError, StorageError, TriscanError
 from scanner.io.calibration_file import Calibration, LaserCalibration
 from scanner.models.cloud import PointCloud
+from scanner.pipeline.job import JobStopped
 from scanner.processing.geometry import rotation_z
 from scanner.processing.laser import LineParams, extract_line
 from scanner.processing.triangulate import camera_to_object, sample_bilinear, triangulate_laser
@@ -100,6 +101,11 @@ class ScanResult:
         Why the scan ended early (one line), or None if it completed.
     seconds : dict of str to float
         Wall time spent moving, capturing and processing.
+    error : TriscanError or None
+        What stopped it, when something failed (a device, the disk); its type
+        tells a front end what to suggest.
+    by_user : bool
+        True when the user stopped it (stop, Ctrl-C).
     """
 
     cloud: PointCloud
@@ -107,6 +113,8 @@ class ScanResult:
     steps_total: int
     stopped_by: str | None = None
     seconds: dict[str, float] = field(default_factory=dict)
+    error: TriscanError | None = None
+    by_user: bool = False
 
     @property
     def complete(self) -> bool:
@@ -230,6 +238,20 @@ def laser_step_cloud(record: dict[str, np.ndarray], step: int, calibration: Cali
     return PointCloud.concatenate(parts) if parts else PointCloud.empty()
 
 
+class StepControl(Protocol):
+    """What a scan loop reports to and takes orders from (a :class:`~scanner.pipeline.job.Job`).
+
+    ``checkpoint()`` is called before each step: it waits while the job is
+    paused and raises :class:`~scanner.pipeline.job.JobStopped` to stop it.
+    ``step_done(step, cloud, done, total)`` is called after each completed
+    step with that step's points.
+    """
+
+    def checkpoint(self) -> None: ...
+
+    def step_done(self, step: int, cloud: PointCloud, done: int, total: int) -> None: ...
+
+
 class StepSink(Protocol):
     """Where a scan puts each completed step (a session on disk).
 
@@ -255,6 +277,7 @@ def run_scan(
     frame_hook: Callable[[int, float, Frame, list[tuple[LaserCalibration, Frame]]], None]
     | None = None,
     sink: StepSink | None = None,
+    control: StepControl | None = None,
 ) -> ScanResult:
     """Scan a full turn.
 
@@ -276,11 +299,14 @@ def run_scan(
     sink : StepSink or None
         Receives each completed step (a session); steps in ``sink.done`` are
         skipped, so the same call resumes an interrupted scan.
+    control : StepControl or None
+        Pauses and stops the scan between steps and hears of each one (a job).
 
     Returns
     -------
     ScanResult
-        Always returned, also when a device fails or the user presses Ctrl-C:
+        Always returned, also when a device fails, the session's disk is full,
+        the job is stopped or the user presses Ctrl-C:
         ``stopped_by`` then says why and the cloud holds every completed step.
 
     Raises
@@ -308,6 +334,8 @@ def run_scan(
         todo = [k for k in range(settings.steps) if sink is None or k not in sink.done]
         done = settings.steps - len(todo)
         for step in todo:
+            if control is not None:
+                control.checkpoint()
             t0 = time.perf_counter()
             angle = controller.move_to(settings.start_deg + step * 360.0 / settings.steps)
             t1 = time.perf_counter()
@@ -338,7 +366,8 @@ def run_scan(
                 pixels, cols = extract_laser_step(on.image, off.image, settings, colour)
                 record[f"{las.name}/pixels"] = pixels
                 record[f"{las.name}/colors"] = cols
-            parts.append(laser_step_cloud(record, step, calibration, settings))
+            step_cloud = laser_step_cloud(record, step, calibration, settings)
+            parts.append(step_cloud)
             if sink is not None:
                 raw = {"off": off.image, **{las.name: f.image for las, f in
                                             zip(lasers, frames, strict=True)}}
@@ -352,16 +381,38 @@ def run_scan(
             done += 1
             if progress is not None:
                 progress(done, settings.steps)
-    except KeyboardInterrupt:
-        stopped_by = f"interrupted by the user after {done} of {settings.steps} steps"
-    except DeviceError as exc:
-        stopped_by = f"{exc} (after {done} of {settings.steps} steps)"
+            if control is not None:
+                control.step_done(step, step_cloud, done, settings.steps)
+    except BaseException as exc:
+        stopped_by, error, by_user = stop_reason(exc, done, settings.steps)
+    else:
+        stopped_by, error, by_user = None, None, False
     finally:
         controller.lasers_off(quiet=True)
     if stopped_by:
         log.info("scan stopped: %s", stopped_by)
     cloud = PointCloud.concatenate(parts) if parts else PointCloud.empty()
-    return ScanResult(cloud, done, settings.steps, stopped_by, seconds)
+    return ScanResult(cloud, done, settings.steps, stopped_by, seconds, error, by_user)
+
+
+def stop_reason(exc: BaseException, done: int,
+                total: int) -> tuple[str, TriscanError | None, bool]:
+    """Why a scan loop ended early, as ``(stopped_by, error, by_user)``; re-raises what
+    is not a reason to stop cleanly (a bug).
+
+    A stopped job, Ctrl-C, a failed device and a failed session write end the
+    scan with what was captured so far; the message of a failed session write
+    already says which steps are kept.
+    """
+    if isinstance(exc, JobStopped):
+        return f"{exc.reason} after {done} of {total} steps", None, True
+    if isinstance(exc, KeyboardInterrupt):
+        return f"interrupted by the user after {done} of {total} steps", None, True
+    if isinstance(exc, DeviceError):
+        return f"{exc} (after {done} of {total} steps)", exc, False
+    if isinstance(exc, StorageError):
+        return str(exc), exc, False
+    raise exc
 
 
 def laser_names(text: str, available: Sequence[str]) -> tuple[str, ...]:

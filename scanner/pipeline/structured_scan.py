@@ -27,7 +27,7 @@ from scanner.devices.projector import Projector
 from scanner.errors import CalibrationError, DeviceError, InputError
 from scanner.io.calibration_file import Calibration
 from scanner.models.cloud import PointCloud
-from scanner.pipeline.laser_scan import ScanResult, StepSink
+from scanner.pipeline.laser_scan import ScanResult, StepControl, StepSink, stop_reason
 from scanner.processing.geometry import rotation_z
 from scanner.processing.procam import consistent_mask, depth_edges, points_from_maps
 from scanner.processing.structured import GrayCodeSpec, PhaseGraySpec, decode_gray, decode_phase
@@ -105,6 +105,7 @@ def run_structured_scan(
     *,
     progress: Callable[[int, int], None] | None = None,
     sink: StepSink | None = None,
+    control: StepControl | None = None,
 ) -> ScanResult:
     """Scan a full turn with the projector.
 
@@ -162,6 +163,8 @@ def run_structured_scan(
         todo = [k for k in range(settings.steps) if sink is None or k not in sink.done]
         done = settings.steps - len(todo)
         for step in todo:
+            if control is not None:
+                control.checkpoint()
             t0 = time.perf_counter()
             angle = controller.move_to(settings.start_deg + step * 360.0 / settings.steps)
             t1 = time.perf_counter()
@@ -176,7 +179,8 @@ def run_structured_scan(
             projector.blank()
             t2 = time.perf_counter()
             record = decode_step(frames, colour, spec, angle)
-            parts.append(structured_step_cloud(record, step, calibration, settings))
+            step_cloud = structured_step_cloud(record, step, calibration, settings)
+            parts.append(step_cloud)
             if sink is not None:
                 raw = {f"pattern_{k:02d}": f for k, f in enumerate(frames)} \
                     if sink.keep_frames else {}
@@ -188,10 +192,12 @@ def run_structured_scan(
             done += 1
             if progress is not None:
                 progress(done, settings.steps)
-    except KeyboardInterrupt:
-        stopped_by = f"interrupted by the user after {done} of {settings.steps} steps"
-    except DeviceError as exc:
-        stopped_by = f"{exc} (after {done} of {settings.steps} steps)"
+            if control is not None:
+                control.step_done(step, step_cloud, done, settings.steps)
+    except BaseException as exc:
+        stopped_by, error, by_user = stop_reason(exc, done, settings.steps)
+    else:
+        stopped_by, error, by_user = None, None, False
     finally:
         try:
             projector.blank()
@@ -199,7 +205,7 @@ def run_structured_scan(
             log.warning("could not blank projector %s", projector.name)
         controller.lasers_off(quiet=True)
     cloud = PointCloud.concatenate(parts) if parts else PointCloud.empty()
-    return ScanResult(cloud, done, settings.steps, stopped_by, seconds)
+    return ScanResult(cloud, done, settings.steps, stopped_by, seconds, error, by_user)
 
 
 def decode_step(frames: list[np.ndarray], colour: np.ndarray | None,
