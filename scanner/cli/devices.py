@@ -13,6 +13,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from scanner.cli.common import resolution
 from scanner.errors import InputError
 
 __all__ = ["add_parser"]
@@ -32,7 +33,7 @@ def _value(text: str) -> int | str:
         return text  # a menu label ("manual"); the camera resolves it
 
 
-def add_parser(sub: argparse._SubParsersAction, resolution) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     """Add ``devices`` and its actions to the top-level subparsers."""
     devs = sub.add_parser("devices", help="list cameras, serial ports and displays; "
                                           "show a camera; save the device profile; "
@@ -205,7 +206,7 @@ def cmd_devices_latency(args: argparse.Namespace) -> int:
                        board=not args.no_laser, projector=args.projector) as hw:
         print_notes(hw)
         cam = hw.camera
-        if hw.controller is not None:
+        if hw.has_board:
             m = measure_camera_lag(hw.controller, cam, args.laser)
             print(f"camera {cam.name}: {m.summary()}")
             cam.timestamp_lag_s = m.lag_s
@@ -227,23 +228,19 @@ def cmd_devices_latency(args: argparse.Namespace) -> int:
 
 def _latency_sim(args: argparse.Namespace) -> int:
     """``devices latency --sim``: the same measurement on the simulator (faults to try it)."""
-    from scanner.cli.main import _sim_faults
-    from scanner.devices.controller import Controller
     from scanner.devices.latency import measure_camera_lag
-    from scanner.devices.plugins import load_backend
     from scanner.devices.profile import CameraProfile, DeviceProfile
+    from scanner.devices.rig import SimulatorOptions, open_rig, parse_sim_faults
 
-    rig = load_backend("sim")(width=640, height=480, noise=False, **_sim_faults(args.sim_faults))
-    try:
-        with Controller(rig.port) as controller:
-            controller.identify()
-            m = measure_camera_lag(controller, rig.camera, args.laser)
-        print(f"camera sim: {m.summary()}")
-    finally:
-        rig.close()
+    options = SimulatorOptions(width=640, height=480, noise=False,
+                               faults=parse_sim_faults(args.sim_faults))
+    with open_rig(options) as rig:
+        m = measure_camera_lag(rig.controller, rig.camera, args.laser)
+        size = tuple(rig.camera.size)
+    print(f"camera sim: {m.summary()}")
     if args.profile is not None:
         profile = DeviceProfile.load(args.profile) if args.profile.exists() else DeviceProfile()
-        cam = CameraProfile("sim", "triscan simulator", "auto", tuple(rig.camera.size),
+        cam = CameraProfile("sim", "triscan simulator", "auto", size,
                             latency_s=m.lag_s)
         dataclasses.replace(profile, camera=cam).save(args.profile)
         print(f"device profile written to {args.profile}")

@@ -64,6 +64,7 @@ class Hardware(Rig):
         self._projector = projector
         self.profile = profile
         self.profile_path = profile_path
+        self.profile_file = profile_path
         self.notes_list = list(notes or [])
         self.options = options or HardwareOptions(profile=profile_path)
 
@@ -103,7 +104,7 @@ class Hardware(Rig):
         """Things the user should know (an unmeasured latency, another camera on the node)."""
         return list(self.notes_list)
 
-    def laser_controls(self) -> tuple[dict, dict]:
+    def camera_controls(self) -> tuple[dict, dict]:
         """The profile's camera controls for laser frames and for the colour frame, when the
         profile's camera is the one open (else none)."""
         cp = self.profile.camera

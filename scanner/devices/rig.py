@@ -34,7 +34,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 __all__ = ["BoardPlacer", "HardwareOptions", "Rig", "RigOptions", "SimulatorOptions",
-           "open_rig", "rig_options_from_dict"]
+           "open_rig", "parse_sim_faults", "rig_options_from_dict"]
 
 #: Simulator faults of the board (a pulled cable): dropped on resume, the cable is back.
 BOARD_FAULTS = ("drop_reply", "garbage", "stall_after")
@@ -212,6 +212,8 @@ class Rig(abc.ABC):
     """
 
     options: RigOptions
+    #: The device profile the rig was opened from (kept in a session), or None.
+    profile_file: Path | None = None
 
     @property
     @abc.abstractmethod
@@ -251,6 +253,11 @@ class Rig(abc.ABC):
     def notes(self) -> list[str]:
         """Things the user should know before scanning (an unmeasured latency, ...)."""
         return []
+
+    def camera_controls(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Camera controls (name -> value) for the laser and pattern frames, and for the
+        colour frame (a device profile's ``--control`` and ``--texture-control``)."""
+        return {}, {}
 
     def exact_calibration(self) -> Calibration | None:
         """The rig's exact calibration where it is known (the simulator), else None."""
@@ -337,3 +344,32 @@ def open_rig(options: RigOptions) -> Rig:
                              display=options.display, board=options.board,
                              projector=options.projector, timeout_s=options.timeout_s)
     raise InputError(f"open_rig: {options!r} is not a SimulatorOptions or HardwareOptions")
+
+
+#: ``--sim-faults`` keys and the :class:`SimulatorOptions` fault each sets, with its type.
+SIM_FAULT_KEYS = {"drop": ("drop_reply", float), "garbage": ("garbage", float),
+                  "stall_after": ("stall_after", int), "latency": ("latency_s", float),
+                  "stamp_lag": ("stamp_lag_s", float)}
+
+
+def parse_sim_faults(text: str) -> dict[str, float]:
+    """Parse ``"drop=0.1,stall_after=20"`` into :attr:`SimulatorOptions.faults`.
+
+    Raises
+    ------
+    InputError
+        ``--sim-faults: ...`` naming an unknown fault or a bad value.
+    """
+    out: dict[str, float] = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        key, _, value = item.partition("=")
+        if key not in SIM_FAULT_KEYS:
+            raise InputError(f"--sim-faults: unknown fault {key!r} (known: "
+                             f"{', '.join(SIM_FAULT_KEYS)})")
+        name, kind = SIM_FAULT_KEYS[key]
+        try:
+            out[name] = kind(value)
+        except ValueError:
+            raise InputError(f"--sim-faults: {key} needs a {kind.__name__}, got {value!r}"
+                             ) from None
+    return out

@@ -191,12 +191,16 @@ class Calibration:
             ],
         } | ({} if self.projector is None else {"projector": _projector_doc(self.projector)})
 
+    def to_json(self) -> str:
+        """The calibration file's text (JSON)."""
+        return json.dumps(self.to_dict(), indent=2) + "\n"
+
     def save(self, path: str | Path) -> None:
         """Write the calibration as JSON; :class:`CalibrationError` if it cannot be written."""
         path = Path(path)
         try:
             tmp = path.with_name(path.name + ".tmp")
-            tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+            tmp.write_text(self.to_json())
             tmp.replace(path)  # atomic: a crash never leaves half a calibration file
         except OSError as exc:
             raise CalibrationError(f"cannot write calibration file {path}: {exc.strerror}") from exc

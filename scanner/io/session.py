@@ -24,11 +24,19 @@ the payload -- followed by the payload, an ``.npz`` archive of the step's arrays
 A crash or a pulled cable at any moment leaves every completed step readable:
 a record cut short (the process killed while writing it) is reported with its
 step and byte offset, and the records before it are used.
+
+A full disk or an I/O error while a step is written stops the scan with one
+line naming the steps kept (:class:`~scanner.errors.DiskFull`,
+:class:`~scanner.errors.StorageError`): the record being appended is cut back
+to the last complete one and that step's frames are removed, so the session
+reads as if the step had never begun and ``triscan resume`` continues it once
+there is room.
 """
 
 from __future__ import annotations
 
 import datetime
+import errno
 import io
 import json
 import logging
@@ -42,22 +50,55 @@ from typing import Any
 
 import numpy as np
 
-from scanner.errors import InputError
-from scanner.io.atomic import atomic_write
+from scanner.errors import InputError, TriscanError
+from scanner.io import atomic
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FORMAT", "VERSION", "Session", "SessionWriter", "read_session"]
+__all__ = ["FORMAT", "READS_VERSIONS", "VERSION", "Session", "SessionWriter", "read_session"]
 
 FORMAT = "triscan-session"
-VERSION = 1
+VERSION = 2
+#: Versions this triscan reads; version 1 kept the scan's command line instead of its
+#: settings (:mod:`scanner.pipeline.plan` migrates it).
+READS_VERSIONS = (1, 2)
 _MAGIC = b"TSS1"
 _HEADER = struct.Struct("<4sIII")
 _MODES = ("laser", "structured")
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    atomic_write(path, data, "session file", durable=True)
+    # The OSError itself: the writer says what failed in the session's own words.
+    atomic.replace_file(path, data, durable=True)
+
+
+# A folder the user may not write to (or named wrong) is the user's to fix, not the disk's.
+_USER_PATH_ERRNOS = frozenset({errno.EACCES, errno.EPERM, errno.ENOENT, errno.ENOTDIR,
+                               errno.EISDIR, errno.EEXIST, errno.ENAMETOOLONG, errno.ELOOP})
+# What a failed session creation may have left, removed so the same --session can be retried.
+_CREATED = ("steps.log", "session.json", "devices.json", "calibration.json")
+
+
+def _reason(exc: OSError) -> str:
+    """The operating system's text, in a sentence (``no space left on device``)."""
+    text = exc.strerror or str(exc)
+    return text[:1].lower() + text[1:]
+
+
+def _kept(steps: set[int]) -> str:
+    """``steps 0-17, 20-40 are kept``, ``step 3 is kept`` or ``no step is kept``."""
+    if not steps:
+        return "no step is kept"
+    if len(steps) == 1:
+        return f"step {next(iter(steps))} is kept"
+    runs: list[list[int]] = []
+    for k in sorted(steps):
+        if runs and k == runs[-1][1] + 1:
+            runs[-1][1] = k
+        else:
+            runs.append([k, k])
+    text = ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
+    return f"steps {text} are kept"
 
 
 def _npz_bytes(arrays: Mapping[str, np.ndarray], compress: bool) -> bytes:
@@ -92,7 +133,12 @@ class SessionWriter:
     ------
     InputError
         For a folder that already holds another session (or other files), or
-        cannot be written.
+        that the user may not write to.
+    StorageError
+        ``session DIR: REASON while creating it`` (or ``while resuming it``)
+        when the disk fails: a :class:`~scanner.errors.DiskFull` for a full
+        disk or quota.  A new session's files are removed again, so the same
+        folder can be used once there is room.
     """
 
     def __init__(self, folder: str | Path, info: dict[str, Any] | None = None, *,
@@ -129,10 +175,14 @@ class SessionWriter:
                 self.done = set()
             if self.keep_frames:
                 (self.folder / "frames").mkdir(exist_ok=True)
-            self._log = open(self.folder / "steps.log", "ab")
+            self._log = atomic.open_for_writing(self.folder / "steps.log", "ab")
+            # Where the last complete record ends: a failed append is cut back to it.
+            self._end = os.fstat(self._log.fileno()).st_size
         except OSError as exc:
-            raise InputError(f"session {self.folder}: cannot write it: "
-                             f"{exc.strerror or exc}") from None
+            raise self._open_error(exc, resume) from exc
+        # The OSError of a failed append that could not be cut back: later records would
+        # follow the damaged one, where the reader never gets to them.
+        self._stuck: OSError | None = None
         self._compress = (info or self.session.info).get("mode") == "structured"
 
     def _truncate_damaged_tail(self) -> None:
@@ -145,29 +195,121 @@ class SessionWriter:
             with open(path, "r+b") as fh:
                 fh.truncate(end)
 
+    def _open_error(self, exc: OSError, resume: bool) -> TriscanError:
+        """The one line for an ``OSError`` while the session is created or opened."""
+        if exc.errno in _USER_PATH_ERRNOS:
+            return InputError(f"session {self.folder}: cannot write it: {exc.strerror or exc}")
+        if not resume:
+            self._remove_created()
+        when = "while resuming it" if resume else "while creating it"
+        return atomic.storage_error(f"session {self.folder}: {_reason(exc)} {when}", exc,
+                                    self.folder)
+
+    def _remove_created(self) -> None:
+        """Remove what a failed creation wrote, so ``--session`` with the same folder
+        does not find it "not empty" once there is room; only when nothing else is there."""
+        try:
+            names = {n for n in os.listdir(self.folder) if not n.startswith(".tmp-")}
+        except OSError:
+            return
+        if not names <= {*_CREATED, "frames"}:
+            return
+        for name in _CREATED:
+            try:
+                (self.folder / name).unlink(missing_ok=True)
+            except OSError:
+                pass
+        try:
+            (self.folder / "frames").rmdir()
+        except OSError:
+            pass
+
     def record(self, step: int, data: dict[str, np.ndarray],
                frames: dict[str, np.ndarray]) -> None:
         """Append one completed step and flush it to disk before returning.
 
         Frames are written first, so a step in ``steps.log`` always has its frames.
+
+        Parameters
+        ----------
+        step : int
+            The step's index, 0 to ``steps - 1``.
+        data : dict of str to ndarray
+            The step's arrays (see the module's description of ``steps.log``).
+        frames : dict of str to ndarray
+            Raw frames to keep as ``frames/step_NNNNN_NAME.png`` (empty for none).
+
+        Raises
+        ------
+        DiskFull
+            ``session DIR: no space left on device after step N; steps 0-17,
+            20-40 are kept`` when the disk or the quota is full.
+        StorageError
+            The same line with the operating system's reason (``input/output
+            error``) for any other failed write.  Either way the session is
+            left as it was before this step: its record is cut back out of
+            ``steps.log`` and its frames are removed, so resuming scans it again.
         """
         if step in self.done:
             raise ValueError(f"step {step} is already recorded in {self.folder}")
-        if frames:
-            import cv2
+        written: list[Path] = []
+        try:
+            if self._stuck is not None:
+                raise self._stuck
+            if frames:
+                import cv2
 
-            for name, image in frames.items():
-                path = self.folder / "frames" / f"step_{step:05d}_{name}.png"
-                ok, png = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-                if not ok:
-                    raise InputError(f"session {self.folder}: cannot encode frame {path.name}")
-                _atomic_write(path, png.tobytes())
-        payload = _npz_bytes(data, self._compress)
-        header = _HEADER.pack(_MAGIC, step, len(payload), zlib.crc32(payload))
-        self._log.write(header + payload)
-        self._log.flush()
-        os.fsync(self._log.fileno())
+                for name, image in frames.items():
+                    path = self.folder / "frames" / f"step_{step:05d}_{name}.png"
+                    ok, png = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                    if not ok:
+                        raise InputError(f"session {self.folder}: cannot encode frame "
+                                         f"{path.name}")
+                    # A frame is whole or absent (temporary file and rename), never cut short.
+                    _atomic_write(path, png.tobytes())
+                    written.append(path)
+            payload = _npz_bytes(data, self._compress)
+            header = _HEADER.pack(_MAGIC, step, len(payload), zlib.crc32(payload))
+            self._append(header + payload)
+        except BaseException as exc:
+            # Frames of a step the log does not hold would pass for a recorded step's.
+            self._remove(written)
+            if isinstance(exc, OSError):
+                raise atomic.storage_error(
+                    f"session {self.folder}: {_reason(exc)} after step {step}; "
+                    f"{_kept(self.done)}", exc, self.folder) from exc
+            raise
         self.done.add(step)
+
+    def _append(self, record: bytes) -> None:
+        """Append a whole record to ``steps.log`` and ``fsync`` it, or leave the log as it was."""
+        try:
+            atomic.write_all(self._log, record)
+            os.fsync(self._log.fileno())
+        except BaseException:
+            self._cut_back()
+            raise
+        self._end += len(record)
+
+    def _cut_back(self) -> None:
+        """Cut ``steps.log`` back to its last complete record after a failed append."""
+        try:
+            self._log.truncate(self._end)
+            os.fsync(self._log.fileno())
+        except OSError as exc:
+            # The reader stops at the cut record and resume cuts it off; until then no
+            # record may follow it.
+            log.warning("session %s: could not cut steps.log back to %d bytes: %s",
+                        self.folder, self._end, _reason(exc))
+            self._stuck = exc
+
+    def _remove(self, paths: list[Path]) -> None:
+        for path in paths:
+            try:
+                path.unlink(missing_ok=True)
+            except OSError as exc:
+                log.warning("session %s: could not remove %s of a step not recorded: %s",
+                            self.folder, path.name, _reason(exc))
 
     def close(self) -> None:
         """Close ``steps.log`` (every record is already on disk)."""
@@ -262,9 +404,9 @@ def read_session(folder: str | Path) -> Session:
         raise InputError(f"{path} is unreadable: {exc}") from None
     if not isinstance(info, dict) or info.get("format") != FORMAT:
         raise InputError(f"{path}: not a triscan session (format {FORMAT!r} expected)")
-    if info.get("version") != VERSION:
+    if info.get("version") not in READS_VERSIONS:
         raise InputError(f"{path}: version {info.get('version')!r} is not supported "
-                         f"(this triscan reads {VERSION})")
+                         f"(this triscan reads {', '.join(map(str, READS_VERSIONS))})")
     for key, kind in (("mode", str), ("steps", int), ("settings", dict)):
         if not isinstance(info.get(key), kind) or isinstance(info.get(key), bool):
             raise InputError(f"{path}: field {key} is missing or not a {kind.__name__}")

@@ -10,7 +10,8 @@ and a resumed scan exactly an uninterrupted one.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,49 +21,11 @@ from scanner.io.calibration_file import Calibration
 from scanner.io.session import Session
 from scanner.models.cloud import PointCloud
 from scanner.pipeline.laser_scan import ScanSettings, extract_laser_step, laser_step_cloud
+from scanner.pipeline.plan import settings_from_dict
 from scanner.pipeline.structured_scan import StructuredSettings, structured_step_cloud
 from scanner.processing.laser import LineParams
 
-__all__ = ["session_cloud", "settings_from_dict", "settings_to_dict"]
-
-
-def settings_to_dict(settings: ScanSettings | StructuredSettings) -> dict[str, Any]:
-    """JSON-ready settings (nested dataclasses become dicts, tuples lists)."""
-    return json_ready(dataclasses.asdict(settings))
-
-
-def json_ready(value: Any) -> Any:
-    """Tuples to lists, numpy scalars to Python numbers, recursively."""
-    if isinstance(value, dict):
-        return {str(k): json_ready(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_ready(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
-
-
-def settings_from_dict(mode: str, doc: Mapping[str, Any],
-                       **changes: Any) -> ScanSettings | StructuredSettings:
-    """Rebuild a session's settings, with ``changes`` applied (unknown names: InputError)."""
-    cls = ScanSettings if mode == "laser" else StructuredSettings
-    names = {f.name for f in dataclasses.fields(cls)}
-    kwargs = {k: v for k, v in doc.items() if k in names}
-    if cls is ScanSettings:
-        line = dict(kwargs.get("line", {}))
-        line_names = {f.name for f in dataclasses.fields(LineParams)}
-        for k in list(changes):
-            if k in line_names:
-                line[k] = changes.pop(k)
-        kwargs["line"] = LineParams(**{k: v for k, v in line.items() if k in line_names})
-        kwargs["lasers"] = tuple(kwargs.get("lasers", ()))
-        for key in ("laser_controls", "texture_controls"):
-            kwargs[key] = dict(kwargs.get(key, {}))
-    for k, v in changes.items():
-        if k not in names:
-            raise InputError(f"setting {k!r} does not apply to a {mode} session")
-        kwargs[k] = v
-    return cls(**kwargs)
+__all__ = ["reconstruct", "session_cloud"]
 
 
 def session_cloud(session: Session, calibration: Calibration,
@@ -125,3 +88,50 @@ def _reextract(session: Session, step: int, record: dict[str, np.ndarray],
         out[f"{name}/pixels"] = pixels
         out[f"{name}/colors"] = colors
     return out
+
+
+def reconstruct(session_dir: str | Path, *, calibration: Calibration | str | Path | None = None,
+                progress: Callable[[int, int], None] | None = None,
+                **changes: Any) -> PointCloud:
+    """A session's points again, without hardware, with another calibration or settings.
+
+    Parameters
+    ----------
+    session_dir : str or Path
+        The session directory.
+    calibration : Calibration, str, Path or None
+        Another calibration (a file or a loaded one); None: the one the scan used.
+    progress : callable or None
+        ``progress(done, total)`` after each step.
+    **changes
+        Scan settings to change, by field name (``lasers=("left",)``,
+        ``min_z_mm=2.0``, ``max_gap_mm=...``); for laser sessions also the line
+        extraction (``min_contrast``, ``max_width``: they need kept frames).
+
+    Returns
+    -------
+    PointCloud
+        Object-frame points, mm (no normals yet).
+
+    Raises
+    ------
+    InputError
+        For a setting that does not apply, or a line-extraction change of a
+        session that kept no frames.
+    """
+    from scanner.io.session import read_session
+
+    session = read_session(session_dir)
+    if calibration is None:
+        calibration = Calibration.load(session.calibration_path)
+    elif not isinstance(calibration, Calibration):
+        calibration = Calibration.load(calibration)
+    line_names = {f.name for f in dataclasses.fields(LineParams)}
+    from_frames = any(k in line_names for k in changes)
+    if from_frames and session.mode == "laser" and not session.info.get("keep_frames"):
+        raise InputError(f"session {session.folder} kept no frames, so the stripes cannot be "
+                         "extracted again (scan with --keep-frames); the other settings can "
+                         "change")
+    settings = settings_from_dict(session.mode, session.info["settings"], **changes)
+    return session_cloud(session, calibration, settings, from_frames=from_frames,
+                         progress=progress)

@@ -1,0 +1,383 @@
+"""``triscan calibrate``: the calibration routines on the command line.
+
+Camera, turntable axis and laser planes from a printed board (``triscan
+calibrate``), the board to print (``triscan calibrate board``) and the
+projector (``triscan calibrate projector``).  The ``triscan`` program finds
+this command through the ``triscan.commands`` entry point, as it finds the
+simulator, so :mod:`scanner` never imports the calibration routines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from scanner.cli.common import (
+    add_device_options,
+    angles,
+    check_output,
+    pair,
+    positive_int,
+    progress_bar,
+    resolution,
+)
+from scanner.devices.rig import SimulatorOptions, open_rig
+from scanner.errors import InputError
+
+__all__ = ["add_parser", "cmd_calibrate"]
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Add ``calibrate`` to the ``triscan`` subparsers (the ``triscan.commands`` entry point)."""
+    cal = sub.add_parser(
+        "calibrate", help="calibrate camera, turntable axis and laser planes",
+        description="Calibrate the scanner with a printed board: hand-held views for the camera, "
+                    "then the board standing on the turntable for the axis and the lasers.")
+    cal.add_argument("target", nargs="*", metavar="board | projector [CAPTURE_DIR...]",
+                     help="'board' writes the board to print (PDF/PNG); 'projector' "
+                          "calibrates a projector from Gray-code captures of the board "
+                          "(folders of frames, or --sim)")
+    cal.add_argument("--page", default="a4", choices=("a4", "letter", "a3"),
+                     help="'calibrate board': paper size of the PDF (default a4)")
+    cal.add_argument("--sim", action="store_true",
+                     help="calibrate the rendered simulator (unattended)")
+    cal.add_argument("--projector-size", type=resolution, metavar="WxH",
+                     help="projector resolution, for 'calibrate projector' (--sim: 1024x768)")
+    cal.add_argument("--calibration", type=Path, metavar="FILE.json",
+                     help="'calibrate projector': keep this calibration's camera and turntable "
+                          "(and lasers) and add the projector")
+    cal.add_argument("--board", metavar="SPEC",
+                     help="the printed board: chessboard:COLSxROWS:SIZEmm (inner corners) or "
+                          "charuco:COLSxROWS:SQUAREmm:MARKERmm[:DICT] (squares) "
+                          "(default: chessboard:9x6:15mm)")
+    cal.add_argument("--origin-height", type=float, metavar="MM",
+                     help="height of the board's lowest corner row above the table when it "
+                          "stands there, mm (required on hardware; --sim knows its board)")
+    cal.add_argument("--out", type=Path, default=Path("calibration.json"), metavar="FILE.json",
+                     help="calibration file to write (default: calibration.json)")
+    cal.add_argument("--report", type=Path, metavar="FILE.png",
+                     help="report picture (default: --out with .png)")
+    cal.add_argument("--opencv", type=Path, metavar="FILE.yaml",
+                     help="also export the camera intrinsics as OpenCV FileStorage YAML")
+    cal.add_argument("--from", dest="from_dir", type=Path, metavar="DIR",
+                     help="re-run on images saved with --save-images (no hardware)")
+    cal.add_argument("--save-images", type=Path, metavar="DIR",
+                     help="write every calibration frame and a manifest to DIR")
+    cal.add_argument("--camera", type=Path, metavar="FILE.json",
+                     help="take the camera intrinsics from this calibration file and skip the "
+                          "hand-held views")
+    cal.add_argument("--views", type=positive_int, default=16,
+                     help="hand-held views for the camera intrinsics (default: 16)")
+    cal.add_argument("--angles", type=angles, metavar="=START:STOP:STEP",
+                     help="table angles of the turntable phase, degrees, e.g. --angles=-60:60:5 "
+                          "(the default)")
+    cal.add_argument("--lasers", metavar="NAME[:OUTPUT],...",
+                     help="lasers to calibrate and their firmware outputs "
+                          "(default: left,right = outputs 0 and 1)")
+    add_device_options(cal)
+    cal.add_argument("--display", type=int, metavar="N",
+                     help="'calibrate projector' live: the projector's display (default: "
+                          "the profile's)")
+    cal.add_argument("--timeout", type=float, default=2.0,
+                     help="seconds to wait for each reply from the board (default: 2)")
+    cal.add_argument("--seed", type=int, default=0, help="simulator random seed")
+    cal.add_argument("--resolution", type=resolution, default=(1280, 960), metavar="WxH",
+                     help="simulator camera resolution (default: 1280x960)")
+    cal.add_argument("--no-noise", action="store_true", help="simulator: noise-free camera")
+    cal.add_argument("--firmware", choices=("virtual", "simavr"), default="virtual",
+                     help="simulator: virtual firmware or the real one in simavr")
+    cal.add_argument("--sim-light", type=float, default=1.0, metavar="F",
+                     help="simulator: room light as a fraction of normal (0.02: dark room)")
+    cal.add_argument("--sim-board-at", type=pair, metavar="Y,X",
+                     help="simulator: where the board stands, face y and sideways x, mm "
+                          "(default -22,6)")
+    cal.add_argument("--sim-laser-turn", type=float, default=0.0, metavar="DEG",
+                     help="simulator: misalign the lasers, turning their fans by DEG")
+    cal.add_argument("--sim-board", metavar="SPEC",
+                     help="simulator: the board actually printed, if not --board's")
+    cal.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cal.set_defaults(func=cmd_calibrate)
+
+
+
+def cmd_calibrate_board(args: argparse.Namespace) -> int:
+    """``triscan calibrate board [--board SPEC] [--out board.pdf] [--page a4]``."""
+    from calibration.board import BoardSpec
+    from calibration.printout import write_board
+
+    if len(args.target) > 1:
+        raise InputError("calibrate board takes no folders")
+    out = Path("board.pdf") if args.out == Path("calibration.json") else args.out
+    check_output(out)
+    board = BoardSpec.parse(args.board or "chessboard:9x6:15mm")
+    w, h = write_board(board, out, args.page)
+    print(f"board {board} written to {out} ({w:.0f}x{h:.0f} mm with its margin): print it at "
+          "100 %, check the 100 mm ruler, glue it flat", file=sys.stderr)
+    return 0
+
+
+def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int:
+    """``triscan calibrate projector CAPTURE_DIR... | --sim``."""
+    import numpy as np
+
+    from calibration.board import BoardSpec
+    from calibration.procam_routine import capture_procam, observe_folders, solve_procam
+    from scanner.io.calibration_file import Calibration
+    from scanner.processing.structured import GrayCodeSpec
+
+    out = check_output(args.out)
+    board = BoardSpec.parse(args.board or "chessboard:9x6:15mm")
+    base = Calibration.load(args.calibration) if args.calibration else None
+    t0 = time.perf_counter()
+    if args.sim:
+        if folders:
+            raise InputError("calibrate projector: give capture folders or --sim, not both")
+        rig = open_rig(SimulatorOptions(seed=args.seed, width=args.resolution[0],
+                                        height=args.resolution[1], noise=not args.no_noise,
+                                        projector=True))
+        try:
+            if args.projector_size and tuple(args.projector_size) != tuple(rig.projector.size):
+                raise InputError(f"--projector-size: the simulated projector is "
+                                 f"{rig.projector.size[0]}x{rig.projector.size[1]}")
+            spec = GrayCodeSpec(*rig.projector.size)
+            placer = rig.board_placer(board, views=args.views, for_projector=True)
+            print(f"{rig.describe()}; board {board}, {args.views} poses", file=sys.stderr)
+            bar = progress_bar(args.views, disabled=args.no_progress, desc="calibrating",
+                                unit="pose")
+            try:
+                views = capture_procam(rig.camera, rig.projector, placer, spec, board,
+                                       args.views, store=args.save_images,
+                                       progress=lambda d, n: bar.update(1))
+            finally:
+                bar.close()
+            image_size = rig.camera.size
+        finally:
+            rig.close()
+    elif not folders:
+        # Live on the real rig: the projector on its display, the profile's camera.
+        from calibration.routine import PromptPlacer
+        from scanner.devices.hardware import open_hardware, print_notes
+
+        with open_hardware(args.profile, video=args.video, display=args.display, board=False,
+                           projector=True) as hw:
+            print_notes(hw)
+            if args.projector_size and tuple(args.projector_size) != hw.projector.size:
+                raise InputError(f"--projector-size: {hw.projector.name} is "
+                                 f"{hw.projector.size[0]}x{hw.projector.size[1]}")
+            spec = GrayCodeSpec(*hw.projector.size)
+            print(f"camera {hw.camera.name}, projector {hw.projector.name}; board {board}, "
+                  f"{args.views} poses", file=sys.stderr)
+            views = capture_procam(hw.camera, hw.projector, PromptPlacer(0.0), spec, board,
+                                   args.views, store=args.save_images)
+            image_size = hw.camera.size
+    else:
+        if args.projector_size is None:
+            raise InputError("calibrate projector: --projector-size WxH is needed")
+        spec = GrayCodeSpec(*args.projector_size)
+        views = observe_folders(folders, spec, board)
+        import cv2
+
+        first = sorted(p for p in Path(folders[0]).iterdir() if p.suffix.lower() == ".png")
+        img = cv2.imread(str(first[0]), cv2.IMREAD_UNCHANGED) if first else None
+        if img is None:
+            raise InputError(f"capture folder {folders[0]}: cannot read its first image")
+        image_size = (img.shape[1], img.shape[0])
+    for v in views:
+        got = 0 if v.projection is None else int(v.projection.ok.sum())
+        print(f"{v.name}: {v.decoded_fraction * 100:.1f} % of pixels decoded; "
+              + (f"{got} of {len(v.detection.ids)} corners with projector coordinates"
+                 if v.detection.ok else f"board not found: {v.detection.reason}"),
+              file=sys.stderr)
+    cal, result, notes = solve_procam(views, board, (spec.width, spec.height), image_size,
+                                      base=base)
+    cal.save(out)
+    k = result.projector.matrix
+    t = result.camera_to_projector.translation
+    print(f"projector: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px; "
+          f"reprojection {result.rms_projector_px:.3f} px (camera {result.rms_camera_px:.3f} px)"
+          f"; baseline {np.linalg.norm(t):.2f} mm", file=sys.stderr)
+    for note in notes:
+        print(f"note: {note}", file=sys.stderr)
+    print(f"calibration written to {out}; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """``triscan calibrate``: capture (or read saved images), solve, write file and report."""
+    if args.target:
+        if args.target[0] == "board":
+            return cmd_calibrate_board(args)
+        if args.target[0] != "projector":
+            raise InputError(f"calibrate: unknown target {args.target[0]!r} ('board' or "
+                             "'projector'; without a target the laser scanner is calibrated)")
+        return cmd_calibrate_projector(args, args.target[1:])
+    if args.projector_size or args.calibration:
+        raise InputError("--projector-size and --calibration belong to 'calibrate projector'")
+    from calibration.board import BoardSpec
+    from calibration.report import write_report
+    from calibration.routine import (
+        observe_folder,
+        parse_lasers,
+        solve,
+    )
+    from scanner.io.calibration_file import Calibration
+
+    out = check_output(args.out)
+    report_path = args.report or out.with_suffix(".png")
+    board = BoardSpec.parse(args.board or "chessboard:9x6:15mm")
+    lasers = parse_lasers(args.lasers or "left,right")
+    camera = Calibration.load(args.camera).camera if args.camera else None
+    t0 = time.perf_counter()
+    if args.from_dir is not None:
+        if args.sim or args.port:
+            raise InputError("--from reads saved images: it cannot be combined with --sim/--port")
+        obs, settings = observe_folder(args.from_dir)
+        overrides: dict[str, object] = {}
+        if args.board:
+            overrides["board"] = board
+        if args.lasers:
+            overrides["lasers"] = lasers
+        if args.origin_height is not None:
+            overrides["origin_height_mm"] = args.origin_height
+        if overrides:
+            import dataclasses
+
+            obs, settings = observe_folder(args.from_dir,
+                                           dataclasses.replace(settings, **overrides))
+        print(f"read {len(obs.views)} hand-held views and {len(obs.table)} table views from "
+              f"{args.from_dir}", file=sys.stderr)
+    else:
+        if not args.sim:
+            if args.origin_height is None:
+                raise InputError("--origin-height MM is needed: measure the height of the "
+                                 "board's lowest corner row above the table")
+            obs, settings = _calibrate_hardware(args, board, lasers, camera)
+        elif args.port or args.video:
+            raise InputError("--port and --video cannot be combined with --sim (the simulator "
+                             "has its own board and camera)")
+        else:
+            obs, settings = _calibrate_sim(args, board, lasers, camera)
+    if not obs.table:
+        return _camera_only(obs, settings, args, out, report_path, t0)
+    outcome = solve(obs, settings, camera=camera)
+    cal = outcome.calibration
+    cal.save(out)
+    write_report(outcome.report, report_path)
+    if args.opencv:
+        cal.export_opencv(args.opencv)
+    k = cal.camera.matrix
+    print(f"camera: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px, "
+          f"reprojection {_fmt(cal.quality.get('reprojection_rms_px'), 'px')}", file=sys.stderr)
+    print(f"turntable: axis model {outcome.turntable.residual_px:.3f} px RMS "
+          f"({outcome.turntable.residual_mm:.3f} mm) over {len(outcome.turntable.angles_deg)} "
+          "angles", file=sys.stderr)
+    for las in cal.lasers:
+        pf = outcome.planes[las.name]
+        print(f"laser {las.name}: plane residual {pf.rms_mm:.3f} mm RMS over "
+              f"{int(pf.inliers.sum())} points ({100 * pf.outlier_fraction:.1f} % outliers)",
+              file=sys.stderr)
+    for note in outcome.notes:
+        print(f"note: {note}", file=sys.stderr)
+    print(f"calibration written to {out}; report {report_path}"
+          + (f"; OpenCV intrinsics {args.opencv}" if args.opencv else "")
+          + f"; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return 0
+
+
+def _calibrate_sim(args: argparse.Namespace, board, lasers, camera):
+    """Capture the calibration views on the simulator (unattended)."""
+    from calibration.board import BoardSpec
+    from calibration.routine import CalibrationSettings, ImageStore, capture, default_angles
+
+    rig = open_rig(SimulatorOptions(seed=args.seed, width=args.resolution[0],
+                                    height=args.resolution[1], noise=not args.no_noise,
+                                    firmware=args.firmware, light=args.sim_light,
+                                    laser_turn_deg=args.sim_laser_turn, timeout_s=args.timeout))
+    try:
+        printed = BoardSpec.parse(args.sim_board) if args.sim_board else None
+        placer = rig.board_placer(board, views=args.views, board_at=args.sim_board_at,
+                                  printed=printed)
+        height = (args.origin_height if args.origin_height is not None
+                  else placer.origin_height_mm)
+        settings = CalibrationSettings(board, height, lasers,
+                                       angles_deg=args.angles or default_angles(),
+                                       views=args.views)
+        print(f"{rig.describe()}; board {board} (lowest corner row {height:.2f} mm above "
+              "the table)", file=sys.stderr)
+        store = (ImageStore(args.save_images, settings, rig.camera.size)
+                 if args.save_images else None)
+        total = (0 if camera else settings.views) + len(settings.angles_deg)
+        bar = progress_bar(total, disabled=args.no_progress, desc="calibrating",
+                            unit="frame")
+        try:
+            obs = capture(rig.controller, rig.camera, placer, settings,
+                          intrinsics=camera is None, store=store,
+                          progress=lambda phase, done, n: bar.update(1))
+        finally:
+            bar.close()
+    finally:
+        rig.close()
+    return obs, settings
+
+
+def _calibrate_hardware(args: argparse.Namespace, board, lasers, camera):
+    """Capture the calibration views on the real scanner, prompting for each placement."""
+    from calibration.routine import (
+        CalibrationSettings,
+        ImageStore,
+        PromptPlacer,
+        capture,
+        default_angles,
+    )
+    from scanner.devices.hardware import open_hardware, print_notes
+
+    settings = CalibrationSettings(board, args.origin_height, lasers,
+                                   angles_deg=args.angles or default_angles(), views=args.views)
+    placer = PromptPlacer(args.origin_height)
+    with open_hardware(args.profile, port=args.port, video=args.video,
+                       timeout_s=args.timeout) as hw:
+        print_notes(hw)
+        print(f"board on {hw.controller.port}, camera {hw.camera.name} "
+              f"{hw.camera.size[0]}x{hw.camera.size[1]}; board {board}", file=sys.stderr)
+        store = (ImageStore(args.save_images, settings, hw.camera.size)
+                 if args.save_images else None)
+        obs = capture(hw.controller, hw.camera, placer, settings, intrinsics=camera is None,
+                      store=store)
+    return obs, settings
+
+
+def _camera_only(obs, settings, args: argparse.Namespace, out: Path, report_path: Path,
+                 t0: float) -> int:
+    """``calibrate --from DIR`` with hand-held views only: intrinsics, as OpenCV YAML."""
+    import numpy as np
+
+    from calibration.report import ReportData, write_report
+    from calibration.routine import solve_camera
+    from scanner.io.calibration_file import export_opencv
+
+    intr = solve_camera(obs, settings)
+    yaml = args.opencv or out.with_suffix(".yaml")
+    export_opencv(intr.camera, yaml, intr.rms_px)
+    empty = np.zeros((0, 3))
+    write_report(ReportData(
+        image_size=tuple(obs.image_size), corners=[d.image_points for d in obs.views],
+        view_rms_px=intr.view_rms_px, view_used=intr.used, rms_px=intr.rms_px,
+        coverage_hint=intr.coverage_hint, laser_residuals_mm={}, laser_rms_mm={},
+        laser_outlier_fraction={}, axis_point_mm=np.zeros(3), axis_direction=np.zeros(3),
+        board_origins_mm=empty, board_model_origins_mm=empty, angles_deg=np.zeros(0),
+        axis_residual_mm=float("nan"), notes=list(intr.rejected)), report_path)
+    k = intr.camera.matrix
+    print(f"camera: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px, "
+          f"reprojection {intr.rms_px:.3f} px RMS over {int(intr.used.sum())} of "
+          f"{len(obs.views)} views", file=sys.stderr)
+    if intr.coverage_hint:
+        print(f"note: {intr.coverage_hint}", file=sys.stderr)
+    print(f"no turntable views, so no calibration file: camera intrinsics written to {yaml}; "
+          f"report {report_path}; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return 0
+
+
+def _fmt(value: object, unit: str) -> str:
+    return "n/a (camera from file)" if value is None else f"{float(value):.3f} {unit} RMS"
