@@ -3,6 +3,8 @@
 #   make                      build build/triscan.elf and build/triscan.hex (BOARD=cnc_shield)
 #   make BOARD=zum            the same for the ZUM BT-328 / ZUM SCAN shield pin map
 #   make flash PORT=/dev/ttyACM0
+#   make BUILD=DIR            objects, .elf and .hex in DIR (triscan firmware build does
+#                             this outside a checkout: the sources may be read-only)
 #   make clean
 #
 # See BOARD.md for the pin maps and PROTOCOL.md for the serial protocol.

@@ -1,11 +1,12 @@
 """The real C firmware running under simavr, as a board the host reaches through a pty.
 
-``SimavrBoard`` builds (if needed) and starts ``firmware/build/triscan-simavr``
-on ``firmware/build/triscan.elf``.  The harness bridges UART0 to a
-pseudo-terminal, which the host opens like ``/dev/ttyACM0``, and reports every
-STEP pulse, DIR, ENABLE and laser pin change.  From those pin events the board
-model knows where the table really is and which lasers are really lit, so the
-simulated camera shows what the firmware did, not what it said.
+``SimavrBoard`` builds (if needed) and starts the harness ``triscan-simavr`` on
+the firmware's ``triscan.elf``, both built by :mod:`scanner.devices.firmware`
+(in ``firmware/build`` of a checkout, else in the per-user cache).  The harness
+bridges UART0 to a pseudo-terminal, which the host opens like ``/dev/ttyACM0``,
+and reports every STEP pulse, DIR, ENABLE and laser pin change.  From those pin
+events the board model knows where the table really is and which lasers are
+really lit, so the simulated camera shows what the firmware did, not what it said.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ from __future__ import annotations
 import bisect
 import os
 import queue
-import shutil
 import subprocess
 import threading
 import time
@@ -21,7 +21,8 @@ from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
-from scanner.errors import DeviceError, InputError
+from scanner.devices import firmware
+from scanner.errors import DeviceError
 from sim.firmware import FirmwareState
 
 __all__ = ["CNC_SHIELD", "BoardPins", "SimavrBoard", "build_firmware", "firmware_dir"]
@@ -48,33 +49,37 @@ CNC_SHIELD = BoardPins()
 
 
 def firmware_dir() -> Path:
-    """The repository's ``firmware/`` folder."""
-    return Path(__file__).resolve().parent.parent / "firmware"
+    """The firmware sources (``firmware/`` of a checkout, or installed package data)."""
+    return firmware.source_dir()
 
 
 def build_firmware(*, quiet: bool = True) -> tuple[Path, Path]:
     """Build the firmware and the harness (``make``), returning ``(elf, harness)`` paths.
+
+    Both are built on demand where :mod:`scanner.devices.firmware` puts them: the
+    checkout's ``firmware/build``, or the per-user cache for an installed triscan.
+    make is incremental, so a second call only checks the files' times.
+
+    Parameters
+    ----------
+    quiet : bool
+        If False, print make's output for the firmware.
+
+    Returns
+    -------
+    (Path, Path)
+        ``triscan.elf`` built for the CNC shield pin map, and ``triscan-simavr``.
 
     Raises
     ------
     InputError
         If the AVR toolchain or simavr is missing, or the build fails.
     """
-    fw = firmware_dir()
-    for tool, package in (("avr-gcc", "gcc-avr avr-libc"), ("make", "make")):
-        if shutil.which(tool) is None:
-            raise InputError(f"{tool} is not installed (apt install {package}; ./install.sh does)")
-    if not Path("/usr/include/simavr/sim_avr.h").exists():
-        raise InputError("simavr headers are missing (apt install simavr libsimavr-dev "
-                         "libsimavrparts1 libelf-dev; ./install.sh does)")
-    for target in (["-C", str(fw)], ["-C", str(fw / "harness")]):
-        proc = subprocess.run(["make", *target], capture_output=True, text=True)
-        if proc.returncode != 0:
-            last = (proc.stderr.strip() or proc.stdout.strip()).splitlines()[-1:] or ["?"]
-            raise InputError(f"building the firmware failed (make {' '.join(target)}): {last[0]}")
-        if not quiet:
-            print(proc.stdout, end="")
-    return fw / "build" / "triscan.elf", fw / "build" / "triscan-simavr"
+    built = firmware.build("cnc_shield")
+    harness = firmware.build_harness()
+    if not quiet:
+        print(built.log, end="")
+    return built.elf, harness
 
 
 class SimavrBoard:
