@@ -30,8 +30,9 @@ import time
 import numpy as np
 
 from scanner.devices.controller import Controller
-from scanner.models.cloud import PointCloud
-from scanner.models.mesh import Mesh, ball_pivot_mesh, clean, merge_lasers, poisson_mesh, voxel_down
+from scanner.models.cloud import PointCloud, clean, voxel_down
+from scanner.models.lasers import merge_lasers
+from scanner.models.mesh import Mesh, ball_pivot_mesh, poisson_mesh
 from scanner.models.register import register, rotation_angle_deg, transform_cloud
 from scanner.pipeline.laser_scan import ScanSettings, run_scan
 from sim.backend import create_rig

@@ -9,14 +9,9 @@ import numpy as np
 import pytest
 
 from scanner.errors import InputError
-from scanner.models.cloud import (
-    PREVIEW_BACKGROUND_RGB,
-    PointCloud,
-    estimate_normals,
-    read_ply,
-    render_preview,
-    write_ply,
-)
+from scanner.io.ply import read_ply, write_ply
+from scanner.models.cloud import PointCloud, estimate_normals
+from scanner.report.preview import PREVIEW_BACKGROUND_RGB, render_preview
 
 CENTRE = np.array([0.0, 0.0, 30.0])  # sphere centre above the table, mm
 RADIUS = 25.0  # mm

@@ -17,21 +17,13 @@ from scipy.spatial import cKDTree
 from scanner.cli.models import add_parser
 from scanner.devices.controller import Controller
 from scanner.errors import InputError
-from scanner.models.cloud import PREVIEW_BACKGROUND_RGB, PointCloud, write_ply
-from scanner.models.mesh import (
-    Mesh,
-    ball_pivot_mesh,
-    clean,
-    merge_lasers,
-    orient_normals,
-    poisson_mesh,
-    read_mesh,
-    render_mesh_preview,
-    simplify,
-    voxel_down,
-    write_mesh,
-)
+from scanner.io.mesh_files import read_mesh, write_mesh
+from scanner.io.ply import write_ply
+from scanner.models.cloud import PointCloud, clean, orient_normals, voxel_down
+from scanner.models.lasers import merge_lasers
+from scanner.models.mesh import Mesh, ball_pivot_mesh, poisson_mesh, simplify
 from scanner.pipeline.laser_scan import ScanSettings, run_scan
+from scanner.report.preview import PREVIEW_BACKGROUND_RGB, render_mesh_preview
 from sim.backend import create_rig
 from sim.objects import SimObject
 from sim.truth import surface_distances
@@ -286,7 +278,7 @@ def test_small_holes_are_closed_even_among_flipped_triangles() -> None:
     filler gives up on) is closed with a fan whose chords are not edges already."""
     import open3d as o3d
 
-    from scanner.models.mesh import _fan_fill
+    from scanner.models.mesh.repair import fan_fill as _fan_fill
 
     sphere = o3d.geometry.TriangleMesh.create_sphere(radius=20.0, resolution=20)
     v, t = np.asarray(sphere.vertices), np.asarray(sphere.triangles)

@@ -18,8 +18,8 @@ import pytest
 from scanner.cli.models import add_parser
 from scanner.devices.controller import Controller
 from scanner.errors import InputError
-from scanner.models.cloud import PointCloud, read_ply, write_ply
-from scanner.models.mesh import clean
+from scanner.io.ply import read_ply, write_ply
+from scanner.models.cloud import PointCloud, clean
 from scanner.models.register import merge_poses, register, rotation_angle_deg, transform_cloud
 from scanner.pipeline.laser_scan import ScanSettings, run_scan
 from sim.backend import create_rig

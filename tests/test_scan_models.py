@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scanner.models.cloud import read_ply
-from scanner.models.mesh import read_mesh
+from scanner.io.mesh_files import read_mesh
+from scanner.io.ply import read_ply
 from sim.objects import SimObject, load_object, parse_pose, turn_object
 from sim.truth import outer_surface_samples, surface_distances
 from tests.cliutil import assert_one_line_error, triscan

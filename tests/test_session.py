@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from cliutil import assert_one_line_error, triscan
 
+from scanner.io.mesh_files import read_mesh
+from scanner.io.ply import read_ply
 from scanner.io.session import SessionWriter, read_session
-from scanner.models.cloud import read_ply
-from scanner.models.mesh import read_mesh
 
 SMALL = ["--sim", "--resolution", "320x240", "--no-progress", "--seed", "3"]
 STEPS = 36

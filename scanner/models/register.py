@@ -23,8 +23,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from scanner.errors import InputError
-from scanner.models.cloud import PointCloud, _open3d, _quiet
-from scanner.models.mesh import orient_normals, voxel_down
+from scanner.models.cloud import PointCloud, orient_normals, voxel_down
+from scanner.models.o3d import open3d, quiet
 
 if TYPE_CHECKING:
     import open3d as o3d
@@ -113,7 +113,7 @@ def transform_cloud(cloud: PointCloud, transform: np.ndarray) -> PointCloud:
 
 
 def _o3d_cloud(cloud: PointCloud) -> o3d.geometry.PointCloud:
-    o3d = _open3d()
+    o3d = open3d()
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
     pc.normals = o3d.utility.Vector3dVector(cloud.normals)
     return pc
@@ -154,7 +154,7 @@ def register(
     """Find the rigid transform carrying ``source`` onto ``target``.
 
     1. Both clouds are thinned to one point per ``voxel_mm`` cube, given
-       outward normals (:func:`scanner.models.mesh.orient_normals`) and FPFH
+       outward normals (:func:`scanner.models.cloud.orient_normals`) and FPFH
        features (radius 5 voxels).
     2. Global registration: RANSAC over mutual feature matches (3 points a
        sample, edge-length and distance checks, 1.5 voxel inlier distance),
@@ -219,7 +219,7 @@ def register(
     if not voxel_mm > 0 or tries < 1:
         raise ValueError(f"need voxel_mm > 0 and tries >= 1, got {voxel_mm}, {tries}")
     voxel = float(voxel_mm)
-    o3d = _open3d()
+    o3d = open3d()
     reg = o3d.pipelines.registration
 
     src, tgt = _prepare(source, voxel, 2.0 * voxel), _prepare(target, voxel, 2.0 * voxel)
@@ -229,14 +229,14 @@ def register(
                         f"(need {min_points}; use a smaller voxel)", voxel_mm=voxel)
     ps, pt = _o3d_cloud(src), _o3d_cloud(tgt)
     feature = o3d.geometry.KDTreeSearchParamHybrid(radius=5.0 * voxel, max_nn=100)
-    with _quiet():
+    with quiet():
         fs = reg.compute_fpfh_feature(ps, feature)
         ft = reg.compute_fpfh_feature(pt, feature)
     # Several independent RANSAC runs: one can settle on a plausible wrong pose (flat faces of
     # a block matched without the turn); the best after refinement wins.
     candidates = []
     for run_seed in np.random.SeedSequence(seed).generate_state(tries):
-        with _quiet():
+        with quiet():
             o3d.utility.random.seed(int(run_seed) & 0x7FFFFFFF)
             coarse = reg.registration_ransac_based_on_feature_matching(
                 ps, pt, fs, ft, True, 1.5 * voxel,
@@ -259,7 +259,7 @@ def register(
     best = None
     for coarse in candidates:
         transform = np.asarray(coarse.transformation, dtype=np.float64).copy()
-        with _quiet():
+        with quiet():
             for dist in (1.5 * voxel, 0.5 * voxel):
                 result = reg.registration_icp(
                     ps, pt, dist, transform,
