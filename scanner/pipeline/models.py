@@ -119,15 +119,16 @@ def check_out(out: Path, suffixes: tuple[str, ...], what: str, option: str = "--
         raise InputError(f"{option} {out}: it is a directory")
 
 
-def mesh_cloud(cloud: PointCloud, options: MeshOptions, *, source: str,
-               say: Callable[[str], None]) -> tuple[Mesh, PointCloud]:
+def mesh_cloud(cloud: PointCloud, options: MeshOptions | None = None, *, source: str = "cloud",
+               say: Callable[[str], None] = lambda line: None) -> tuple[Mesh, PointCloud]:
     """Merge the lasers (saying how well they agree), clean, and mesh a cloud.
 
     Parameters
     ----------
     cloud : PointCloud
         Turntable frame, mm; ``cloud.laser`` tells the lasers apart.
-    options : MeshOptions
+    options : MeshOptions or None
+        How to mesh (default :class:`MeshOptions`).
     source : str
         What the cloud is, for messages (a file name).
     say : callable
@@ -149,6 +150,7 @@ def mesh_cloud(cloud: PointCloud, options: MeshOptions, *, source: str,
     from scanner.models.lasers import merge_lasers
     from scanner.models.mesh import ball_pivot_mesh, poisson_mesh
 
+    options = options or MeshOptions()
     n_in = len(cloud)
     if n_in < 4:
         raise InputError(f"{source} has {n_in} points: too few to mesh")
@@ -199,7 +201,7 @@ def read_clouds(paths: Sequence[Path]) -> list[PointCloud]:
 
 def register_and_join(clouds: Sequence[PointCloud], names: Sequence[str], *,
                       voxel_mm: float | None = None, seed: int = 0,
-                      say: Callable[[str], None]) -> PointCloud:
+                      say: Callable[[str], None] = lambda line: None) -> PointCloud:
     """Register every cleaned cloud onto the first and join them in the first one's frame.
 
     Raises
