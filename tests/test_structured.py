@@ -16,19 +16,17 @@ import numpy as np
 import pytest
 
 from scanner.errors import InputError
+from scanner.io.capture import decode_folder, read_capture, write_maps
 from scanner.processing.structured import (
     REASONS,
     DecodeResult,
     GrayCodeSpec,
     PhaseGraySpec,
     PhaseShiftSpec,
-    decode_folder,
     decode_gray,
     decode_phase,
     parse_projector_size,
-    read_capture,
     wrapped_phase,
-    write_maps,
 )
 
 REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "realdata" / "procam-graycode"

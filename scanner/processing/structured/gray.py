@@ -1,0 +1,449 @@
+"""Gray-code patterns and their decoding into projector column and row maps.
+
+Robust bit classification (:func:`decode_gray` with ``robust=True``)
+--------------------------------------------------------------------
+Light reaching a camera pixel is split, after Nayar et al. and as used by
+Moreno & Taubin, into *direct* light (from the pixel's own projector ray) and
+*global* light (inter-reflections, subsurface scattering, defocus).  Under
+patterns whose stripes are narrow compared to how global light spreads, half
+of the scene is lit whatever the stripe phase, so over those patterns a pixel's
+brightest and darkest values are ``L_max = L_d + (1 + b) L_g / 2`` and
+``L_min = b L_d + (1 + b) L_g / 2``, with ``b`` the projector's black-to-white
+ratio.  Hence ``L_d = (L_max - L_min) / (1 - b)`` and
+``L_g = 2 (L_min - b L_max) / (1 - b**2)``.  Ambient light (and the camera's
+dark level), which the model has no term for, is removed first: with the white
+and black captures ``W = A + L_d + L_g`` and ``B = A + b (L_d + L_g)``, so the
+ambient level is ``A = (B - b W) / (1 - b)``.
+
+Each bit's pattern ``p`` and inverse ``q`` are one lit and one unlit value of
+the pixel.  Their difference is ``(1 - b) L_d`` plus the difference of the
+global light the two patterns send, which is at most ``(1 - b) L_g``.  So:
+
+* where ``L_d > L_g`` the sign of ``p - q`` decides the bit;
+* elsewhere the bit is decided only if the brighter value exceeds anything an
+  unlit pixel can show (``A + b L_d + L_g``) or the darker one is below
+  anything a lit pixel can show (``A + L_d + b L_g``), each by the contrast
+  threshold; otherwise the bit is undecidable and the pixel is invalid
+  (reason ``"indirect"``).
+
+Whatever the mode, a bit with ``|p - q| < contrast_threshold`` is ambiguous.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from scanner.processing.structured.common import (
+    DecodeResult,
+    attribute_reasons,
+    check_black_ratio,
+    check_projector_size,
+    check_thresholds,
+    grey_planes,
+)
+
+__all__ = [
+    "AxisCode",
+    "GrayCodeSpec",
+    "LightModel",
+    "decode_axis",
+    "decode_gray",
+    "light_model",
+]
+
+
+def _bits_for(size: int) -> int:
+    """Bits to give ``size`` codes distinct values: ceil(log2(size)), exactly, in integers."""
+    return (size - 1).bit_length()
+
+
+def _gray(values: np.ndarray) -> np.ndarray:
+    return values ^ (values >> 1)
+
+
+@dataclass(frozen=True)
+class GrayCodeSpec:
+    """A Gray-code sequence for a projector of ``width`` x ``height`` pixels.
+
+    Parameters
+    ----------
+    width, height : int
+        Projector size, pixels.
+    centred : bool
+        If True, code value ``offset + c`` is projected on column ``c`` (rows
+        alike), with ``offset = (2**bits - size) // 2``: for a size that is not
+        a power of two the code range sits in the middle of the ``2**bits``
+        codes, so stripe boundaries are symmetric about the projector centre
+        and the coarse bits' stripes are nearly equal.  A capture must be
+        decoded with the ``centred`` it was projected with.  If False, the
+        patterns are exactly OpenCV's ``GrayCodePattern``.
+    """
+
+    width: int
+    height: int
+    centred: bool = False
+
+    def __post_init__(self) -> None:
+        check_projector_size(self.width, self.height, "projector")
+
+    @property
+    def col_bits(self) -> int:
+        """Number of column bits, ``ceil(log2(width))``."""
+        return _bits_for(self.width)
+
+    @property
+    def row_bits(self) -> int:
+        """Number of row bits, ``ceil(log2(height))``."""
+        return _bits_for(self.height)
+
+    @property
+    def col_offset(self) -> int:
+        """Code value of column 0 (0 unless ``centred``)."""
+        return (2**self.col_bits - self.width) // 2 if self.centred else 0
+
+    @property
+    def row_offset(self) -> int:
+        """Code value of row 0 (0 unless ``centred``)."""
+        return (2**self.row_bits - self.height) // 2 if self.centred else 0
+
+    @property
+    def n_images(self) -> int:
+        """Images in a capture: each bit's pattern and inverse, white, black."""
+        return 2 * (self.col_bits + self.row_bits) + 2
+
+    @property
+    def white_index(self) -> int:
+        """Index of the all-white image in the capture order."""
+        return self.n_images - 2
+
+    @property
+    def black_index(self) -> int:
+        """Index of the all-black image in the capture order."""
+        return self.n_images - 1
+
+    def describe_capture(self) -> str:
+        """What a capture of this spec holds, e.g. for an error message."""
+        n = self.col_bits + self.row_bits
+        kind = "centred Gray-code" if self.centred else "Gray-code"
+        return (f"a {self.width}x{self.height} {kind} capture has {self.n_images} "
+                f"({n} patterns, their inverses, white, black)")
+
+    def stripes(self) -> tuple[np.ndarray, np.ndarray]:
+        """The bit planes as 1-D arrays, most significant bit first.
+
+        Returns
+        -------
+        cols : (col_bits, width) bool array
+            ``cols[k, x]``: projector column ``x`` is lit in column pattern ``k``.
+        rows : (row_bits, height) bool array
+            The same for the rows.
+        """
+        gx = _gray(np.arange(self.width, dtype=np.int64) + self.col_offset)
+        gy = _gray(np.arange(self.height, dtype=np.int64) + self.row_offset)
+        kx = np.arange(self.col_bits - 1, -1, -1)[:, None]
+        ky = np.arange(self.row_bits - 1, -1, -1)[:, None]
+        return ((gx[None, :] >> kx) & 1).astype(bool), ((gy[None, :] >> ky) & 1).astype(bool)
+
+    def patterns(self) -> list[np.ndarray]:
+        """The images to project, in capture order.
+
+        Returns
+        -------
+        list of (height, width) uint8 arrays
+            ``n_images`` images with values 0 and 255.
+        """
+        cols, rows = self.stripes()
+        shape = (self.height, self.width)
+        out: list[np.ndarray] = []
+        for line in cols:
+            lit = np.broadcast_to(line[None, :], shape)
+            out.append(np.where(lit, 255, 0).astype(np.uint8))
+            out.append(np.where(lit, 0, 255).astype(np.uint8))
+        for line in rows:
+            lit = np.broadcast_to(line[:, None], shape)
+            out.append(np.where(lit, 255, 0).astype(np.uint8))
+            out.append(np.where(lit, 0, 255).astype(np.uint8))
+        out.append(np.full(shape, 255, np.uint8))
+        out.append(np.zeros(shape, np.uint8))
+        return out
+
+
+@dataclass
+class LightModel:
+    """Per-pixel light model of a Gray-code capture, native units (see the module notes).
+
+    Made by :func:`light_model`; used by :func:`decode_axis` and by the
+    families that carry a Gray code (:mod:`scanner.processing.structured.phase`).
+    """
+
+    white_minus_black: np.ndarray  # (H, W) float32
+    ambient: np.ndarray            # (H, W) float32, A
+    direct: np.ndarray             # (H, W) float32, L_d
+    global_light: np.ndarray       # (H, W) float32, L_g
+    shadow: np.ndarray             # (H, W) bool
+    low: np.ndarray                # (H, W) bool: too little direct light
+    # Pixels where global light may beat direct light (L_d <= L_g) and that are not
+    # invalid already: only these need the value tests, bit by bit.
+    doubtful: np.ndarray           # (M,) flat indices
+    sure_hi: np.ndarray            # (M,) float32: a value above this is certainly lit
+    sure_lo: np.ndarray            # (M,) float32: a value below this is certainly unlit
+
+
+def _separation_pairs(spec: GrayCodeSpec, levels: tuple[int, int]) -> list[int]:
+    """Capture indices of the pattern images used for the direct/global estimate."""
+    lo, hi = levels
+    idx: list[int] = []
+    for start, bits in ((0, spec.col_bits), (2 * spec.col_bits, spec.row_bits)):
+        for level in range(lo, hi):  # level 0 is the finest bit
+            if level < bits:
+                k = bits - 1 - level
+                idx += [start + 2 * k, start + 2 * k + 1]
+    if not idx:  # a tiny projector: use whatever it has
+        idx = list(range(2 * (spec.col_bits + spec.row_bits)))
+    return idx
+
+
+def light_model(planes: list[np.ndarray], spec: GrayCodeSpec, black_ratio: float,
+                levels: tuple[int, int], threshold: float, shadow_threshold: float,
+                robust: bool) -> LightModel:
+    """Direct and global light, shadows and the pixels that need the value tests.
+
+    Parameters
+    ----------
+    planes : list of (H, W) arrays
+        The Gray-code part of a capture, in ``spec`` order (from
+        :func:`~scanner.processing.structured.common.grey_planes`).
+    spec : GrayCodeSpec
+    black_ratio : float
+        The projector's black-to-white ratio ``b``, 0 <= b < 1.
+    levels : (int, int)
+        Bit levels ``[start, stop)`` whose patterns estimate direct and
+        global light, counted from the finest (0).
+    threshold, shadow_threshold : float
+        Contrast and shadow thresholds in native units (8-bit levels times
+        the ``scale`` of ``grey_planes``).
+    robust : bool
+        False: no ``low`` pixels and no value tests (sign-only decoding).
+
+    Returns
+    -------
+    LightModel
+        (H, W) float32 maps, native units.
+    """
+    # In-place arithmetic throughout: fresh full-image temporaries cost more than the sums.
+    white = planes[spec.white_index].astype(np.float32)
+    black = planes[spec.black_index].astype(np.float32)
+    idx = _separation_pairs(spec, levels)
+    lmax = planes[idx[0]].copy()
+    lmin = planes[idx[0]].copy()
+    for i in idx[1:]:
+        np.maximum(lmax, planes[i], out=lmax)
+        np.minimum(lmin, planes[i], out=lmin)
+    b = float(black_ratio)
+    if b:
+        ambient = white * np.float32(-b)
+        ambient += black
+        ambient *= np.float32(1.0 / (1.0 - b))
+    else:
+        ambient = black
+    hi = lmax.astype(np.float32)
+    hi -= ambient
+    np.maximum(hi, 0.0, out=hi)
+    glob = lmin.astype(np.float32)
+    glob -= ambient
+    np.maximum(glob, 0.0, out=glob)
+    direct = np.subtract(hi, glob)
+    if b:
+        direct *= np.float32(1.0 / (1.0 - b))
+        hi *= np.float32(b)
+        glob -= hi
+        np.maximum(glob, 0.0, out=glob)
+    glob *= np.float32(2.0 / (1.0 - b * b))
+    wb = np.subtract(white, black, out=white)
+    shadow = wb < shadow_threshold
+    if robust:
+        low = direct < threshold / (1.0 - b)
+        doubtful = np.flatnonzero(~(shadow | low) & (direct <= glob))
+    else:
+        low = np.zeros_like(shadow)
+        doubtful = np.zeros(0, np.intp)
+    d, g, a = direct.ravel()[doubtful], glob.ravel()[doubtful], ambient.ravel()[doubtful]
+    return LightModel(
+        white_minus_black=wb, ambient=ambient, direct=direct, global_light=glob,
+        shadow=shadow, low=low, doubtful=doubtful,
+        sure_hi=a + b * d + g + threshold,
+        sure_lo=a + d + b * g - threshold,
+    )
+
+
+@dataclass
+class AxisCode:
+    """The decoded bits of one axis (columns or rows), from :func:`decode_axis`."""
+
+    code: np.ndarray        # (H, W) uint16 or int64, binary value of the bits used
+    ambiguous: np.ndarray   # (H, W) bool
+    indirect: np.ndarray    # (H, W) bool
+    margin: np.ndarray      # (H, W) smallest |p - q|, native dtype and units
+
+
+def decode_axis(planes: list[np.ndarray], start: int, n_bits: int, threshold: float,
+                light: LightModel | None) -> AxisCode:
+    """Decode the ``n_bits`` most significant Gray-code bits of one axis.
+
+    Parameters
+    ----------
+    planes : list of (H, W) arrays
+        Grey planes of one dtype; bit ``k``'s pattern is ``planes[start + 2k]``
+        and its inverse ``planes[start + 2k + 1]``, most significant first.
+    start : int
+        Index of the axis's first pattern.
+    n_bits : int
+        Bits to decode (fewer than the axis has: the coarse code only).
+    threshold : float
+        Native units: a bit whose pattern and inverse differ by less is ambiguous.
+    light : LightModel or None
+        With doubtful pixels, each bit there is also tested against the
+        light model (``indirect`` where no test decides); None: sign only.
+
+    Returns
+    -------
+    AxisCode
+        ``code`` is the binary value of the ``n_bits`` bits (uint16 up to 16
+        bits, else int64).
+    """
+    shape = planes[0].shape
+    code = np.zeros(shape, np.uint16 if n_bits <= 16 else np.int64)
+    binary = np.zeros(shape, bool)
+    gt = np.empty(shape, bool)
+    dtype = planes[0].dtype
+    top = np.iinfo(dtype).max if dtype.kind == "u" else np.inf
+    margin = np.full(shape, top, dtype)
+    diff = np.empty(shape, dtype)
+    tests = light is not None and light.doubtful.size > 0
+    undecided = np.zeros(light.doubtful.size if tests else 0, bool)
+    for k in range(n_bits):
+        p, q = planes[start + 2 * k], planes[start + 2 * k + 1]
+        np.greater(p, q, out=gt)
+        # Gray to binary: each binary bit is the XOR of the Gray bits down to it.
+        np.bitwise_xor(binary, gt, out=binary)
+        np.add(code, code, out=code)
+        np.add(code, binary.view(np.uint8), out=code, casting="unsafe")
+        cv2.absdiff(p, q, dst=diff)
+        np.minimum(margin, diff, out=margin)
+        if tests:
+            ps, qs = p.ravel()[light.doubtful], q.ravel()[light.doubtful]
+            sure = np.maximum(ps, qs) >= light.sure_hi
+            sure |= np.minimum(ps, qs) <= light.sure_lo
+            undecided |= ~sure
+    indirect = np.zeros(shape, bool)
+    if tests:
+        indirect.ravel()[light.doubtful[undecided]] = True
+    return AxisCode(code, margin < threshold, indirect, margin)
+
+
+def decode_gray(
+    images: Sequence[np.ndarray],
+    spec: GrayCodeSpec,
+    *,
+    shadow_threshold: float = 4.0,
+    contrast_threshold: float = 2.0,
+    robust: bool = True,
+    black_ratio: float = 0.0,
+    separation_levels: tuple[int, int] = (1, 5),
+) -> DecodeResult:
+    """Decode a Gray-code capture into projector column and row maps.
+
+    Parameters
+    ----------
+    images : sequence of ``spec.n_images`` (H, W) or (H, W, 3) arrays
+        The capture, in the order of ``spec.patterns()``; uint8 or uint16.
+    spec : GrayCodeSpec
+        What was projected.
+    shadow_threshold : float
+        8-bit levels; white - black below this is a shadow.  OpenCV's "black
+        threshold" ``T`` (it keeps white - black > T) is ``T + 1`` here.
+    contrast_threshold : float
+        8-bit levels; a bit whose pattern and inverse differ by less is
+        ambiguous (OpenCV's "white threshold", default 5 there).  With
+        ``robust``, also the least direct light ``(1 - b) L_d`` a pixel needs,
+        and the margin of the value tests of the robust classification.  The
+        defaults (4 and 2) suit an 8-bit camera with about 1 level of noise:
+        on the real board captures in ``shared/realdata`` a threshold of 2
+        leaves 0.01 % of board pixels more than 1.5 px off a smooth fit, 1
+        leaves up to 1.8 %; raise it for a noisier camera.
+    robust : bool
+        Classify bits with the direct/global light model (module notes);
+        False decides each bit by the sign of pattern - inverse alone, as
+        OpenCV does.
+    black_ratio : float
+        ``b``: the projector's black level over its white level, 0 to < 1.
+    separation_levels : (int, int)
+        Gray-code bit levels ``[start, stop)`` used to estimate direct and
+        global light, counted from the finest (0).  The default skips the
+        finest level, which a camera often cannot resolve, and uses stripes 4
+        to 32 projector pixels wide, on both axes.
+
+    Returns
+    -------
+    DecodeResult
+        Integer-valued ``proj_x``, ``proj_y``.
+
+    Raises
+    ------
+    InputError
+        Wrong number of images, images of different sizes or dtypes, a bad
+        parameter.
+    """
+    planes, scale = grey_planes(images, spec.n_images, spec.describe_capture())
+    check_thresholds(shadow_threshold=shadow_threshold, contrast_threshold=contrast_threshold)
+    check_black_ratio(black_ratio)
+    t = float(contrast_threshold) * scale
+    light = light_model(planes, spec, black_ratio, separation_levels, t,
+                         float(shadow_threshold) * scale, robust)
+    ax = decode_axis(planes, 0, spec.col_bits, t, light)
+    ay = decode_axis(planes, 2 * spec.col_bits, spec.row_bits, t, light)
+    bad_x = _outside(ax.code, spec.col_offset, spec.width)
+    bad_y = _outside(ay.code, spec.row_offset, spec.height)
+    flags = {
+        "shadow": light.shadow,
+        "low_contrast": light.low,
+        "ambiguous": ax.ambiguous | ay.ambiguous,
+        "indirect": ax.indirect | ay.indirect,
+        "out_of_range": bad_x | bad_y,
+    }
+    mask, reasons = attribute_reasons(flags, light.shadow.shape)
+    common = light.shadow | light.low
+    proj = []
+    for a, bad, offset in ((ax, bad_x, spec.col_offset), (ay, bad_y, spec.row_offset)):
+        v = a.code.astype(np.float32)
+        if offset:
+            v -= offset
+        v[common | a.ambiguous | a.indirect | bad] = np.nan
+        proj.append(v)
+
+    conf = np.minimum(ax.margin, ay.margin).astype(np.float32)
+    full = np.maximum(light.direct, max(t, 1e-6) / (1.0 - black_ratio))
+    full *= np.float32(1.0 - black_ratio)
+    conf /= full
+    np.minimum(conf, 1.0, out=conf)
+    conf[~mask] = 0.0
+    if scale != 1.0:
+        light.direct /= np.float32(scale)
+        light.global_light /= np.float32(scale)
+    return DecodeResult(
+        proj_x=proj[0], proj_y=proj[1], mask=mask, confidence=conf, invalid_reasons=reasons,
+        projector_size=(spec.width, spec.height),
+        direct=light.direct, global_light=light.global_light,
+    )
+
+
+def _outside(code: np.ndarray, offset: int, size: int) -> np.ndarray:
+    """Codes whose index ``code - offset`` is outside ``[0, size)``."""
+    out = code >= offset + size
+    if offset:
+        out |= code < offset
+    return out
