@@ -21,6 +21,11 @@ calibration using `BoardSpec.detect` agree on every corner id):
   ``CharucoBoard.generateImage``): the origin is the outer corner of the
   top-left square, which is black; corner id ``k`` is at
   ``((k % (cols - 1) + 1) s, (k // (cols - 1) + 1) s, 0)``.
+
+Where things are: the spec, its text form and geometry, and the entry points
+`BoardSpec.detect` and `BoardSpec.pattern_image` are here; how corners are
+measured in an image is `calibration.board_corners`, how the printed face is
+drawn `calibration.board_drawing`.
 """
 
 from __future__ import annotations
@@ -33,6 +38,14 @@ import re
 import cv2
 import numpy as np
 
+from calibration.board_corners import (
+    chessboard_colour_score,
+    homography_rms,
+    refine_corners,
+    signed_area,
+    subpix_adaptive,
+)
+from calibration.board_drawing import charuco_texels, chessboard_texels
 from scanner.errors import InputError
 
 CHESSBOARD = "chessboard"
@@ -46,7 +59,6 @@ MIN_CHARUCO_CORNERS = 6
 DARK_LEVEL = 60
 
 # Bits of black border around each ArUco marker's code (OpenCV's default).
-_MARKER_BORDER_BITS = 1
 
 _NUM = r"([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)"
 _CHESS_RE = re.compile(rf"chessboard:(\d+)x(\d+):{_NUM}(?:mm)?", re.IGNORECASE)
@@ -306,55 +318,11 @@ class BoardSpec:
         x = xo + (np.arange(width) + 0.5) / px_per_mm
         y = yo + (np.arange(height) + 0.5) / px_per_mm
         if self.kind == CHESSBOARD:
-            image = self._chessboard_texels(x, y)
+            image = chessboard_texels(x, y, self.cols, self.rows, self.square_mm)
         else:
-            image = self._charuco_texels(x, y)
+            image = charuco_texels(x, y, _charuco(self)[0], self.cols, self.rows,
+                                   self.square_mm, self.marker_mm)
         return image, (float(xo), float(yo))
-
-    def _chessboard_texels(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        s = self.square_mm
-        j = np.floor(x / s).astype(np.int64) + 1  # square column index, 0 .. cols
-        i = np.floor(y / s).astype(np.int64) + 1
-        inside = ((i >= 0) & (i <= self.rows))[:, None] & ((j >= 0) & (j <= self.cols))[None, :]
-        black = inside & ((i[:, None] + j[None, :]) % 2 == 0)
-        return np.where(black, 0, 255).astype(np.uint8)
-
-    def _charuco_texels(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        board, _ = _charuco(self)
-        s = self.square_mm
-        corners = np.asarray(board.getObjPoints(), np.float64)  # (M, 4, 3), y down
-        ids = np.asarray(board.getIds()).ravel()
-        dictionary = board.getDictionary()
-        cells = dictionary.markerSize + 2 * _MARKER_BORDER_BITS
-        bits = np.stack(
-            [
-                dictionary.generateImageMarker(int(k), cells, borderBits=_MARKER_BORDER_BITS)
-                for k in ids
-            ]
-        )  # (M, cells, cells): one texel per bit, row 0 at the marker's top
-        # Which marker sits in each square: derived from OpenCV's layout rather than
-        # assumed, so the legacy/new pattern conventions cannot get out of step.
-        owner = np.full((self.rows, self.cols), -1, np.int64)
-        centres = corners.mean(axis=1)
-        owner[(centres[:, 1] // s).astype(int), (centres[:, 0] // s).astype(int)] = np.arange(
-            len(ids)
-        )
-        j = np.floor(x / s).astype(np.int64)
-        i = np.floor(y / s).astype(np.int64)
-        jj = np.clip(j, 0, self.cols - 1)
-        ii = np.clip(i, 0, self.rows - 1)
-        inside = ((i >= 0) & (i < self.rows))[:, None] & ((j >= 0) & (j < self.cols))[None, :]
-        m = owner[ii[:, None], jj[None, :]]  # (H, W) marker index, -1 on black squares
-        image = np.where(inside & (m >= 0), 255, 0).astype(np.uint8)
-        image[~inside] = 255
-        # Marker bit cells: position of each texel centre inside its square's marker.
-        mk = np.maximum(m, 0)
-        cell = self.marker_mm / cells
-        u = np.floor((x[None, :] - corners[mk, 0, 0]) / cell).astype(np.int64)
-        v = np.floor((y[:, None] - corners[mk, 0, 1]) / cell).astype(np.int64)
-        on_marker = inside & (m >= 0) & (u >= 0) & (u < cells) & (v >= 0) & (v < cells)
-        image[on_marker] = bits[mk[on_marker], v[on_marker], u[on_marker]]
-        return image
 
     # ------------------------------------------------------------------ detection
 
@@ -407,7 +375,7 @@ class BoardSpec:
         # RMS (1.4 px max, worst for small or blurred squares); SB with ACCURACY
         # 0.04-0.24 px RMS (1.3 px max); findChessboardCorners or SB + cornerSubPix
         # with the window sized to the squares 0.017-0.029 px RMS (0.09 px max); that
-        # followed by _refine_corners, kept here, 0.011-0.025 px RMS (0.10 px max).
+        # followed by refine_corners, kept here, 0.011-0.025 px RMS (0.10 px max).
         # NORMALIZE_IMAGE is left out: it let SB "find" boards in images too dark to
         # measure, and with ACCURACY it tripled the error.
         found, corners = cv2.findChessboardCornersSB(
@@ -419,8 +387,8 @@ class BoardSpec:
             )
         pts = self._canonical_order(grey, corners.reshape(-1, 2).astype(np.float64))
         obj = self.object_points()
-        pts = _subpix_adaptive(grey, pts, self.grid_shape)
-        pts = _refine_corners(grey, obj[:, :2], pts, self.square_mm)
+        pts = subpix_adaptive(grey, pts, self.grid_shape)
+        pts = refine_corners(grey, obj[:, :2], pts, self.square_mm)
         return Detection(
             ids=np.arange(n, dtype=np.int64), image_points=pts, object_points=obj, required=n
         )
@@ -432,50 +400,17 @@ class BoardSpec:
         # Row-major with `cols` per row is what OpenCV documents; a column-major
         # grid is taken too, picking whichever a homography fits.
         candidates = [pts.reshape(rows, cols, 2), pts.reshape(cols, rows, 2).transpose(1, 0, 2)]
-        grid = min(candidates, key=lambda g: _homography_rms(obj, g.reshape(-1, 2)))
+        grid = min(candidates, key=lambda g: homography_rms(obj, g.reshape(-1, 2)))
         # A camera sees the printed face unmirrored, so x cross y must keep the
         # texture's sign in the image (positive with y down); if not, flip columns.
         quad = grid[[0, 0, -1, -1], [0, -1, -1, 0]]
-        if _signed_area(quad) < 0:
+        if signed_area(quad) < 0:
             grid = grid[:, ::-1]
         pts = grid.reshape(-1, 2)
-        if not self.symmetric and self._colour_score(grey, pts) < 0:
+        if not self.symmetric and chessboard_colour_score(grey, obj, pts, rows, cols,
+                                                          self.square_mm) < 0:
             pts = pts[::-1].copy()  # 180° in plane: OpenCV started from the last corner
         return np.ascontiguousarray(pts)
-
-    def _colour_score(self, grey: np.ndarray, pts: np.ndarray) -> float:
-        """Agreement of the image with the colours this labelling predicts.
-
-        Positive when the squares that should be black are darker than those that
-        should be white.  Every visible square votes, sampled at 3 x 3 points in
-        its middle half through the object-to-image homography.
-        """
-        H, _ = cv2.findHomography(self.object_points()[:, :2], pts, 0)
-        if H is None:
-            return 0.0
-        s = self.square_mm
-        i, j = np.mgrid[0 : self.rows + 1, 0 : self.cols + 1]
-        off = np.array([-0.25, 0.0, 0.25]) * s
-        ox, oy = np.meshgrid(off, off)
-        bx = ((j - 0.5) * s)[..., None] + ox.ravel()  # (rows+1, cols+1, 9) mm
-        by = ((i - 0.5) * s)[..., None] + oy.ravel()
-        board = np.stack([bx, by], axis=-1).reshape(-1, 1, 2)
-        img = cv2.perspectiveTransform(board, H).reshape((*bx.shape, 2)).astype(np.float32)
-        h, w = grey.shape
-        u, v = img[..., 0], img[..., 1]
-        visible = ((u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)).all(axis=-1)
-        level = cv2.remap(
-            grey,
-            np.ascontiguousarray(u.reshape(1, -1)),
-            np.ascontiguousarray(v.reshape(1, -1)),
-            cv2.INTER_LINEAR,
-        )
-        level = level.reshape(u.shape).astype(np.float64).mean(axis=-1)
-        if not visible.any():
-            return 0.0
-        sign = np.where((i + j) % 2 == 0, -1.0, 1.0)  # black expected -> -1
-        centred = level[visible] - level[visible].mean()
-        return float((centred * sign[visible]).sum())
 
     def _detect_charuco(self, grey: np.ndarray) -> Detection:
         board, detector = _charuco(self)
@@ -506,7 +441,7 @@ class BoardSpec:
         # measured 0.05-0.15 px RMS, up to 1.8 px, worst when tilted.  Refining in a
         # window that follows the board and leaves out the markers measured
         # 0.013-0.022 px RMS (0.08 px max) on the same views.
-        pts = _refine_corners(
+        pts = refine_corners(
             grey,
             obj[:, :2],
             pts,
@@ -634,234 +569,3 @@ def _exposure_hint(grey: np.ndarray) -> str:
         return f"image median level {median} of 255: overexposed?"
     return "is the board fully in view and the spec right?"
 
-
-def _homography_rms(obj: np.ndarray, img: np.ndarray) -> float:
-    """RMS residual, pixels, of the least-squares homography from obj (N, 2) to img (N, 2)."""
-    H, _ = cv2.findHomography(obj, img, 0)
-    if H is None:
-        return math.inf
-    proj = cv2.perspectiveTransform(obj.reshape(-1, 1, 2), H).reshape(-1, 2)
-    return float(np.sqrt(np.mean(np.sum((proj - img) ** 2, axis=1))))
-
-
-def _signed_area(quad: np.ndarray) -> float:
-    """Shoelace area of a (4, 2) polygon; positive when clockwise on screen (y down)."""
-    x, y = quad[:, 0], quad[:, 1]
-    return float(0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
-
-
-def _neighbour_spacing(pts: np.ndarray, grid_shape: tuple[int, int]) -> np.ndarray:
-    """(N,) distance in pixels from each grid corner to its nearest grid neighbour."""
-    g = pts.reshape(*grid_shape, 2)
-    d = np.full(grid_shape, np.inf)
-    dx = np.linalg.norm(np.diff(g, axis=1), axis=2)
-    dy = np.linalg.norm(np.diff(g, axis=0), axis=2)
-    d[:, :-1] = np.minimum(d[:, :-1], dx)
-    d[:, 1:] = np.minimum(d[:, 1:], dx)
-    d[:-1] = np.minimum(d[:-1], dy)
-    d[1:] = np.minimum(d[1:], dy)
-    return d.ravel()
-
-
-def _subpix_adaptive(grey: np.ndarray, pts: np.ndarray, grid_shape: tuple[int, int]) -> np.ndarray:
-    """cornerSubPix with a half-window of half the local corner spacing.
-
-    A fixed window either wastes precision on big squares or, on small ones, reaches
-    the next corner's edges and drags the corner by pixels.  Half the spacing keeps
-    even the window's diagonal (0.71 spacing) clear of them.
-    """
-    spacing = _neighbour_spacing(pts, grid_shape)
-    half = np.clip((0.5 * spacing).astype(int), 2, 25)
-    start = pts.astype(np.float32).reshape(-1, 1, 2)
-    out = start.copy()
-    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
-    for w in np.unique(half):
-        sel = half == w
-        out[sel] = cv2.cornerSubPix(grey, start[sel].copy(), (int(w), int(w)), (-1, -1), criteria)
-    out = out.reshape(-1, 2).astype(np.float64)
-    # A corner that ran off (a window on a foreign edge) keeps its first estimate.
-    moved = np.linalg.norm(out - pts, axis=1) > 0.25 * spacing
-    out[moved] = pts[moved]
-    return out
-
-
-class _Gradients:
-    """Image gradients (grey levels per pixel) after a Gaussian pre-blur, made on demand.
-
-    Sobel gradients of sharp edges are undersampled: cornerSubPix-style solutions
-    then lean towards or away from pixel centres by up to 0.04 px depending on the
-    corner's sub-pixel phase.  A pre-blur of about 1 px removes most of that (measured
-    RMS 0.040 -> 0.023 px on a frontal chessboard view) but also spreads the ChArUco
-    markers' edges towards the corner, so the blur used is chosen per corner.
-    """
-
-    LEVELS = (0.0, 0.5, 1.0)  # pre-blur sigmas, pixels
-
-    def __init__(self, grey: np.ndarray) -> None:
-        self._grey = grey.astype(np.float32)
-        self._cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
-        self.shape = grey.shape
-
-    def at(self, sigma: float) -> tuple[np.ndarray, np.ndarray]:
-        """(gx, gy), each (H, W) float32, for the largest level not above ``sigma``."""
-        level = max(lv for lv in self.LEVELS if lv <= max(sigma, 0.0))
-        if level not in self._cache:
-            f = cv2.GaussianBlur(self._grey, (0, 0), level) if level else self._grey
-            self._cache[level] = (
-                cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3) / 8.0,
-                cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3) / 8.0,
-            )
-        return self._cache[level]
-
-
-def _local_homography(obj: np.ndarray, pts: np.ndarray, k: int, square: float) -> np.ndarray | None:
-    """Homography from board mm relative to corner k to pixels, fitted to its neighbours.
-
-    Local (corners within one square, else two) so that lens distortion barely matters.
-    """
-    for radius in (1.01 * square, 2.01 * square):
-        near = np.abs(obj - obj[k]).max(axis=1) <= radius
-        if near.sum() >= 5:  # one more than the minimum, to stay off degenerate fits
-            H, _ = cv2.findHomography(obj[near] - obj[k], pts[near], 0)
-            if H is not None and abs(H[2, 2]) > 1e-12:
-                return H / H[2, 2]
-    return None
-
-
-def _refine_corners(
-    grey: np.ndarray,
-    obj: np.ndarray,
-    pts: np.ndarray,
-    square_mm: float,
-    arm_mm: float | None = None,
-    tau_px: float | None = None,
-    rounds: int = 1,
-) -> np.ndarray:
-    """Refine X-corners with the cornerSubPix condition in a window that follows the board.
-
-    At the true corner p every edge pixel q through it has its gradient g orthogonal to
-    q - p, so p solves ``sum w g g^T (q - p) = 0``.  Unlike cornerSubPix, the window
-    here is a square of the board (not of the image) around the corner, mapped through
-    a local homography, so a tilted board uses all of its corner's edges and none of
-    its neighbours'.  For ChArUco, ``arm_mm`` keeps only the cross of strips along the
-    corner's two edges (the markers lie outside them) and ``tau_px`` down-weights
-    pixels whose gradient does not point at the corner (marker edges blurred into the
-    strips).
-
-    Parameters
-    ----------
-    grey : numpy.ndarray
-        (H, W) uint8 image.
-    obj : numpy.ndarray
-        (N, 2) board positions of the corners, mm.
-    pts : numpy.ndarray
-        (N, 2) first estimates of the corners, pixels.
-    square_mm : float
-        Square size, mm.
-    arm_mm : float, optional
-        Half-width of the strips along the edges, mm; None uses the whole window.
-    tau_px : float, optional
-        Scale, pixels, of the down-weighting of off-corner gradients; None for none.
-    rounds : int
-        Times to refine, each with homographies fitted to the last round's corners.
-
-    Returns
-    -------
-    numpy.ndarray
-        (N, 2) refined corners, pixels.  A corner that cannot be refined (too few
-        neighbours, strips too thin, a degenerate or far-off solution) keeps its estimate.
-    """
-    grads = _Gradients(grey)
-    for _ in range(rounds):
-        pts = np.array(
-            [_refine_one(grads, obj, pts, k, square_mm, arm_mm, tau_px) for k in range(len(pts))]
-        ).reshape(-1, 2)
-    return pts
-
-
-# Window limits, pixels.  The window's edges stay _WINDOW_CLEARANCE_PX clear of the
-# neighbouring corners' edges (their blur); ChArUco strips stay _STRIP_CLEARANCE_PX
-# clear of the markers; and the window reaches at most _WINDOW_MAX_PX from the corner,
-# because lens distortion bends the edges: with k1 = -0.3 a 0.8-square window on big
-# squares measured 0.05 px RMS, capped at 20 px 0.01-0.018 px (and no worse without
-# distortion).
-_WINDOW_CLEARANCE_PX = 4.0
-_STRIP_CLEARANCE_PX = 1.0
-_WINDOW_MAX_PX = 20.0
-
-
-def _refine_one(
-    grads: _Gradients,
-    obj: np.ndarray,
-    pts: np.ndarray,
-    k: int,
-    square: float,
-    arm_mm: float | None,
-    tau_px: float | None,
-) -> np.ndarray:
-    start = pts[k]
-    H = _local_homography(obj, pts, k, square)
-    if H is None:
-        return start
-    # Jacobian d(pixel)/d(mm) at the corner; its smaller singular value is the scale
-    # along the most foreshortened direction, px/mm.
-    w0 = H[:, 2]
-    J = (H[:2, :2] * w0[2] - np.outer(w0[:2], H[2, :2])) / w0[2] ** 2
-    scale = float(np.linalg.svd(J, compute_uv=False)[-1])
-    if not scale > 0:
-        return start
-    half = min(0.8 * square, square - _WINDOW_CLEARANCE_PX / scale, _WINDOW_MAX_PX / scale)
-    arm = math.inf
-    if arm_mm is not None:
-        # Keep the strips clear of the markers, but no thinner than 1 px; down-weighting
-        # (tau_px) must then reject the marker edges' blur.
-        arm = max(arm_mm - _STRIP_CLEARANCE_PX / scale, min(arm_mm, 1.0 / scale))
-    if half * scale < 2.0 or arm * scale < 0.75:
-        return start  # too small in the image to improve on the estimate
-    box = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
-    box_px = cv2.perspectiveTransform(box.reshape(-1, 1, 2), H).reshape(-1, 2)
-    h, w = grads.shape
-    if arm_mm is None:
-        gx, gy = grads.at(1.0)
-    else:
-        # Pre-blur only where the gap between square edge and marker leaves room
-        # for it: none below 2 px, 1 px from 4 px up (measured best of a few rules).
-        gx, gy = grads.at(min(1.0, (arm_mm * scale - 2.0) / 2.0))
-    u0, v0 = np.maximum(np.floor(box_px.min(axis=0)).astype(int), 1)
-    u1, v1 = np.minimum(np.ceil(box_px.max(axis=0)).astype(int), [w - 2, h - 2])
-    if u1 - u0 < 2 or v1 - v0 < 2:
-        return start
-    uu, vv = np.meshgrid(np.arange(u0, u1 + 1), np.arange(v0, v1 + 1))
-    q = np.column_stack([uu.ravel(), vv.ravel()]).astype(np.float64)
-    b = cv2.perspectiveTransform(q.reshape(-1, 1, 2), np.linalg.inv(H)).reshape(-1, 2)
-    ax, ay = np.abs(b[:, 0]), np.abs(b[:, 1])
-    keep = (ax < half) & (ay < half) & (np.minimum(ax, ay) < arm)
-    if keep.sum() < 8:
-        return start
-    # A taper to zero at the window's edge, so pixels entering or leaving it as the
-    # estimate moves do not make the solution jump.
-    weight = ((1 - (ax / half) ** 2) * (1 - (ay / half) ** 2))[keep]
-    q = q[keep]
-    g1 = gx[vv, uu].ravel()[keep].astype(np.float64)
-    g2 = gy[vv, uu].ravel()[keep].astype(np.float64)
-    norm = np.hypot(g1, g2) + 1e-9
-    p = start.copy()
-    for _ in range(3 if tau_px else 1):
-        wt = weight
-        if tau_px:
-            off = (g1 * (q[:, 0] - p[0]) + g2 * (q[:, 1] - p[1])) / norm  # px off the corner
-            wt = weight * np.exp(-((off / tau_px) ** 2))
-        a11, a12, a22 = (wt * g1 * g1).sum(), (wt * g1 * g2).sum(), (wt * g2 * g2).sum()
-        A = np.array([[a11, a12], [a12, a22]])
-        if not np.isfinite(A).all() or np.linalg.cond(A) > 1e4:
-            return start  # edges in one direction only: the corner is not pinned down
-        rhs = np.array(
-            [
-                (wt * (g1 * g1 * q[:, 0] + g1 * g2 * q[:, 1])).sum(),
-                (wt * (g1 * g2 * q[:, 0] + g2 * g2 * q[:, 1])).sum(),
-            ]
-        )
-        p = np.linalg.solve(A, rhs)
-    # Further than a strip's width (ChArUco) or a quarter square away is not a refinement.
-    limit = 0.25 * square * scale if arm_mm is None else max(1.0, arm * scale)
-    return p if np.hypot(*(p - start)) <= limit else start

@@ -18,11 +18,8 @@ import numpy as np
 import pytest
 
 from calibration.board import BoardSpec
-from calibration.projector import (
-    CornerProjection,
-    calibrate_projector,
-    corner_projector_points,
-)
+from calibration.projector import calibrate_projector
+from calibration.projector_corners import CornerProjection, corner_projector_points
 from scanner.errors import CalibrationError
 from scanner.processing.geometry import CameraModel, Plane, RigidTransform, intersect_rays_plane
 
