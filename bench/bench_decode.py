@@ -37,7 +37,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from scanner.processing.structured import GrayCodeSpec, decode_gray, read_capture  # noqa: E402
+from scanner.io.capture import read_capture  # noqa: E402
+from scanner.processing.structured import GrayCodeSpec, decode_gray  # noqa: E402
 
 DEFAULT_CAPTURE = (Path(__file__).resolve().parents[1] / ".." / "shared" / "realdata"
                    / "procam-graycode" / "capture_0")

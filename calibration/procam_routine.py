@@ -26,19 +26,16 @@ import numpy as np
 
 from calibration.board import BoardSpec, Detection
 from calibration.intrinsics import calibrate_camera
-from calibration.projector import (
-    CornerProjection,
-    ProjectorCalibrationResult,
-    calibrate_projector,
-    corner_projector_points,
-)
+from calibration.projector import ProjectorCalibrationResult, calibrate_projector
+from calibration.projector_corners import CornerProjection, corner_projector_points
 from calibration.routine import BoardPlacer
 from scanner.devices.camera import Camera
 from scanner.devices.projector import Projector
 from scanner.errors import CalibrationError, DeviceError, InputError
 from scanner.io.calibration_file import Calibration, ProjectorCalibration
+from scanner.io.capture import read_capture
 from scanner.processing.geometry import RigidTransform
-from scanner.processing.structured import GrayCodeSpec, decode_gray, read_capture
+from scanner.processing.structured import GrayCodeSpec, decode_gray
 
 log = logging.getLogger(__name__)
 
