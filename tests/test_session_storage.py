@@ -327,10 +327,6 @@ def _pages(nbytes: int) -> int:
     return -(-nbytes // PAGE) * PAGE
 
 
-# Strict: remove the mark when finish_scan (scanner/pipeline/scan_job.py) stops writing the
-# session's HTML report onto the disk that just filled up, or tolerates its DiskFull.
-@pytest.mark.xfail(strict=True, reason="finish_scan writes report.html on the full disk, "
-                   "so its DiskFull replaces the scan's stop line")
 def test_a_scan_that_fills_the_disk_stops_in_one_line_and_resume_finishes_it(
         small_disk: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
         capsys: pytest.CaptureFixture[str]) -> None:

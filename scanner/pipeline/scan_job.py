@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from scanner.devices.rig import HardwareOptions, Rig, SimulatorOptions, open_rig
-from scanner.errors import CalibrationError, InputError
+from scanner.errors import CalibrationError, InputError, StorageError
 from scanner.io.calibration_file import Calibration
 from scanner.io.session import SessionWriter, read_session
 from scanner.models.cloud import PointCloud
@@ -251,6 +251,9 @@ class ScanFiles:
     mesh : Mesh or None
     merged : PointCloud or None
         The cloud joined with the other poses.
+    problems : list of str
+        Files that could not be written because the disk that stopped the scan
+        is full (the session keeps the steps).
     """
 
     cloud: Path
@@ -259,6 +262,7 @@ class ScanFiles:
     points: PointCloud
     mesh: Mesh | None = None
     merged: PointCloud | None = None
+    problems: list[str] = field(default_factory=list)
 
 
 def finish_scan(result: ScanResult, calibration: Calibration, outputs: Outputs, *,
@@ -297,15 +301,33 @@ def finish_scan(result: ScanResult, calibration: Calibration, outputs: Outputs, 
     cloud = estimate_normals(result.cloud)
     target = outputs.cloud if result.complete else outputs.cloud.with_suffix(".partial.ply")
     preview = outputs.preview_path
-    write_ply(cloud, target)
-    render_preview(cloud, preview)
     files = ScanFiles(target, preview, None, cloud)
+    disk_failed = isinstance(result.error, StorageError)
+
+    def attempt(what: str, write: Callable[[], object]) -> None:
+        # The disk that stopped the scan may have no room for these either: then the
+        # session's steps are what is kept, and the failure is the scan's stop line.
+        try:
+            write()
+        except StorageError as exc:
+            if not disk_failed:
+                raise
+            files.problems.append(f"{what} not written: {exc}")
+            say(f"note: {what} not written: {exc}")
+
+    attempt("point cloud", lambda: write_ply(cloud, target))
+    attempt("preview", lambda: render_preview(cloud, preview))
 
     def report(mesh: Mesh | None = None, shown: PointCloud | None = None) -> None:
-        if session_dir is not None:
+        if session_dir is None:
+            return
+
+        def write() -> None:
             files.report = write_session_report(
                 session_dir, session_dir / "report.html", cloud, calibration, preview,
                 title=title or f"triscan scan {session_dir}", mesh=mesh, shown=shown)
+
+        attempt("session report", write)
 
     report()  # now, so that a failed merge or mesh still leaves the cloud's report
     if written is not None:
