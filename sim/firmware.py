@@ -15,19 +15,37 @@ so ``WAIT`` blocks the firmware, not the writer.
 Fault injection (for testing host recovery) is controlled by attributes that
 may be changed at any time: `drop_reply`, `garbage`, `stall_after` and
 `drop_next`.
+
+Where things are: the text of the protocol (framing, tokens, settings and
+their ranges) is `sim.protocol`; the table's motion profiles `sim.motion`;
+this module is the board itself, its state and its commands.
 """
 
 from __future__ import annotations
 
 import collections
 import logging
-import math
 import random
-import re
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+
+from sim.motion import MotionProfile, plan_move, round_half_away
+from sim.protocol import (
+    MAX_LASERS,
+    SETTINGS,
+    CommandError,
+    Frame,
+    LineAssembler,
+    echo,
+    format_setting,
+    nargs,
+    parse_bool,
+    parse_float,
+    parse_frame,
+    parse_int,
+)
 
 __all__ = ["DEFAULT_SETTINGS", "FirmwareState", "VirtualFirmware"]
 
@@ -36,11 +54,7 @@ log = logging.getLogger(__name__)
 NAME = "triscan-virtual"
 VERSION = "0.1.0"
 PROTOCOL = 1
-MAX_LINE = 64  # bytes per line, excluding the newline (and ignored CRs)
-MAX_LASERS = 4
-MAX_LINE_NUMBER = 999_999_999
 MAX_TARGET_STEPS = 2**24  # float32 on the AVR still prints positions exactly below this
-ECHO_MAX = 16  # echoed tokens are truncated so every reply fits the firmware's reply buffer
 
 DEFAULT_SETTINGS: dict[str, float | int] = {
     "steps_per_deg": 3200 / 360,  # 200-step motor, 1/16 microstepping, direct drive
@@ -49,31 +63,6 @@ DEFAULT_SETTINGS: dict[str, float | int] = {
     "watchdog_ms": 10_000,
     "lasers": 2,
 }
-
-
-@dataclass(frozen=True)
-class _SettingSpec:
-    kind: type  # int or float
-    low: float
-    high: float
-    low_open: bool  # True: value must be > low; False: value must be >= low
-
-
-_SETTINGS: dict[str, _SettingSpec] = {
-    "steps_per_deg": _SettingSpec(float, 0.0, 10_000.0, True),
-    "speed": _SettingSpec(float, 0.0, 36_000.0, True),
-    "accel": _SettingSpec(float, 0.0, 1_000_000.0, True),
-    "watchdog_ms": _SettingSpec(int, 0, 3_600_000, False),
-    "lasers": _SettingSpec(int, 1, MAX_LASERS, False),
-}
-
-_FLOAT_RE = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)")
-_INT_RE = re.compile(r"[+-]?\d{1,9}")
-_LINE_NUMBER_RE = re.compile(r"[Nn](\d+)")
-_CHECKSUM_RE = re.compile(r"\d{1,3}")
-_SEPARATOR_RE = re.compile(r"[ \t]+")
-
-_TOO_LONG = object()  # line-assembler event: the line overflowed MAX_LINE
 
 
 @dataclass(frozen=True)
@@ -97,150 +86,6 @@ class FirmwareState:
     lasers: tuple[bool, ...]
     moving: bool
     motor: bool
-
-
-class _CommandError(Exception):
-    """A command-level error; its argument is the reason sent after ``error: ``."""
-
-
-@dataclass(frozen=True)
-class _Frame:
-    """A line after the framing checks (length, checksum, line number syntax)."""
-
-    number: int | None = None
-    keyword: str | None = None
-    args: tuple[str, ...] = ()
-    error: str | None = None  # framing error: the line is answered and not accepted
-    from_host: bool = True  # False: probably line noise, does not feed the watchdog
-
-
-@dataclass(frozen=True)
-class _Segment:
-    t: float  # start, seconds after the profile's start
-    p: float  # position at start, steps
-    v: float  # velocity at start, steps/s
-    a: float  # constant acceleration, steps/s²
-    dur: float  # seconds
-
-
-class _Profile:
-    """A planned motion from (t0, p0, v0) to an integer step target."""
-
-    def __init__(self, t0: float, p0: float, v0: float, target: int,
-                 segments: list[_Segment]) -> None:
-        self.t0 = t0
-        self.p0 = p0
-        self.v0 = v0
-        self.target = target
-        self.segments = segments
-        self.end = t0 + sum(s.dur for s in segments)
-
-    @classmethod
-    def rest(cls, t: float, steps: int) -> _Profile:
-        return cls(t, float(steps), 0.0, steps, [])
-
-    def at(self, t: float) -> tuple[float, float]:
-        """Position (steps) and velocity (steps/s) at time t."""
-        if t >= self.end:
-            return float(self.target), 0.0
-        dt = t - self.t0
-        if dt <= 0.0:
-            return self.p0, self.v0
-        for s in self.segments:
-            if dt < s.t + s.dur:
-                tau = dt - s.t
-                return s.p + s.v * tau + 0.5 * s.a * tau * tau, s.v + s.a * tau
-        return float(self.target), 0.0
-
-
-def _plan(p0: float, v0: float, target: int, vmax: float, amax: float) -> list[_Segment]:
-    """Plan a trapezoidal move from position p0 with velocity v0 to rest at target.
-
-    Units are steps, steps/s and steps/s².  A move already under way is first
-    braked to a stop if it heads away from the target or cannot stop in time.
-    """
-    segments: list[_Segment] = []
-    t, p, v = 0.0, p0, v0
-
-    def push(a: float, dur: float) -> None:
-        nonlocal t, p, v
-        if dur <= 0.0:
-            return
-        segments.append(_Segment(t, p, v, a, dur))
-        p += v * dur + 0.5 * a * dur * dur
-        v += a * dur
-        t += dur
-
-    d = target - p
-    if v != 0.0 and (v * d <= 0.0 or v * v / (2.0 * amax) > abs(d)):
-        push(-math.copysign(amax, v), abs(v) / amax)
-        v = 0.0
-        d = target - p
-    if abs(d) < 1e-9:
-        return segments
-    s = math.copysign(1.0, d)
-    u = abs(v)
-    if u > vmax:  # speed was lowered during the move: slow down to the new cruise speed
-        push(-s * amax, (u - vmax) / amax)
-        peak = vmax
-    else:
-        # peak² = a·D + u²/2 makes the accelerate and brake phases cover exactly D
-        peak = min(vmax, math.sqrt(amax * abs(d) + u * u / 2.0))
-        push(s * amax, (peak - u) / amax)
-    v = s * peak
-    cruise = abs(target - p) - peak * peak / (2.0 * amax)
-    if cruise > 0.0:
-        push(0.0, cruise / peak)
-    push(-s * amax, peak / amax)
-    return segments
-
-
-def _round_half_away(x: float) -> int:
-    """Round to the nearest integer, halves away from zero (C's ``lround``)."""
-    return math.floor(x + 0.5) if x >= 0 else -math.floor(-x + 0.5)
-
-
-def _echo(token: str) -> str:
-    """A token made safe to echo in a reply: printable ASCII, at most ECHO_MAX chars."""
-    return "".join(c if " " < c <= "~" else "?" for c in token[:ECHO_MAX])
-
-
-def _checksum(data: bytes) -> int:
-    value = 0
-    for byte in data:
-        value ^= byte
-    return value
-
-
-def _parse_float(token: str) -> float:
-    if not _FLOAT_RE.fullmatch(token):
-        raise _CommandError(f"bad number {_echo(token)}")
-    return float(token)
-
-
-def _parse_int(token: str) -> int:
-    if not _INT_RE.fullmatch(token):
-        raise _CommandError(f"bad number {_echo(token)}")
-    return int(token)
-
-
-def _parse_bool(token: str) -> bool:
-    if token not in ("0", "1"):
-        raise _CommandError(f"bad number {_echo(token)}")
-    return token == "1"
-
-
-def _nargs(args: tuple[str, ...], low: int, high: int) -> None:
-    if len(args) < low:
-        raise _CommandError("missing argument")
-    if len(args) > high:
-        raise _CommandError("too many arguments")
-
-
-def _format_setting(value: float | int) -> str:
-    if isinstance(value, int):
-        return str(value)
-    return f"{value:.6f}".rstrip("0").rstrip(".")
 
 
 class VirtualFirmware:
@@ -336,6 +181,7 @@ class VirtualFirmware:
         self._lines = 0
         self._held: list[object] = []  # lines received during WAIT, processed after it
         self._restart_pending = False
+        self._assembler = LineAssembler()
         self._restart()
         self._thread = threading.Thread(target=self._run, name="VirtualFirmware", daemon=True)
         self._thread.start()
@@ -446,21 +292,20 @@ class VirtualFirmware:
             self._laser_log: collections.deque[tuple[float, tuple[bool, ...]]] = \
                 collections.deque(maxlen=64)
             self._motor = True
-            self._profile = _Profile.rest(now, 0)
+            self._profile = MotionProfile.rest(now, 0)
             self._last_n = 0
             self._last_reply: str | None = None
             self._last_activity = now
             self._waiting = False
         with self._input:  # a reset loses the partly received line
-            self._line = bytearray()
-            self._overflow = False
+            self._assembler.reset()
         self._comment(f"{NAME} {VERSION} protocol {self._protocol}")
 
     def _spd(self) -> float:
         return float(self._settings["steps_per_deg"])
 
     def _format_pos(self, steps: float) -> str:
-        text = f"{_round_half_away(steps) / self._spd():.4f}"
+        text = f"{round_half_away(steps) / self._spd():.4f}"
         return "0.0000" if float(text) == 0.0 else text  # never "-0.0000"
 
     def _watchdog_deadline(self) -> float | None:
@@ -480,7 +325,7 @@ class VirtualFirmware:
 
     def _halt(self, now: float) -> None:
         steps, _ = self._profile.at(now)
-        self._profile = _Profile.rest(now, _round_half_away(steps))
+        self._profile = MotionProfile.rest(now, round_half_away(steps))
 
     def _emergency_stop(self, now: float) -> None:
         with self._lock:
@@ -517,12 +362,12 @@ class VirtualFirmware:
     # ------------------------------------------------------------------ input
 
     def _next_event(self, timeout: float) -> object | None:
-        """Return the next complete line (bytes) or _TOO_LONG, or None after ``timeout`` s."""
+        """Return the next complete line (bytes) or `TOO_LONG`, or None after ``timeout`` s."""
         deadline = time.monotonic() + timeout
         with self._input:
             while True:
                 for i, byte in enumerate(self._rx):
-                    event = self._assemble(byte)
+                    event = self._assembler.feed(byte)
                     if event is not None:
                         del self._rx[: i + 1]
                         return event
@@ -531,24 +376,6 @@ class VirtualFirmware:
                 if self._closed or remaining <= 0.0:
                     return None
                 self._input.wait(remaining)
-
-    def _assemble(self, byte: int) -> object | None:
-        """Feed one byte to the line assembler, as the firmware's receive loop does."""
-        if byte == 0x0D:  # CR is ignored everywhere
-            return None
-        if byte == 0x0A:
-            event: object = _TOO_LONG if self._overflow else bytes(self._line)
-            self._line.clear()
-            self._overflow = False
-            return event
-        if self._overflow:
-            return None
-        if len(self._line) >= MAX_LINE:
-            self._overflow = True  # discard up to the newline; never overflow the buffer
-            self._line.clear()
-            return None
-        self._line.append(byte)
-        return None
 
     def _count(self, event: object) -> bool:
         """Count a received line; False if it must be ignored (blank, or the board hangs)."""
@@ -559,32 +386,6 @@ class VirtualFirmware:
             log.debug("stalled: ignoring line %d", self._lines)
             return False
         return True
-
-    def _parse_frame(self, event: object) -> _Frame:
-        if event is _TOO_LONG:
-            return _Frame(error="line too long", from_host=False)
-        assert isinstance(event, bytes)
-        text = event.decode("latin-1").rstrip(" \t")
-        star = text.find("*")
-        if star >= 0:
-            digits = text[star + 1:]
-            if not _CHECKSUM_RE.fullmatch(digits) or int(digits) != _checksum(event[:star]):
-                return _Frame(error="checksum", from_host=False)
-            body = text[:star]
-        else:
-            body = text
-        tokens = [t for t in _SEPARATOR_RE.split(body) if t]
-        number = None
-        if tokens and (m := _LINE_NUMBER_RE.fullmatch(tokens[0])):
-            if star < 0:
-                return _Frame(error="line number without checksum")
-            if len(m.group(1)) > 9:
-                return _Frame(error=f"bad number {_echo(tokens[0])}")
-            number = int(m.group(1))
-            tokens = tokens[1:]
-        if not tokens:
-            return _Frame(number=number)
-        return _Frame(number=number, keyword=tokens[0], args=tuple(tokens[1:]))
 
     # ------------------------------------------------------------------ worker
 
@@ -609,7 +410,7 @@ class VirtualFirmware:
         now = self._clock()
         if self._expire_watchdog(now):
             self._comment("watchdog: lasers off")
-        frame = self._parse_frame(event)
+        frame = parse_frame(event)
         if frame.error is not None:
             if frame.from_host:
                 with self._lock:
@@ -644,55 +445,55 @@ class VirtualFirmware:
             self._last_reply = reply
         self._reply(reply)
 
-    def _execute(self, frame: _Frame, now: float) -> str:
+    def _execute(self, frame: Frame, now: float) -> str:
         if frame.keyword is None:
             return "error: missing command"
         handler = _HANDLERS.get(frame.keyword.upper())
         if handler is None:
-            return f"error: unknown command {_echo(frame.keyword)}"
+            return f"error: unknown command {echo(frame.keyword)}"
         try:
             return handler(self, frame.args, now)
-        except _CommandError as exc:
+        except CommandError as exc:
             return f"error: {exc}"
 
     # ------------------------------------------------------------------ commands
 
     def _cmd_ping(self, args: tuple[str, ...], now: float) -> str:
-        _nargs(args, 0, 0)
+        nargs(args, 0, 0)
         return "ok"
 
     def _cmd_id(self, args: tuple[str, ...], now: float) -> str:
-        _nargs(args, 0, 0)
+        nargs(args, 0, 0)
         return (f"ok name={NAME} version={VERSION} protocol={self._protocol} "
                 f"lasers={self._settings['lasers']}")
 
     def _start_move(self, deg: float, relative: bool, now: float) -> str:
         with self._lock:
             if not self._motor:
-                raise _CommandError("motor disabled")
+                raise CommandError("motor disabled")
             spd = self._spd()
             # relative moves count from where the table will stop, so MOVEBYs sent
             # during a move add up exactly
             base = self._profile.target if relative else 0
-            target = _round_half_away(base + deg * spd)
+            target = round_half_away(base + deg * spd)
             if abs(target) > MAX_TARGET_STEPS:
-                raise _CommandError("value out of range target")
+                raise CommandError("value out of range target")
             p, v = self._profile.at(now)
             vmax = float(self._settings["speed"]) * spd
             amax = float(self._settings["accel"]) * spd
-            self._profile = _Profile(now, p, v, target, _plan(p, v, target, vmax, amax))
+            self._profile = MotionProfile(now, p, v, target, plan_move(p, v, target, vmax, amax))
             return f"ok {self._format_pos(target)}"
 
     def _cmd_move(self, args: tuple[str, ...], now: float) -> str:
-        _nargs(args, 1, 1)
-        return self._start_move(_parse_float(args[0]), False, now)
+        nargs(args, 1, 1)
+        return self._start_move(parse_float(args[0]), False, now)
 
     def _cmd_moveby(self, args: tuple[str, ...], now: float) -> str:
-        _nargs(args, 1, 1)
-        return self._start_move(_parse_float(args[0]), True, now)
+        nargs(args, 1, 1)
+        return self._start_move(parse_float(args[0]), True, now)
 
     def _cmd_wait(self, args: tuple[str, ...], now: float) -> str:
-        _nargs(args, 0, 0)
+        nargs(args, 0, 0)
         with self._lock:
             self._waiting = True
         stopped = False
@@ -726,7 +527,7 @@ class VirtualFirmware:
 
     def _examine_during_wait(self, event: object) -> str:
         """Decide about a line that arrives during WAIT: 'stop', 'discard' or 'hold'."""
-        frame = self._parse_frame(event)
+        frame = parse_frame(event)
         if frame.error is not None:
             return "hold"
         n = frame.number
@@ -741,22 +542,22 @@ class VirtualFirmware:
         return "hold"
 
     def _cmd_pos(self, args: tuple[str, ...], now: float) -> str:
-        _nargs(args, 0, 0)
+        nargs(args, 0, 0)
         with self._lock:
             steps, _ = self._profile.at(now)
             return f"ok {self._format_pos(steps)}"
 
     def _cmd_zero(self, args: tuple[str, ...], now: float) -> str:
-        _nargs(args, 0, 0)
+        nargs(args, 0, 0)
         with self._lock:
             if now < self._profile.end:
-                raise _CommandError("moving")
-            self._profile = _Profile.rest(now, 0)
+                raise CommandError("moving")
+            self._profile = MotionProfile.rest(now, 0)
         return "ok"
 
     def _cmd_motor(self, args: tuple[str, ...], now: float) -> str:
-        _nargs(args, 1, 1)
-        enable = _parse_bool(args[0])
+        nargs(args, 1, 1)
+        enable = parse_bool(args[0])
         with self._lock:
             if not enable:
                 self._halt(now)  # a disabled driver ignores step pulses
@@ -764,24 +565,24 @@ class VirtualFirmware:
         return "ok"
 
     def _cmd_laser(self, args: tuple[str, ...], now: float) -> str:
-        _nargs(args, 1, 2)
-        index = _parse_int(args[0])
-        on = _parse_bool(args[1]) if len(args) == 2 else None
+        nargs(args, 1, 2)
+        index = parse_int(args[0])
+        on = parse_bool(args[1]) if len(args) == 2 else None
         with self._lock:
             if not 0 <= index < int(self._settings["lasers"]):
-                raise _CommandError("laser index out of range")
+                raise CommandError("laser index out of range")
             if on is None:
                 return f"ok {int(self._laser_on[index])}"
             self._laser_on[index] = on
         return "ok"
 
     def _cmd_stop(self, args: tuple[str, ...], now: float) -> str:
-        _nargs(args, 0, 0)
+        nargs(args, 0, 0)
         self._emergency_stop(now)
         return "ok"
 
     def _cmd_status(self, args: tuple[str, ...], now: float) -> str:
-        _nargs(args, 0, 0)
+        nargs(args, 0, 0)
         with self._lock:
             steps, _ = self._profile.at(now)
             bits = "".join(str(int(on)) for on in self._laser_on[: int(self._settings["lasers"])])
@@ -790,22 +591,22 @@ class VirtualFirmware:
 
     def _setting_key(self, token: str) -> str:
         key = token.lower()
-        if key not in _SETTINGS:
-            raise _CommandError(f"unknown setting {_echo(token)}")
+        if key not in SETTINGS:
+            raise CommandError(f"unknown setting {echo(token)}")
         return key
 
     def _cmd_set(self, args: tuple[str, ...], now: float) -> str:
-        _nargs(args, 2, 2)
+        nargs(args, 2, 2)
         key = self._setting_key(args[0])
-        spec = _SETTINGS[key]
-        value: float | int = (_parse_int(args[1]) if spec.kind is int
-                              else _parse_float(args[1]))
+        spec = SETTINGS[key]
+        value: float | int = (parse_int(args[1]) if spec.kind is int
+                              else parse_float(args[1]))
         too_low = value <= spec.low if spec.low_open else value < spec.low
         if too_low or value > spec.high:
-            raise _CommandError(f"value out of range {key}")
+            raise CommandError(f"value out of range {key}")
         with self._lock:
             if key == "steps_per_deg" and now < self._profile.end:
-                raise _CommandError("moving")
+                raise CommandError("moving")
             self._settings[key] = value
             if key == "lasers":
                 for i in range(int(value), MAX_LASERS):
@@ -813,19 +614,19 @@ class VirtualFirmware:
         return "ok"
 
     def _cmd_get(self, args: tuple[str, ...], now: float) -> str:
-        _nargs(args, 1, 1)
+        nargs(args, 1, 1)
         key = self._setting_key(args[0])
         with self._lock:
-            return f"ok {_format_setting(self._settings[key])}"
+            return f"ok {format_setting(self._settings[key])}"
 
     def _cmd_save(self, args: tuple[str, ...], now: float) -> str:
-        _nargs(args, 0, 0)
+        nargs(args, 0, 0)
         with self._lock:
             self._eeprom = dict(self._settings)
         return "ok"
 
     def _cmd_reset(self, args: tuple[str, ...], now: float) -> str:
-        _nargs(args, 0, 0)
+        nargs(args, 0, 0)
         self._restart_pending = True  # restart after the reply has gone out
         return "ok"
 
