@@ -82,12 +82,12 @@ from scanner.errors import (
 )
 
 if TYPE_CHECKING:
+    from scanner.devices.open import open_rig
     from scanner.devices.rig import (
         BoardPlacer,
         HardwareOptions,
         Rig,
         SimulatorOptions,
-        open_rig,
     )
     from scanner.io.calibration_file import (
         Calibration,
@@ -137,8 +137,9 @@ __version__ = "0.2.0"
 
 #: Public name -> the module that defines it (imported on first use).
 _LAZY = {
-    **dict.fromkeys(("BoardPlacer", "HardwareOptions", "Rig", "SimulatorOptions", "open_rig"),
+    **dict.fromkeys(("BoardPlacer", "HardwareOptions", "Rig", "SimulatorOptions"),
                     "scanner.devices.rig"),
+    "open_rig": "scanner.devices.open",
     **dict.fromkeys(("Calibration", "LaserCalibration", "ProjectorCalibration"),
                     "scanner.io.calibration_file"),
     **dict.fromkeys(("read_mesh", "write_mesh"), "scanner.io.mesh_files"),

@@ -229,8 +229,9 @@ def cmd_devices_latency(args: argparse.Namespace) -> int:
 def _latency_sim(args: argparse.Namespace) -> int:
     """``devices latency --sim``: the same measurement on the simulator (faults to try it)."""
     from scanner.devices.latency import measure_camera_lag
+    from scanner.devices.open import open_rig
     from scanner.devices.profile import CameraProfile, DeviceProfile
-    from scanner.devices.rig import SimulatorOptions, open_rig, parse_sim_faults
+    from scanner.devices.rig import SimulatorOptions, parse_sim_faults
 
     options = SimulatorOptions(width=640, height=480, noise=False,
                                faults=parse_sim_faults(args.sim_faults))

@@ -42,7 +42,9 @@ def add_mesh_options(parser: argparse.ArgumentParser, prefix: str = "") -> None:
     (for ``scan`` and ``reconstruct``, where ``--voxel`` alone would be ambiguous)."""
     flag, dest = f"--{prefix}", prefix.replace("-", "_")
     d = MeshOptions()
-    parser.add_argument(f"{flag}method", dest=f"{dest}method", choices=("poisson", "ball"),
+    from scanner.models.mesh import MESH_METHODS
+
+    parser.add_argument(f"{flag}method", dest=f"{dest}method", choices=tuple(MESH_METHODS),
                         default=d.method,
                         help="poisson: smooth surface, closed where the scan allows (default); "
                              "ball: ball pivoting through the points themselves")

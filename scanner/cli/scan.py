@@ -117,7 +117,7 @@ def _rig_options(args: argparse.Namespace):  # -> RigOptions
 def cmd_scan(args: argparse.Namespace) -> int:
     """``triscan scan``: the simulator (``--sim``) or the devices of the profile."""
     # Heavy imports here, so that --help and argument errors are instant.
-    from scanner.devices.rig import open_rig
+    from scanner.devices.open import open_rig
     from scanner.io.calibration_file import Calibration
     from scanner.pipeline.laser_scan import ScanSettings, laser_names
     from scanner.pipeline.models import ModelSteps

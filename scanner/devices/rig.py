@@ -8,9 +8,9 @@ whatever happened inside the ``with`` block.
 Which rig is opened is described by data, not by a command line: a
 :class:`SimulatorOptions` or a :class:`HardwareOptions`.  A session keeps that
 description (``session.json`` ``"rig"``), so ``resume`` opens the same rig
-again.  :func:`open_rig` turns a description into an open rig; the simulator
-is found through the ``triscan.backends`` entry point, so ``scanner`` never
-imports it.
+again.  :func:`scanner.devices.open.open_rig` turns a description into an open
+rig; the simulator is found through the ``triscan.backends`` entry point, so
+``scanner`` never imports it.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 __all__ = ["BoardPlacer", "HardwareOptions", "Rig", "RigOptions", "SimulatorOptions",
-           "open_rig", "parse_sim_faults", "rig_options_from_dict"]
+           "parse_sim_faults", "rig_options_from_dict"]
 
 #: Simulator faults of the board (a pulled cable): dropped on resume, the cable is back.
 BOARD_FAULTS = ("drop_reply", "garbage", "stall_after")
@@ -309,41 +309,6 @@ class Rig(abc.ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def open_rig(options: RigOptions) -> Rig:
-    """Open the rig ``options`` describe.
-
-    Parameters
-    ----------
-    options : SimulatorOptions or HardwareOptions
-
-    Returns
-    -------
-    Rig
-        Open and identified; close it (or use it as a context manager).
-
-    Raises
-    ------
-    InputError
-        When a device is not named anywhere or the simulator is not installed.
-    DeviceError
-        When a device cannot be opened (the message names it).
-    """
-    if isinstance(options, SimulatorOptions):
-        from scanner.devices.plugins import load_backend, register_serial_url_handlers
-
-        register_serial_url_handlers()
-        return load_backend("sim")(options)
-    if isinstance(options, HardwareOptions):
-        from scanner.devices.hardware import open_hardware
-        from scanner.devices.plugins import register_serial_url_handlers
-
-        register_serial_url_handlers()
-        return open_hardware(options.profile, port=options.port, video=options.video,
-                             display=options.display, board=options.board,
-                             projector=options.projector, timeout_s=options.timeout_s)
-    raise InputError(f"open_rig: {options!r} is not a SimulatorOptions or HardwareOptions")
 
 
 #: ``--sim-faults`` keys and the :class:`SimulatorOptions` fault each sets, with its type.

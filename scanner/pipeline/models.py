@@ -148,7 +148,7 @@ def mesh_cloud(cloud: PointCloud, options: MeshOptions | None = None, *, source:
     """
     from scanner.models.cloud import clean, orient_normals, voxel_down
     from scanner.models.lasers import merge_lasers
-    from scanner.models.mesh import ball_pivot_mesh, poisson_mesh
+    from scanner.models.mesh import MESH_METHODS
 
     options = options or MeshOptions()
     n_in = len(cloud)
@@ -169,10 +169,14 @@ def mesh_cloud(cloud: PointCloud, options: MeshOptions | None = None, *, source:
         if len(cloud) < 4:
             raise InputError(f"{source}: only {len(cloud)} of {n_in} points are left after "
                              "cleaning (all table or outliers?); try --no-clean")
-    if options.method == "poisson":
-        mesh = poisson_mesh(cloud, depth=options.depth, density_quantile=options.trim)
-    else:
-        mesh = ball_pivot_mesh(cloud)
+    method = MESH_METHODS.get(options.method)
+    if method is None:
+        raise InputError(f"unknown mesh method {options.method!r} (known: "
+                         f"{', '.join(MESH_METHODS)})")
+    # Each method takes the options it has; Poisson's depth and trim are its own.
+    kwargs = {"depth": options.depth, "density_quantile": options.trim} \
+        if options.method == "poisson" else {}
+    mesh = method(cloud, **kwargs)
     if len(mesh) == 0:
         raise InputError(f"{source}: meshing gave no triangles")
     return mesh, cloud

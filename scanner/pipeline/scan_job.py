@@ -21,7 +21,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from scanner.devices.rig import HardwareOptions, Rig, SimulatorOptions, open_rig
+from scanner.devices.open import open_rig
+from scanner.devices.rig import HardwareOptions, Rig, SimulatorOptions
 from scanner.errors import CalibrationError, InputError, StorageError
 from scanner.io.calibration_file import Calibration
 from scanner.io.session import SessionWriter, read_session
