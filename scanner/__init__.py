@@ -54,6 +54,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 from scanner.errors import (
+    BadCalibrationFile,
     BadFile,
     CalibrationError,
     CameraBusy,
@@ -162,7 +163,8 @@ _LAZY = {
     "write_session_report": "scanner.report.session_report",
 }
 
-__all__ = ["BadFile", "BoardPlacer", "Calibration", "CalibrationError", "CameraBusy",
+__all__ = ["BadCalibrationFile", "BadFile", "BoardPlacer", "Calibration", "CalibrationError",
+           "CameraBusy",
            "CameraControlMissing", "CameraError", "CameraFormatUnavailable", "CameraFrameTimeout",
            "CameraGone", "CameraNotFound", "CameraPermission", "DeviceError", "DeviceTimeout",
            "DiskFull", "Event", "Failed", "Finished", "FirmwareError", "HardwareOptions",

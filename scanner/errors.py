@@ -98,7 +98,20 @@ class CameraGone(CameraError):
 
 class CameraFormatUnavailable(CameraError):
     """Raised when the camera cannot deliver the pixel format or frame size asked for
-    (the message names both and what the camera offers)."""
+    (the message names both and what the camera offers).
+
+    ``pixel_format`` and ``size`` are what was asked (None where nothing in
+    particular was); ``offered`` maps each FourCC the camera offers to its
+    ``(width, height)`` sizes, largest first (None where the camera was not asked).
+    """
+
+    def __init__(self, message: str, *, pixel_format: str | None = None,
+                 size: tuple[int, int] | None = None,
+                 offered: dict[str, list[tuple[int, int]]] | None = None) -> None:
+        self.pixel_format = pixel_format
+        self.size = size
+        self.offered = offered
+        super().__init__(message)
 
 
 class CameraControlMissing(CameraError):
@@ -166,3 +179,26 @@ class StorageError(TriscanError):
 
 class DiskFull(StorageError):
     """Raised when the disk (or quota) is full while writing."""
+
+
+# Appended with the typed device errors.
+
+
+class NotACaptureDevice(CameraError):
+    """Raised when the node opens but is not a video capture device triscan can stream
+    from (a metadata node, ``/dev/null``, a device without memory-mapped streaming)."""
+
+
+class ProjectorError(DeviceError):
+    """Raised when a projector cannot show a pattern (display gone, window closed), or is
+    given a pattern of the wrong size or type (the message names the projector)."""
+
+
+class ProjectorGone(ProjectorError):
+    """Raised when the projector's display disappears while in use (cable pulled, the
+    window closed by the desktop)."""
+
+
+class BadCalibrationFile(CalibrationError, BadFile):
+    """Raised when a calibration file exists but is unreadable, not JSON, of an unknown
+    version or has a missing or wrong field (the message names the file and the field)."""

@@ -180,3 +180,19 @@ def test_v1_structured_session_reconstructs_to_its_scan(tmp_path: Path) -> None:
     assert 0 < len(fewer) < len(cloud) / 2
     with pytest.raises(scanner.InputError, match="does not apply"):
         scanner.reconstruct(V1 / "structured_v1", lasers=("left",))
+
+
+def test_bad_files_are_told_apart_by_type(tmp_path: Path) -> None:
+    (tmp_path / "c.json").write_text("{not json")
+    with pytest.raises(scanner.BadCalibrationFile, match="not valid JSON"):
+        scanner.load_calibration(tmp_path / "c.json")
+    with pytest.raises(scanner.CalibrationError) as missing:
+        scanner.load_calibration(tmp_path / "absent.json")
+    assert not isinstance(missing.value, scanner.BadFile)
+    (tmp_path / "x.ply").write_bytes(b"not a ply at all")
+    with pytest.raises(scanner.BadFile, match="x.ply"):
+        scanner.read_ply(tmp_path / "x.ply")
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / "session.json").write_text('{"format": "triscan-session", "version": 9}')
+    with pytest.raises(scanner.BadFile, match="version 9"):
+        scanner.read_session(tmp_path / "s")

@@ -57,7 +57,7 @@ from typing import Any
 
 import numpy as np
 
-from scanner.errors import CalibrationError
+from scanner.errors import BadCalibrationFile, CalibrationError
 from scanner.processing.geometry import CameraModel, Plane, RigidTransform
 
 FORMAT_NAME = "triscan-calibration"
@@ -331,11 +331,11 @@ class Calibration:
         except FileNotFoundError:
             raise CalibrationError(f"calibration file {path} does not exist") from None
         except (OSError, UnicodeDecodeError) as exc:
-            raise CalibrationError(f"cannot read calibration file {path}: {exc}") from None
+            raise BadCalibrationFile(f"cannot read calibration file {path}: {exc}") from None
         try:
             doc = json.loads(text)
         except json.JSONDecodeError as exc:
-            raise CalibrationError(
+            raise BadCalibrationFile(
                 f"calibration file {path} is not valid JSON (line {exc.lineno}: {exc.msg})"
             ) from None
         return cls.from_dict(doc, origin=f"calibration file {path}")
@@ -423,7 +423,7 @@ class _Validator:
 
     def fail(self, where: str, why: str) -> None:
         at = f": {where}" if where else ""
-        raise CalibrationError(f"{self.origin}{at}: {why}")
+        raise BadCalibrationFile(f"{self.origin}{at}: {why}")
 
     def require(self, ok: bool, where: str, why: str) -> None:
         if not ok:

@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from scanner.errors import InputError
+from scanner.errors import BadFile, InputError
 from scanner.io.atomic import atomic_write
 from scanner.processing.structured import DecodeResult, GrayCodeSpec, PhaseGraySpec, decode_gray
 
@@ -68,18 +68,18 @@ def read_capture(folder: str | os.PathLike[str], spec: GrayCodeSpec | PhaseGrayS
     for f in files:
         img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
         if img is None:
-            raise InputError(f"cannot read image {f}")
+            raise BadFile(f"cannot read image {f}")
         if img.dtype not in (np.uint8, np.uint16):
-            raise InputError(f"image {f} has {img.dtype} pixels; expected 8 or 16 bit")
+            raise BadFile(f"image {f} has {img.dtype} pixels; expected 8 or 16 bit")
         if img.ndim == 3 and img.shape[2] == 4:
             img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
         if first is None:
             first = img
         elif img.shape[:2] != first.shape[:2]:
-            raise InputError(f"image {f} is {img.shape[1]}x{img.shape[0]} but {files[0].name} "
+            raise BadFile(f"image {f} is {img.shape[1]}x{img.shape[0]} but {files[0].name} "
                              f"is {first.shape[1]}x{first.shape[0]}")
         elif img.dtype != first.dtype:
-            raise InputError(f"image {f} is {img.dtype} but {files[0].name} is {first.dtype}")
+            raise BadFile(f"image {f} is {img.dtype} but {files[0].name} is {first.dtype}")
         images.append(img)
     return images
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scanner.errors import InputError
+from scanner.errors import BadFile, InputError
 from scanner.io.atomic import atomic_write_with
 from scanner.models.mesh import Mesh
 from scanner.models.o3d import open3d, quiet
@@ -127,12 +127,12 @@ def read_mesh(path: PathLike) -> Mesh:
     with quiet():
         mesh = o3d.io.read_triangle_mesh(str(path))
     if len(mesh.triangles) == 0:
-        raise InputError(f"cannot read mesh {path}: no triangles (not a mesh, or unreadable)")
+        raise BadFile(f"cannot read mesh {path}: no triangles (not a mesh, or unreadable)")
     if suffix == ".stl":
         with quiet():
             mesh.remove_duplicated_vertices()
         mesh.vertex_normals = o3d.utility.Vector3dVector(np.zeros((0, 3)))
     out = Mesh.from_open3d(mesh)
     if not np.isfinite(out.vertices).all():
-        raise InputError(f"cannot read mesh {path}: non-finite vertex coordinates")
+        raise BadFile(f"cannot read mesh {path}: non-finite vertex coordinates")
     return out

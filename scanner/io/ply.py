@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scanner.errors import InputError
+from scanner.errors import BadFile, InputError
 from scanner.io.atomic import atomic_write
 from scanner.models.cloud import PointCloud
 from scanner.models.o3d import open3d, quiet
@@ -106,11 +106,11 @@ def _check_ply(path: Path) -> _PlyLayout:
     with path.open("rb") as f:
         head = f.read(65536)
         if not head.startswith(b"ply"):
-            raise InputError(f"cannot read point cloud {path}: not a PLY file")
+            raise BadFile(f"cannot read point cloud {path}: not a PLY file")
         end = head.find(b"end_header")
         newline = head.find(b"\n", end)
         if end < 0 or newline < 0:
-            raise InputError(f"cannot read point cloud {path}: PLY header has no end_header")
+            raise BadFile(f"cannot read point cloud {path}: PLY header has no end_header")
         header_len = newline + 1
         fmt = ""
         elements: list[list] = []  # [name, count, row size in bytes or None for lists, props]
@@ -130,7 +130,7 @@ def _check_ply(path: Path) -> _PlyLayout:
                 elements[-1][3].append((parts[1], parts[-1]))
         names = [e[0] for e in elements]
         if "vertex" not in names:
-            raise InputError(f"cannot read point cloud {path}: PLY header declares no vertices")
+            raise BadFile(f"cannot read point cloud {path}: PLY header declares no vertices")
         before = elements[: names.index("vertex") + 1]
         if fmt.startswith("binary") and all(e[2] is not None for e in before):
             need = header_len + sum(e[1] * e[2] for e in before)
@@ -142,7 +142,7 @@ def _check_ply(path: Path) -> _PlyLayout:
         else:
             need = have = 0  # list properties before the vertices: leave it to Open3D
     if have < need:
-        raise InputError(f"cannot read point cloud {path}: file is truncated")
+        raise BadFile(f"cannot read point cloud {path}: file is truncated")
     vertex = elements[names.index("vertex")]
     return _PlyLayout(int(vertex[1]), header_len, fmt, names[0] == "vertex", tuple(vertex[3]))
 
@@ -171,7 +171,7 @@ def _read_ply_numpy(path: Path, layout: _PlyLayout) -> PointCloud | None:
     laser = rows["laser"].astype(np.int8) if "laser" in types else np.zeros(n, np.int8)
     step = rows["step"].astype(np.int32) if "step" in types else np.zeros(n, np.int32)
     if not np.all(np.isfinite(points)):
-        raise InputError(f"cannot read point cloud {path}: non-finite coordinates")
+        raise BadFile(f"cannot read point cloud {path}: non-finite coordinates")
     return PointCloud(points=points, colors=colors, normals=normals,
                       viewpoints=np.zeros((n, 3)), laser=laser, step=step)
 
@@ -216,7 +216,7 @@ def read_ply(path: PathLike) -> PointCloud:
         pc = open3d().io.read_point_cloud(str(path), format="ply")
     points = np.asarray(pc.points, dtype=np.float64)
     if points.shape[0] != declared:
-        raise InputError(
+        raise BadFile(
             f"cannot read point cloud {path}: header declares {declared} vertices, "
             f"read {points.shape[0]} (file corrupt or truncated)"
         )

@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from scanner.errors import InputError, TriscanError
+from scanner.errors import BadFile, InputError, TriscanError
 from scanner.io import atomic
 
 log = logging.getLogger(__name__)
@@ -376,7 +376,7 @@ class Session:
             raise InputError(f"session {self.folder} has no frames (scan with --keep-frames)")
         image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if image is None:
-            raise InputError(f"session {self.folder}: frame {path.name} is missing or damaged")
+            raise BadFile(f"session {self.folder}: frame {path.name} is missing or damaged")
         return image
 
 
@@ -401,17 +401,17 @@ def read_session(folder: str | Path) -> Session:
     except FileNotFoundError:
         raise InputError(f"{where} has no session.json: not a triscan session") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"{path} is unreadable: {exc}") from None
+        raise BadFile(f"{path} is unreadable: {exc}") from None
     if not isinstance(info, dict) or info.get("format") != FORMAT:
-        raise InputError(f"{path}: not a triscan session (format {FORMAT!r} expected)")
+        raise BadFile(f"{path}: not a triscan session (format {FORMAT!r} expected)")
     if info.get("version") not in READS_VERSIONS:
-        raise InputError(f"{path}: version {info.get('version')!r} is not supported "
+        raise BadFile(f"{path}: version {info.get('version')!r} is not supported "
                          f"(this triscan reads {', '.join(map(str, READS_VERSIONS))})")
     for key, kind in (("mode", str), ("steps", int), ("settings", dict)):
         if not isinstance(info.get(key), kind) or isinstance(info.get(key), bool):
-            raise InputError(f"{path}: field {key} is missing or not a {kind.__name__}")
+            raise BadFile(f"{path}: field {key} is missing or not a {kind.__name__}")
     if info["mode"] not in _MODES:
-        raise InputError(f"{path}: mode {info['mode']!r} is not one of {', '.join(_MODES)}")
+        raise BadFile(f"{path}: mode {info['mode']!r} is not one of {', '.join(_MODES)}")
     if not (folder / "calibration.json").is_file():
         raise InputError(f"{where} has no calibration.json")
     session = Session(folder, info)
