@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from scanner.devices.camera import Camera, Control, FormatInfo
-from scanner.errors import CameraError
+from scanner.errors import CameraFrameTimeout, CameraGone
 from sim.firmware import FirmwareState
 from sim.projector import SimProjector
 from sim.render import Renderer
@@ -61,9 +61,11 @@ class SimCamera(Camera):
     timestamp_lag_s : float
         The correction the host applies (see :class:`scanner.devices.camera.Camera`).
     drop_every : int or None
-        Every n-th frame never arrives (the capture times out).
+        Every n-th frame never arrives (the capture times out with
+        :class:`~scanner.errors.CameraFrameTimeout`).
     disconnect_after : int or None
-        After this many frames the camera is gone (``CameraError``).
+        After this many frames the camera is gone (:class:`~scanner.errors.CameraGone`,
+        as a V4L2 camera whose cable is pulled).
     projector : SimProjector or None
         The projector whose pattern on screen at the exposure time the frames
         show (the renderer must have its :class:`~sim.projector.ProjectorSpec`).
@@ -94,13 +96,18 @@ class SimCamera(Camera):
         self._attempts = 0
         self._values = {k: v[4] for k, v in _CONTROLS.items()}
 
+    def _check_connected(self) -> None:
+        # Once gone, everything fails as on a V4L2 camera whose cable is pulled.
+        if self.disconnect_after is not None and self.frames_rendered >= self.disconnect_after:
+            raise CameraGone(f"camera {self.name} disconnected")
+
     def _capture(self, timeout: float, not_before: float | None) -> tuple[np.ndarray, float]:
         self._attempts += 1
-        if self.disconnect_after is not None and self.frames_rendered >= self.disconnect_after:
-            raise CameraError(f"camera {self.name} disconnected")
+        self._check_connected()
         if self.drop_every and self._attempts % self.drop_every == 0:
             time.sleep(timeout)
-            raise CameraError(f"camera {self.name} delivered no frame within {timeout:.1f} s")
+            raise CameraFrameTimeout(f"camera {self.name} delivered no frame within "
+                                     f"{timeout:.1f} s")
         now = time.monotonic()
         # Reported time of a frame delivered now: exposed latency_s ago, stamped stamp_lag_s late.
         offset = self.stamp_lag_s - self.latency_s
@@ -109,8 +116,8 @@ class SimCamera(Camera):
             wait = not_before - offset - now
             if wait > timeout:
                 time.sleep(timeout)
-                raise CameraError(f"camera {self.name} delivered no fresh frame within "
-                                  f"{timeout:.1f} s")
+                raise CameraFrameTimeout(f"camera {self.name} delivered no fresh frame within "
+                                         f"{timeout:.1f} s")
             time.sleep(wait)
             now = time.monotonic()
         exposed = now - self.latency_s
@@ -132,6 +139,7 @@ class SimCamera(Camera):
         return cv2.convertScaleAbs(image, alpha=scale, beta=float(v["brightness"]))
 
     def _controls(self) -> dict[str, Control]:
+        self._check_connected()
         auto = self._values["auto_exposure"] == 3
         out = {}
         for name, (kind, lo, hi, step, default) in _CONTROLS.items():
@@ -141,6 +149,7 @@ class SimCamera(Camera):
         return out
 
     def _set_control(self, name: str, value: int) -> None:
+        self._check_connected()
         self._values[name] = int(value)
 
     def _exposure_s(self) -> float | None:

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from scanner.devices.projector import Projector
+from scanner.errors import ProjectorGone
 from scanner.processing.geometry import CameraModel, RigidTransform
 
 __all__ = ["ProjectorSpec", "SimProjector", "default_projector"]
@@ -166,8 +167,15 @@ class SimProjector(Projector):
         self.history_s = float(history_s)
         self._lock = threading.Lock()
         self._history: list[tuple[float, np.ndarray]] = []  # (on-screen time, pattern)
+        self._gone = False
+
+    def disconnect(self) -> None:
+        """Fault: the display goes away (cable pulled); later patterns raise ProjectorGone."""
+        self._gone = True
 
     def _show(self, image: np.ndarray) -> None:
+        if self._gone:  # as a real display whose cable is pulled: the error, not a dark screen
+            raise ProjectorGone(f"projector {self.name}: the display is gone")
         # Stamped before show() reads the clock, so its returned time is never earlier.
         on = time.monotonic() + self.physical_latency_s
         pattern = np.array(image, dtype=np.uint8, copy=True)  # the caller may reuse its buffer

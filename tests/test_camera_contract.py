@@ -28,7 +28,17 @@ import pytest
 
 from scanner.devices.camera import Camera, Control
 from scanner.devices.v4l2 import DECODABLE, V4L2Camera
-from scanner.errors import CameraError
+from scanner.errors import (
+    CameraBusy,
+    CameraControlMissing,
+    CameraError,
+    CameraFormatUnavailable,
+    CameraFrameTimeout,
+    CameraGone,
+    CameraNotFound,
+    CameraPermission,
+    NotACaptureDevice,
+)
 
 
 def _device(config: pytest.Config) -> str | None:
@@ -164,20 +174,22 @@ class TestCameraContract:
 
     def test_a_control_the_camera_lacks_is_named(self, camera: Camera) -> None:
         ctl = _numeric_control(camera)
-        with pytest.raises(CameraError, match=r"has no control 'no_such_knob' \(it has: .*"
-                                             + ctl.name):
+        with pytest.raises(CameraControlMissing, match=r"has no control 'no_such_knob' "
+                                                      r"\(it has: .*" + ctl.name) as info:
             camera.set_controls({"no_such_knob": 1})
+        assert "\n" not in str(info.value) and camera.name in str(info.value)
 
     def test_a_value_out_of_range_says_the_range(self, camera: Camera) -> None:
         ctl = _numeric_control(camera)
-        with pytest.raises(CameraError, match=f"{ctl.name} must be {ctl.minimum} to "
-                                              f"{ctl.maximum}.*got {ctl.maximum + 1}"):
+        with pytest.raises(CameraControlMissing, match=f"{ctl.name} must be {ctl.minimum} to "
+                                                       f"{ctl.maximum}.*got {ctl.maximum + 1}"):
             camera.set_controls({ctl.name: ctl.maximum + 1})
         assert camera.controls()[ctl.name].value == ctl.value
 
     def test_a_wait_past_the_deadline_is_an_error_naming_the_camera(self, camera: Camera) -> None:
         start = time.monotonic()
-        with pytest.raises(CameraError, match=f"camera {camera.name} .*no fresh frame within"):
+        with pytest.raises(CameraFrameTimeout,
+                           match=f"camera {camera.name} .*no fresh frame within"):
             camera.capture(timeout=0.5, not_before=time.monotonic() + 60.0)
         assert time.monotonic() - start < 3.0
 
@@ -204,12 +216,51 @@ v4l2 = pytest.mark.v4l2
 
 
 def test_missing_or_wrong_device_is_a_one_line_error(tmp_path) -> None:
-    with pytest.raises(CameraError, match="/dev/video97: no such device"):
+    with pytest.raises(CameraNotFound, match="/dev/video97: no such device"):
         V4L2Camera("/dev/video97")
-    with pytest.raises(CameraError, match="/dev/null is not a V4L2 device"):
+    with pytest.raises(NotACaptureDevice, match="/dev/null is not a V4L2 device"):
         V4L2Camera("/dev/null")
     with pytest.raises(CameraError, match="buffers must be 2 to 32"):
         V4L2Camera("/dev/null", buffers=1)
+
+
+def test_a_node_without_permission_is_camera_permission(tmp_path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    from linuxpy.video import device as linuxpy_device
+
+    node = str(tmp_path / "video42")
+
+    class Refused:  # linuxpy's Device as open() finds a node outside the video group
+        def __init__(self, path: str, **kwargs: object) -> None:
+            pass
+
+        def open(self) -> None:
+            raise PermissionError(13, "Permission denied", node)
+
+    monkeypatch.setattr(linuxpy_device, "Device", Refused)
+    with pytest.raises(CameraPermission, match=f"camera {node}: permission denied") as info:
+        V4L2Camera(node)
+    assert "\n" not in str(info.value)
+
+
+def test_the_sim_camera_unplugged_is_camera_gone(sim_scene) -> None:
+    """The same fault as ``test_v4l2_disconnect_ends_captures_with_a_named_error``, simulated."""
+    from sim.camera import SimCamera
+
+    with SimCamera(sim_scene.renderer, sim_scene.firmware, disconnect_after=1) as cam:
+        cam.capture(timeout=5.0)
+        with pytest.raises(CameraGone, match="camera sim disconnected"):
+            cam.capture(timeout=2.0)
+        with pytest.raises(CameraGone, match="camera sim disconnected"):
+            cam.set_controls({"gain": 1})
+
+
+def test_the_sim_camera_dropping_a_frame_is_a_frame_timeout(sim_scene) -> None:
+    from sim.camera import SimCamera
+
+    with SimCamera(sim_scene.renderer, sim_scene.firmware, drop_every=1) as cam, \
+            pytest.raises(CameraFrameTimeout, match=r"camera sim delivered no frame within 0\.2"):
+        cam.capture(timeout=0.2)
 
 
 @v4l2
@@ -272,16 +323,22 @@ def test_v4l2_refuses_what_the_camera_does_not_offer(request: pytest.FixtureRequ
     with _open_v4l2(request.config) as cam:
         offered = {f.fourcc for f in cam.formats()}
     missing = next(c for c in ("MJPG", "YUYV", "GREY") if c not in offered)
-    with pytest.raises(CameraError, match=f"does not offer {missing} \\(it offers"):
+    with pytest.raises(CameraFormatUnavailable,
+                       match=f"does not offer {missing} \\(it offers") as info:
         _open_v4l2(request.config, pixel_format=missing)
-    with pytest.raises(CameraError, match=r"delivers \w+ \d+x\d+ when asked for \w+ 1001x999"):
+    assert info.value.pixel_format == missing and set(info.value.offered or {}) == offered
+    with pytest.raises(CameraFormatUnavailable,
+                       match=r"delivers \w+ \d+x\d+ when asked for \w+ 1001x999") as info:
         _open_v4l2(request.config, size=(1001, 999))
+    assert info.value.size == (1001, 999) and info.value.pixel_format in offered
 
 
 @v4l2
 def test_v4l2_device_is_in_use_by_another_program(request: pytest.FixtureRequest) -> None:
-    with _open_v4l2(request.config), pytest.raises(CameraError, match="in use by another program"):
+    with _open_v4l2(request.config), pytest.raises(CameraBusy,
+                                                   match="in use by another program") as info:
         _open_v4l2(request.config)
+    assert "\n" not in str(info.value) and "fuser -v" in str(info.value)
 
 
 @v4l2
@@ -308,11 +365,11 @@ def test_v4l2_disconnect_ends_captures_with_a_named_error(request: pytest.Fixtur
             pytest.fail(f"vivid has no disconnect control here: {sorted(ctls)}")
         cam.capture(timeout=5.0)
         start = time.monotonic()
-        with pytest.raises(CameraError, match="disconnected"):
+        with pytest.raises(CameraGone, match="disconnected"):
             cam.set_controls({"disconnect": 1})  # reading the controls back may already fail
             for _ in range(100):
                 cam.capture(timeout=2.0)
-        with pytest.raises(CameraError, match="disconnected"):
+        with pytest.raises(CameraGone, match="disconnected"):
             cam.capture(timeout=2.0)
         assert time.monotonic() - start < 5.0
 

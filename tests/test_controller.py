@@ -8,22 +8,32 @@ so that every failure case ends in well under a second or two.
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
+import os
 import re
 import threading
 import time
 from collections.abc import Iterator
 
 import pytest
+import serial
 
 from scanner.devices.controller import ArgumentError, Controller, FirmwareInfo
+from scanner.devices.serial_lines import parse_reply
 from scanner.errors import (
     DeviceTimeout,
     FirmwareError,
     InputError,
+    NoTriscanFirmware,
+    PortBusy,
     PortError,
+    PortGone,
+    PortNotFound,
+    PortPermission,
     ProtocolError,
+    WrongBaud,
 )
 from sim.firmware import VirtualFirmware
 from sim.transport import VirtualSerial
@@ -151,7 +161,7 @@ def test_settings_round_trip_and_laser_count_follows() -> None:
 
 
 def test_reply_parsing_skips_noise_and_comments() -> None:
-    parse = Controller._parse_reply
+    parse = parse_reply
     assert parse(b"ok") == (True, "")
     assert parse(b"ok 12.5000\r") == (True, "12.5000")
     assert parse(b"\xff\x00\x93Zok 12.5000") == (True, "12.5000")
@@ -230,11 +240,40 @@ def test_board_that_never_answers_fails_to_connect_in_bounded_time() -> None:
 
 
 def test_missing_port_gives_one_line_port_error() -> None:
-    with pytest.raises(PortError) as info:
+    with pytest.raises(PortNotFound) as info:
         Controller("/dev/ttyDOESNOTEXIST", timeout=0.2)
     message = str(info.value)
     assert message.startswith("cannot open serial port /dev/ttyDOESNOTEXIST: ")
     assert "\n" not in message
+
+
+def test_a_port_another_program_holds_is_port_busy() -> None:
+    main, sub = os.openpty()
+    try:
+        path = os.ttyname(sub)
+        held = serial.Serial(path, 115200, exclusive=True)  # as a serial monitor holds it
+        try:
+            with pytest.raises(PortBusy, match=f"cannot open serial port {path}: .*another "
+                                               "program is using the port"):
+                Controller(path, timeout=0.2)
+        finally:
+            held.close()
+    finally:
+        os.close(sub)
+        os.close(main)
+
+
+def test_a_port_without_permission_is_port_permission(monkeypatch: pytest.MonkeyPatch) -> None:
+    def refuse(port: str, **kwargs: object) -> serial.SerialBase:
+        # What pyserial raises for a node outside the user's groups (root never sees it).
+        raise serial.SerialException(errno.EACCES, f"could not open port {port}: [Errno 13] "
+                                                   f"Permission denied: {port!r}")
+
+    monkeypatch.setattr(serial, "serial_for_url", refuse)
+    with pytest.raises(PortPermission, match=r"/dev/ttyACM0: Permission denied .*'dialout' "
+                                             "group") as info:
+        Controller("/dev/ttyACM0", timeout=0.2)
+    assert "\n" not in str(info.value)
 
 
 def test_bad_sim_url_gives_port_error() -> None:
@@ -326,13 +365,14 @@ def test_protocol_version_mismatch() -> None:
         Controller("sim://?protocol=7", **FAST)
 
 
-def test_pulled_cable_gives_port_error(board: tuple[VirtualFirmware, VirtualSerial]) -> None:
+def test_pulled_cable_gives_port_gone(board: tuple[VirtualFirmware, VirtualSerial]) -> None:
     _, port = board
     ctl = Controller(port, **FAST)
     ctl.set_laser(0, True)
     port.disconnect()
-    with pytest.raises(PortError, match=r"lost serial port sim://"):
+    with pytest.raises(PortGone, match=r"lost serial port sim://") as info:
         ctl.ping()
+    assert "\n" not in str(info.value)
     ctl.close()  # best effort, no exception
 
 
@@ -383,3 +423,73 @@ def test_raw_command_returns_reply_data() -> None:
 def test_bad_constructor_arguments(kwargs: dict[str, float]) -> None:
     with pytest.raises(ValueError):
         Controller("sim://", **kwargs)
+
+
+# ------------------------------------------------------------------ not triscan's firmware
+
+
+class _Talker(serial.SerialBase):
+    """A port whose far end says ``banner`` once and ``reply`` to every line it is sent."""
+
+    def __init__(self, banner: bytes, reply: bytes, baudrate: int = 115200) -> None:
+        self._out = bytearray(banner)
+        self._reply = reply
+        super().__init__("talker://", baudrate=baudrate, timeout=0.1)
+
+    def open(self) -> None:
+        self.is_open = True
+
+    def close(self) -> None:
+        self.is_open = False
+
+    def _reconfigure_port(self) -> None:
+        pass
+
+    @property
+    def in_waiting(self) -> int:
+        return len(self._out)
+
+    def read(self, size: int = 1) -> bytes:
+        if not self._out:
+            time.sleep(min(self._timeout or 0.0, 0.02))
+        data = bytes(self._out[:size])
+        del self._out[:size]
+        return data
+
+    def write(self, data: bytes) -> int:
+        self._out += self._reply * bytes(data).count(b"\n")
+        return len(data)
+
+    def reset_input_buffer(self) -> None:
+        pass  # the banner must survive the controller's flush before its first PING
+
+
+@pytest.mark.parametrize(("banner", "reply", "firmware", "said"), [
+    (b"\r\nGrbl 1.1h ['$' for help]\r\n", b"error:20\r\n", "GRBL",
+     "answered \"Grbl 1.1h ['$' for help]\", 'error:20' but never a protocol-1 reply"),
+    (b"start\necho:Marlin 2.1.2\n", b'echo:Unknown command: "X"\nok\n', "Marlin",
+     "no protocol version"),
+    (b"FabScanPi ready\n", b"?\n", "FabScanPi", "never a protocol-1 reply"),
+    (b"hello\n", b"what?\n", None, "answered 'hello', 'what?' but never"),
+], ids=["grbl", "marlin", "fabscan", "unknown"])
+def test_another_firmware_is_no_triscan_firmware_named_by_what_it_said(
+        banner: bytes, reply: bytes, firmware: str | None, said: str) -> None:
+    with pytest.raises(NoTriscanFirmware) as info:
+        Controller(_Talker(banner, reply), timeout=0.1, retries=1)
+    assert info.value.firmware == firmware
+    assert said in str(info.value) and "talker://" in str(info.value)
+    assert "\n" not in str(info.value)
+
+
+def test_garbage_only_is_wrong_baud() -> None:
+    noise = bytes([0xF8, 0x80, 0x00, 0xFE, 0x86, 0x98, 0xE0, 0x1C])  # 115200 bytes at 9600
+    with pytest.raises(WrongBaud, match=r"talker:// sent \d+ bytes at 9600 baud but not one "
+                                        "line of text") as info:
+        Controller(_Talker(noise, noise[:4], baudrate=9600), timeout=0.1, retries=1)
+    assert "\n" not in str(info.value)
+    assert isinstance(info.value, ProtocolError)
+
+
+def test_silence_is_still_a_device_timeout() -> None:
+    with pytest.raises(DeviceTimeout):
+        Controller(_Talker(b"\0\r\n", b""), timeout=0.1, retries=1)

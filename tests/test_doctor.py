@@ -22,7 +22,23 @@ from cliutil import triscan
 from scanner.devices import doctor
 from scanner.devices.discovery import KNOWN_BOARDS, SerialPortInfo
 from scanner.devices.profile import CameraProfile, DeviceProfile, SerialProfile
-from scanner.errors import CameraError, DeviceTimeout, PortError, ProtocolError
+from scanner.errors import (
+    CameraBusy,
+    CameraControlMissing,
+    CameraError,
+    CameraFormatUnavailable,
+    CameraFrameTimeout,
+    CameraGone,
+    CameraNotFound,
+    CameraPermission,
+    DeviceTimeout,
+    NoTriscanFirmware,
+    PortBusy,
+    PortGone,
+    PortNotFound,
+    PortPermission,
+    WrongBaud,
+)
 
 UNO = SerialPortInfo("/dev/ttyACM0", "Arduino Uno", 0x2341, 0x0043, "Arduino")
 CH340 = SerialPortInfo("/dev/ttyUSB0", "USB2.0-Serial", 0x1A86, 0x7523, "CH340 (Arduino clone)")
@@ -122,19 +138,51 @@ def test_the_shipped_rules_file_covers_every_known_board() -> None:
 # ---------------------------------------------------------------------- serial
 
 
-@pytest.mark.parametrize(("why", "needle"), [("busy", "close the program"),
-                                             ("permission", "dialout")])
-def test_a_port_that_cannot_be_opened(why: str, needle: str) -> None:
-    (f,) = doctor.check_serial([UNO], open_port=lambda p: why,
+def _free(port: str) -> None:
+    """An ``open_port`` for a port that opens."""
+
+
+@pytest.mark.parametrize(("error", "message", "needle"), [
+    (PortBusy, "held by another program", "close the program"),
+    (PortPermission, "permission denied", "dialout"),
+    (PortNotFound, "cannot open serial port /dev/ttyACM0: gone", "unplug and replug the board"),
+])
+def test_a_port_that_cannot_be_opened(error: type[Exception], message: str,
+                                      needle: str) -> None:
+    def refuse(port: str) -> None:
+        raise error(f"cannot open serial port {port}: gone")
+
+    (f,) = doctor.check_serial([UNO], open_port=refuse,
                                identify=lambda p, b: pytest.fail("must not identify"))
-    assert not f.ok and needle in f.fix
+    assert not f.ok and f.message == message and needle in f.fix
+
+
+def test_the_default_open_port_raises_by_type(monkeypatch: pytest.MonkeyPatch) -> None:
+    main, sub = os.openpty()
+    try:
+        path = os.ttyname(sub)
+        doctor._open_exclusive(path)  # free: opens and closes
+        import serial
+
+        held = serial.Serial(path, 115200, exclusive=True)
+        try:
+            (f,) = doctor.check_serial([SerialPortInfo(path, "pty", None, None, "")],
+                                       identify=lambda p, b: pytest.fail("must not identify"))
+        finally:
+            held.close()
+    finally:
+        os.close(sub)
+        os.close(main)
+    assert not f.ok and f.message == "held by another program" and "ModemManager" in f.fix
+    with pytest.raises(PortNotFound):
+        doctor._open_exclusive("/dev/ttyDOESNOTEXIST")
 
 
 def test_a_board_without_triscan_firmware() -> None:
     def silent(port: str, baud: int) -> str:
         raise DeviceTimeout("ID", port, 2.0)
 
-    (f,) = doctor.check_serial([UNO], open_port=lambda p: "", identify=silent)
+    (f,) = doctor.check_serial([UNO], open_port=_free, identify=silent)
     assert not f.ok and "triscan firmware flash --port /dev/ttyACM0" in f.fix
     assert "ID" in f.message
     assert "no reply to ID in 2 s: no triscan firmware (or it is still booting)" in f.message
@@ -150,7 +198,7 @@ def test_a_wrong_baud_in_the_profile_is_told_from_a_wrong_firmware() -> None:
         return "triscan 1.0.0, protocol 1"
 
     profile = DeviceProfile(serial=SerialProfile("/dev/ttyACM0", 9600))
-    (f,) = doctor.check_serial([UNO], profile=profile, open_port=lambda p: "",
+    (f,) = doctor.check_serial([UNO], profile=profile, open_port=_free,
                                identify=only_115200)
     assert tried == [9600, 115200]
     assert not f.ok and "9600 baud is wrong" in f.message and "answers at 115200" in f.message
@@ -165,7 +213,7 @@ def test_the_profiles_baud_is_used_for_its_port() -> None:
         return "triscan 1.0.0, protocol 1"
 
     profile = DeviceProfile(serial=SerialProfile("/dev/ttyUSB0", 57600))
-    ok = doctor.check_serial([UNO, CH340], profile=profile, open_port=lambda p: "", identify=at)
+    ok = doctor.check_serial([UNO, CH340], profile=profile, open_port=_free, identify=at)
     assert all(f.ok for f in ok)
     assert tried == [("/dev/ttyACM0", 115200), ("/dev/ttyUSB0", 57600)]
     assert "57600 baud" in ok[1].message
@@ -176,19 +224,30 @@ def test_wrong_baud_and_no_firmware_at_115200_either() -> None:
         raise DeviceTimeout("PING", port, 2.0)
 
     profile = DeviceProfile(serial=SerialProfile("/dev/ttyACM0", 9600))
-    (f,) = doctor.check_serial([UNO], profile=profile, open_port=lambda p: "", identify=never)
+    (f,) = doctor.check_serial([UNO], profile=profile, open_port=_free, identify=never)
     assert not f.ok and "no triscan firmware" in f.message and "9600" in f.message
     assert "triscan firmware flash --port /dev/ttyACM0" in f.fix
 
 
 def test_another_firmware_is_named() -> None:
     def grbl(port: str, baud: int) -> str:
-        raise ProtocolError(f"device on {port} answered \"Grbl 1.1h ['$' for help]\", "
-                            "'error:20' but never a protocol-1 reply")
+        raise NoTriscanFirmware(f"device on {port} answered \"Grbl 1.1h ['$' for help]\", "
+                                "'error:20' but never a protocol-1 reply", firmware="GRBL")
 
-    (f,) = doctor.check_serial([UNO], open_port=lambda p: "", identify=grbl)
+    (f,) = doctor.check_serial([UNO], open_port=_free, identify=grbl)
     assert not f.ok and "GRBL" in f.message and "Grbl 1.1h" in f.message
     assert f.fix == "flash the triscan firmware: 'triscan firmware flash --port /dev/ttyACM0'"
+
+
+def test_garbage_at_the_firmwares_baud_rate_is_another_baud_rate() -> None:
+    def garbage(port: str, baud: int) -> str:
+        raise WrongBaud(f"{port} sent 40 bytes at {baud} baud but not one line of text: the "
+                        "board talks at another baud rate")
+
+    (f,) = doctor.check_serial([UNO], open_port=_free, identify=garbage)
+    assert not f.ok and f.message.startswith("/dev/ttyACM0 sent 40 bytes at 115200 baud")
+    assert f.fix == ("flash the triscan firmware, which talks at 115200 baud: 'triscan "
+                     "firmware flash --port /dev/ttyACM0'")
 
 
 def test_a_firmware_of_another_protocol_version_through_sim() -> None:
@@ -219,7 +278,7 @@ def test_a_url_port_in_the_profile_is_checked() -> None:
 
 def test_a_profile_port_that_is_not_plugged_in() -> None:
     profile = DeviceProfile(serial=SerialProfile("/dev/ttyACM3"))
-    found = doctor.check_serial([UNO], profile=profile, open_port=lambda p: "",
+    found = doctor.check_serial([UNO], profile=profile, open_port=_free,
                                 identify=lambda p, b: "triscan 1.0.0, protocol 1")
     assert [f.ok for f in found] == [False, True]
     assert "/dev/ttyACM3" in found[0].message and "not plugged in" in found[0].message
@@ -230,9 +289,9 @@ def test_a_profile_port_that_is_not_plugged_in() -> None:
 
 def test_a_port_lost_while_identifying_is_not_called_a_firmware_problem() -> None:
     def lost(port: str, baud: int) -> str:
-        raise PortError(f"lost serial port {port}: device reports readiness but returned no data")
+        raise PortGone(f"lost serial port {port}: device reports readiness but returned no data")
 
-    (f,) = doctor.check_serial([UNO], open_port=lambda p: "", identify=lost)
+    (f,) = doctor.check_serial([UNO], open_port=_free, identify=lost)
     assert not f.ok and "lost serial port" in f.message and "replug" in f.fix
 
 
@@ -282,7 +341,7 @@ def test_grbl_is_named_by_what_it_said(other_firmware: Any,
     path = other_firmware(b"\r\nGrbl 1.1h ['$' for help]\r\n", b"error:20\r\n")
     monkeypatch.setattr(doctor, "SERIAL_TIMEOUT_S", 0.5)  # the default identify's deadline
     (f,) = doctor.check_serial([SerialPortInfo(path, "pty", None, None, "")],
-                               open_port=lambda p: "")
+                               open_port=_free)
     assert not f.ok and f.message.startswith("another firmware answers, GRBL"), f
     assert "answered \"Grbl 1.1h ['$' for help]\", 'error:20' but never a protocol-1 reply" \
         in f.message
@@ -293,7 +352,7 @@ def test_marlin_is_named_by_what_it_said(other_firmware: Any) -> None:
     path = other_firmware(b"start\necho:Marlin 2.1.2\n",
                           b'echo:Unknown command: "X"\nok\n')
     (f,) = doctor.check_serial([SerialPortInfo(path, "pty", None, None, "")],
-                               open_port=lambda p: "", identify=lambda p, b: doctor._identify(
+                               open_port=_free, identify=lambda p, b: doctor._identify(
                                    p, b, timeout_s=0.5))
     assert not f.ok and f.message.startswith("another firmware answers, Marlin"), f
     assert "no protocol version" in f.message and "'echo:Marlin 2.1.2'" in f.message
@@ -324,7 +383,8 @@ CAM = CameraProfile("/dev/video0", "HD Pro Webcam C920", "MJPG", (1280, 960), 2,
 class FakeCamera:
     """Just what the doctor uses of a V4L2Camera."""
 
-    def __init__(self, card: str = "HD Pro Webcam C920", *, capture_error: str = "",
+    def __init__(self, card: str = "HD Pro Webcam C920", *,
+                 capture_error: CameraError | None = None,
                  size: tuple[int, int] = (1280, 960)) -> None:
         self.card, self.pixel_format, self.size = card, "MJPG", size
         self.capture_error = capture_error
@@ -334,8 +394,8 @@ class FakeCamera:
 
     def capture(self, *, timeout: float = 5.0) -> Any:
         self.timeouts.append(timeout)
-        if self.capture_error:
-            raise CameraError(self.capture_error)
+        if self.capture_error is not None:
+            raise self.capture_error
         return SimpleNamespace(image=np.zeros((self.size[1], self.size[0], 3), np.uint8))
 
     def set_controls(self, values: Mapping[str, int | bool | str]) -> dict[str, int]:
@@ -346,9 +406,9 @@ class FakeCamera:
         self.closed = True
 
 
-def _raising(message: str) -> Any:
+def _raising(error: Exception) -> Any:
     def opener(path: str, **kwargs: Any) -> FakeCamera:
-        raise CameraError(message)
+        raise error
 
     return opener
 
@@ -376,46 +436,56 @@ NODE = "/dev/video0"
 
 
 @pytest.mark.parametrize(("error", "in_fix"), [
-    (f"camera {NODE}: no such device (is it plugged in? `triscan devices` lists the cameras)",
-     "triscan devices set --video /dev/videoN"),
-    (f"camera {NODE} is in use by another program (close it; `fuser -v {NODE}` shows which)",
-     f"fuser -v {NODE}"),
-    (f"camera {NODE}: permission denied (add yourself to the video group: sudo usermod -aG "
-     "video $USER, then log in again)", "usermod -aG video"),
-    (f"camera {NODE} delivers YUYV 640x480 when asked for MJPG 1280x960 (it lists MJPG at "
-     "1280x720, 640x480)", f"triscan devices set --video {NODE} --format MJPG --size 1280x720"),
-    (f"camera {NODE} does not offer MJPG (it offers H264, GREY, YUYV)",
+    (CameraNotFound(f"camera {NODE}: no such device (is it plugged in? `triscan devices` lists "
+                    "the cameras)"), "triscan devices set --video /dev/videoN"),
+    (CameraBusy(f"camera {NODE} is in use by another program (close it; `fuser -v {NODE}` "
+                "shows which)"), f"fuser -v {NODE}"),
+    (CameraPermission(f"camera {NODE}: permission denied (add yourself to the video group: "
+                      "sudo usermod -aG video $USER, then log in again)"), "usermod -aG video"),
+    (CameraFormatUnavailable(
+        f"camera {NODE} delivers YUYV 640x480 when asked for MJPG 1280x960 (it lists MJPG at "
+        "1280x720, 640x480)", pixel_format="MJPG", size=(1280, 960),
+        offered={"MJPG": [(1280, 720), (640, 480)], "YUYV": [(640, 480)]}),
+     f"triscan devices set --video {NODE} --format MJPG --size 1280x720"),
+    (CameraFormatUnavailable(f"camera {NODE} does not offer MJPG (it offers H264, GREY, YUYV)",
+                             pixel_format="MJPG", offered={"H264": [(1920, 1080)],
+                                                           "GREY": [(640, 480)],
+                                                           "YUYV": [(640, 480)]}),
      f"triscan devices set --video {NODE} --format YUYV --size WxH"),
-    (f"camera {NODE} has no control 'gain' (it has: brightness, contrast)",
+    (CameraControlMissing(f"camera {NODE} has no control 'gain' (it has: brightness, contrast)"),
      f"triscan devices show {NODE}' lists the controls"),
-    (f"camera {NODE} refused exposure_time_absolute = 150: an automatic mode overrides it",
+    (CameraControlMissing(f"camera {NODE} refused exposure_time_absolute = 150: an automatic "
+                          "mode overrides it"), f"triscan devices show {NODE}' lists the controls"),
+    (CameraControlMissing(f"camera {NODE}: exposure_time_absolute must be 3 to 2047, got 5000"),
      f"triscan devices show {NODE}' lists the controls"),
-    (f"camera {NODE}: exposure_time_absolute must be 3 to 2047, got 5000",
-     f"triscan devices show {NODE}' lists the controls"),
-    (f"camera {NODE} cannot be opened: Input/output error", "replug the camera"),
-    (f"camera {NODE} disconnected", "replug the camera"),
-])
-def test_each_profile_camera_failure_has_its_fix(error: str, in_fix: str) -> None:
+    (CameraError(f"camera {NODE} cannot be opened: Input/output error"), "replug the camera"),
+    (CameraGone(f"camera {NODE} disconnected"), "replug the camera"),
+], ids=["not-found", "busy", "permission", "size", "format", "no-control", "refused",
+        "out-of-range", "other", "gone"])
+def test_each_profile_camera_failure_has_its_fix(error: CameraError, in_fix: str) -> None:
     found = doctor.check_profile_camera(profile=DeviceProfile(camera=CAM),
                                         opener=_raising(error))
-    assert not found[0].ok and found[0].message == error
+    assert not found[0].ok and found[0].message == str(error)
     assert in_fix in found[0].fix, found[0].fix
     assert found[0].fix.count(". ") == 0  # one sentence
     assert found[-1].ok  # the lag was measured, whatever the camera does now
 
 
 def test_long_lists_in_camera_errors_are_shortened() -> None:
-    offers = ", ".join(f"F{i:03d}" for i in range(80))
+    offered = {f"F{i:03d}": [(640, 480)] for i in range(80)} | {"GREY": [(640, 480)]}
     (f, _lag) = doctor.check_profile_camera(
         profile=DeviceProfile(camera=CAM),
-        opener=_raising(f"camera {NODE} does not offer MJPG (it offers {offers}, GREY)"))
+        opener=_raising(CameraFormatUnavailable(
+            f"camera {NODE} does not offer MJPG (it offers {', '.join(offered)})",
+            pixel_format="MJPG", offered=offered)))
     assert f.message == (f"camera {NODE} does not offer MJPG (it offers F000, F001, F002, F003, "
                          "F004, F005, F006, F007, ... 73 more)")
     assert "--format GREY" in f.fix  # chosen from the whole list
 
 
 def test_a_profile_camera_that_sends_no_frame() -> None:
-    cam = FakeCamera(capture_error=f"camera {NODE} delivered no frame within 3.0 s")
+    cam = FakeCamera(capture_error=CameraFrameTimeout(f"camera {NODE} delivered no frame "
+                                                      "within 3.0 s"))
     (f, _lag) = doctor.check_profile_camera(profile=DeviceProfile(camera=CAM),
                                            opener=lambda path, **kw: cam)
     assert not f.ok and "no frame within 3.0 s" in f.message

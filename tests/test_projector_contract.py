@@ -30,6 +30,7 @@ import numpy as np
 import pytest
 
 from scanner.devices.projector import Projector, ProjectorError
+from scanner.errors import DeviceError, ProjectorGone
 from scanner.processing.geometry import CameraModel
 from sim.projector import ProjectorSpec, SimProjector, default_projector
 from sim.rig import default_rig
@@ -58,12 +59,15 @@ class Backend:
     read : callable
         ``read(t)``: the pattern on screen at ``time.monotonic`` time ``t``
         as the backend stores it, or None before the first one.
+    unplug : callable
+        ``unplug()`` takes the display away behind the projector's back.
     """
 
     kind: str
     device: Projector
     make: Callable[[float], Projector]
     read: Callable[[float], np.ndarray | None]
+    unplug: Callable[[], None]
 
     def screen(self, t: float | None = None) -> np.ndarray | None:
         """What is on screen at ``t`` (default: once a pattern shown now is), (H, W, 3) BGR."""
@@ -88,7 +92,7 @@ def _sim_backend() -> Backend:
         return SimProjector(spec, latency_s=latency_s)
 
     device = make(LATENCY_S)
-    return Backend("sim", device, make, device.pattern_at)
+    return Backend("sim", device, make, device.pattern_at, device.disconnect)
 
 
 def _pygame_backend(kind: str, display: int) -> Backend:
@@ -98,8 +102,11 @@ def _pygame_backend(kind: str, display: int) -> Backend:
         return PygameProjector(display=display, latency_s=latency_s)
 
     device = make(LATENCY_S)
-    # The window holds only its current pattern, there from the flip on.
-    return Backend(kind, device, make, lambda t: device.screen())
+    import pygame
+
+    # The window holds only its current pattern, there from the flip on; SDL shut down
+    # under it is what a display that went away looks like.
+    return Backend(kind, device, make, lambda t: device.screen(), pygame.display.quit)
 
 
 @pytest.fixture(params=BACKENDS)
@@ -270,6 +277,19 @@ class TestProjectorContract:
             p.blank()
         p.close()
         assert p.shown == 1
+
+    def test_a_display_that_goes_away_is_projector_gone(self, projector: Backend) -> None:
+        """A display lost while in use raises ProjectorGone (a ProjectorError, a DeviceError)
+        naming the projector, in one line; close() after it does not raise."""
+        p = projector.device
+        p.show(_noise(p))
+        projector.unplug()
+        with pytest.raises(ProjectorGone, match=rf"projector {re.escape(p.name)}\b") as info:
+            p.show(_noise(p, seed=1))
+        assert isinstance(info.value, ProjectorError) and isinstance(info.value, DeviceError)
+        assert "\n" not in str(info.value)
+        assert p.shown == 1
+        p.close()
 
     def test_context_manager_closes(self, projector: Backend) -> None:
         """``with`` gives the projector itself and closes it on the way out, even on error."""

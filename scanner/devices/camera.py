@@ -26,7 +26,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from scanner.errors import CameraError
+from scanner.errors import (
+    CameraControlMissing,
+    CameraError,
+    CameraFormatUnavailable,
+    CameraFrameTimeout,
+)
 
 log = logging.getLogger(__name__)
 
@@ -178,7 +183,7 @@ class Camera(abc.ABC):
         Parameters
         ----------
         timeout : float
-            Seconds to wait for a frame before raising :class:`CameraError`.
+            Seconds to wait for a frame before raising :class:`CameraFrameTimeout`.
         not_before : float or None
             A ``time.monotonic`` time; frames whose exposure started earlier are
             stale (they may predate a laser or table change) and are dropped.
@@ -190,9 +195,15 @@ class Camera(abc.ABC):
 
         Raises
         ------
+        CameraFrameTimeout
+            When no fresh frame comes within ``timeout`` (naming the camera and
+            the time waited).
+        CameraFormatUnavailable
+            For a frame of the wrong size or type.
+        CameraGone
+            When the camera disconnected (raised by the backend).
         CameraError
-            When closed, disconnected, on a timeout (naming the camera and the
-            time waited) or for a frame of the wrong size.
+            When closed.
         """
         if self._closed:
             raise CameraError(f"camera {self.name} is closed")
@@ -206,8 +217,8 @@ class Camera(abc.ABC):
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 stale = f" ({dropped} stale frames dropped)" if dropped else ""
-                raise CameraError(f"camera {self.name} delivered no fresh frame within "
-                                  f"{time.monotonic() - start:.1f} s{stale}")
+                raise CameraFrameTimeout(f"camera {self.name} delivered no fresh frame within "
+                                         f"{time.monotonic() - start:.1f} s{stale}")
             image, raw_stamp = self._capture(remaining, hint)
             stamp = raw_stamp - self.timestamp_lag_s
             if hint is not None and stamp < wanted:
@@ -218,10 +229,9 @@ class Camera(abc.ABC):
             break
         w, h = self.size
         if image.shape != (h, w, 3) or image.dtype != np.uint8:
-            raise CameraError(
+            raise CameraFormatUnavailable(
                 f"camera {self.name} delivered a {image.shape} {image.dtype} frame, "
-                f"expected ({h}, {w}, 3) uint8"
-            )
+                f"expected ({h}, {w}, 3) uint8", size=self.size)
         self._count += 1
         return Frame(image, stamp, self._count - 1)
 
@@ -256,9 +266,12 @@ class Camera(abc.ABC):
 
         Raises
         ------
-        CameraError
+        CameraControlMissing
             For a control the camera lacks (listing the ones it has), a value
-            out of range, a read-only control, or a value the camera did not keep.
+            out of range, a read-only control, or a value the camera refused or
+            did not keep.
+        CameraError
+            When closed.
         """
         if self._closed:
             raise CameraError(f"camera {self.name} is closed")
@@ -271,7 +284,8 @@ class Camera(abc.ABC):
             ctl = have.get(name)
             if ctl is None:
                 known = ", ".join(sorted(have)) or "none"
-                raise CameraError(f"camera {self.name} has no control {key!r} (it has: {known})")
+                raise CameraControlMissing(f"camera {self.name} has no control {key!r} "
+                                           f"(it has: {known})")
             plan[name] = self._check_value(ctl, raw)
         # Automatic modes go first, switched off where a manual value would be overridden.
         order: dict[str, int] = {}
@@ -293,14 +307,14 @@ class Camera(abc.ABC):
         got = {name: after[name].value for name in order}
         for name, value in order.items():
             if have[name].kind != "button" and got[name] != value:
-                raise CameraError(f"camera {self.name} kept {name} at {got[name]} after "
-                                  f"{value} was asked")
+                raise CameraControlMissing(f"camera {self.name} kept {name} at {got[name]} "
+                                           f"after {value} was asked")
         return {k: int(v) for k, v in got.items() if v is not None}
 
     def _check_value(self, ctl: Control, raw: int | bool | str) -> int:
-        """``raw`` as the integer ``ctl`` takes, or CameraError saying what is allowed."""
+        """``raw`` as the integer ``ctl`` takes, or CameraControlMissing saying what is allowed."""
         if not ctl.writable:
-            raise CameraError(f"camera {self.name}: control {ctl.name} is read-only")
+            raise CameraControlMissing(f"camera {self.name}: control {ctl.name} is read-only")
         if ctl.kind == "button":
             return 1  # pressing it; a button has no range or value
         if isinstance(raw, str):
@@ -313,19 +327,19 @@ class Camera(abc.ABC):
                 raw = int(label, 0)
             except ValueError:
                 opts = ", ".join(f"{k} ({v})" for k, v in ctl.menu.items()) or "an integer"
-                raise CameraError(f"camera {self.name}: {ctl.name} cannot be {raw!r} "
-                                  f"(it takes {opts})") from None
+                raise CameraControlMissing(f"camera {self.name}: {ctl.name} cannot be {raw!r} "
+                                           f"(it takes {opts})") from None
         value = int(raw)
         if ctl.kind == "menu":
             if value not in ctl.menu:
                 opts = ", ".join(f"{k} ({v})" for k, v in ctl.menu.items())
-                raise CameraError(f"camera {self.name}: {ctl.name} cannot be {value} "
-                                  f"(it takes {opts})")
+                raise CameraControlMissing(f"camera {self.name}: {ctl.name} cannot be {value} "
+                                           f"(it takes {opts})")
         elif not ctl.minimum <= value <= ctl.maximum or (
                 ctl.step > 1 and (value - ctl.minimum) % ctl.step):
             step = f" in steps of {ctl.step}" if ctl.step > 1 else ""
-            raise CameraError(f"camera {self.name}: {ctl.name} must be {ctl.minimum} to "
-                              f"{ctl.maximum}{step}, got {value}")
+            raise CameraControlMissing(f"camera {self.name}: {ctl.name} must be {ctl.minimum} "
+                                       f"to {ctl.maximum}{step}, got {value}")
         return value
 
     @property
@@ -360,7 +374,8 @@ class Camera(abc.ABC):
 
     @abc.abstractmethod
     def _capture(self, timeout: float, not_before: float | None) -> tuple[np.ndarray, float]:
-        """Return ``(image, exposure_start)`` or raise :class:`CameraError` after ``timeout`` s.
+        """Return ``(image, exposure_start)`` or raise :class:`CameraFrameTimeout` after
+        ``timeout`` s (:class:`CameraGone` when the camera is lost).
 
         ``exposure_start`` is on the backend's own clock (before ``timestamp_lag_s``
         is subtracted).  ``not_before`` is a hint on that clock: a backend may
@@ -373,8 +388,8 @@ class Camera(abc.ABC):
         return {}
 
     def _set_control(self, name: str, value: int) -> None:
-        """Set one control (already checked); CameraError if the camera refuses."""
-        raise CameraError(f"camera {self.name} has no controls")
+        """Set one control (already checked); CameraControlMissing if the camera refuses."""
+        raise CameraControlMissing(f"camera {self.name} has no controls")
 
     def _exposure_s(self) -> float | None:
         """Exposure time in seconds, or None (default)."""

@@ -6,6 +6,10 @@ the board does: move the table, switch lasers, read settings.  Every command
 line is numbered and checksummed, so a command whose reply is lost can be
 sent again without being executed twice; a lost reply costs one ``timeout``.
 
+The lines themselves (framing, checksums, line numbers, resends, finding the
+replies among noise) are `scanner.devices.serial_lines`'s; this module gives
+commands their meaning.
+
 Laser safety: whenever a command fails, the controller tries to switch every
 laser off before the error reaches the caller, and `Controller.close` does so
 too.  The firmware's own watchdog covers a host that dies.
@@ -13,11 +17,9 @@ too.  The firmware's own watchdog covers a host that dies.
 
 from __future__ import annotations
 
-import errno
 import logging
 import math
 import operator
-import os
 import re
 import threading
 import time
@@ -27,37 +29,34 @@ from typing import Self
 
 import serial
 
-from scanner.devices.plugins import register_serial_url_handlers
+from scanner.devices.serial_lines import (
+    FRAME_OVERHEAD,
+    MAX_LINE,
+    LineLink,
+    format_number,
+    open_port,
+    other_firmware,
+    parse_fields,
+)
 from scanner.errors import (
     DeviceError,
     DeviceTimeout,
     FirmwareError,
     InputError,
+    NoTriscanFirmware,
     PortError,
     ProtocolError,
 )
 
-__all__ = ["SUPPORTED_PROTOCOL", "ArgumentError", "Controller", "FirmwareInfo"]
+__all__ = ["MAX_LINE", "SUPPORTED_PROTOCOL", "ArgumentError", "Controller", "FirmwareInfo"]
 
 log = logging.getLogger(__name__)
 
 SUPPORTED_PROTOCOL = 1
-MAX_LINE = 64  # bytes per line without the newline (PROTOCOL.md)
 MAX_LASERS = 4
-_MAX_LINE_NUMBER = 999_999_999
-_FRAME_OVERHEAD = len(f"N{_MAX_LINE_NUMBER} ") + len("*255")
 _MAX_ANGLE = 1e9  # far beyond the firmware's range, but keeps lines short
-_RX_LIMIT = 4096  # a longer run of bytes without a newline is noise
-
-# Leftmost position from which the rest of the line is a whole reply.  Garbage
-# before a reply on the same line is skipped because "ok" must be followed by a
-# space or the end of the line.
-_REPLY_RE = re.compile(r"(?:ok(?: (?P<data>.*))?|error: (?P<reason>.*))$")
-_EXPECTED_RE = re.compile(r"line number expected (\d+)")
 _TOKEN_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _VALUE_RE = re.compile(r"[!-)+-~]+")  # printable, no space and no '*'
-# The line reached the firmware damaged and was not executed: sending it again is safe.
-_TRANSIT_ERRORS = frozenset({"checksum", "line too long"})
 
 
 class ArgumentError(InputError, ValueError):
@@ -94,19 +93,6 @@ class FirmwareInfo:
     lasers: int
 
 
-def _checksum(text: str) -> int:
-    value = 0
-    for byte in text.encode("ascii"):
-        value ^= byte
-    return value
-
-
-def _format_number(value: float) -> str:
-    """Decimal notation without exponent, as the firmware parses it."""
-    text = f"{value:.6f}".rstrip("0").rstrip(".")
-    return "0" if text in ("", "-0") else text
-
-
 def _finite(value: float, what: str) -> float:
     try:
         number = float(value)
@@ -115,33 +101,6 @@ def _finite(value: float, what: str) -> float:
     if not math.isfinite(number) or abs(number) > _MAX_ANGLE:
         raise ArgumentError(f"{what} must be a finite number of degrees, got {value!r}")
     return number
-
-
-def _fields(data: str) -> dict[str, str]:
-    """Parse ``key=value key=value`` reply data."""
-    out: dict[str, str] = {}
-    for token in data.split():
-        key, sep, value = token.partition("=")
-        if sep:
-            out[key] = value
-    return out
-
-
-def _open_reason(exc: BaseException) -> str:
-    """A one-line reason why a port did not open, with a hint where one helps."""
-    code = getattr(exc, "errno", None)
-    hints = {
-        errno.ENOENT: "is the scanner plugged in and the port name right?",
-        errno.ENODEV: "is the scanner plugged in and the port name right?",
-        errno.ENXIO: "is the scanner plugged in and the port name right?",
-        errno.EACCES: "on Linux, add your user to the 'dialout' group and log in again",
-        errno.EPERM: "on Linux, add your user to the 'dialout' group and log in again",
-        errno.EBUSY: "another program is using the port",
-        errno.EAGAIN: "another program is using the port",
-    }
-    if isinstance(code, int) and code in hints:
-        return f"{os.strerror(code)} ({hints[code]})"
-    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 class Controller:
@@ -168,10 +127,17 @@ class Controller:
 
     Raises
     ------
+    PortNotFound, PortPermission, PortBusy
+        If the port does not exist, may not be opened, or another program holds it.
     PortError
-        If the port cannot be opened.
+        If the port cannot be opened for another reason (the message says which).
     DeviceTimeout
-        If the board does not answer ``PING`` within ``timeout * (retries + 1)`` s.
+        If nothing at all answers ``PING`` within ``timeout * (retries + 1)`` s.
+    NoTriscanFirmware
+        If something answers, but not triscan's firmware (GRBL, Marlin, ...):
+        ``firmware`` names it where it could be recognised.
+    WrongBaud
+        If the port delivers only bytes that form no line (another baud rate).
     ProtocolError
         If the firmware speaks another protocol version.
 
@@ -201,10 +167,7 @@ class Controller:
         self.retries = retries
         self.line_numbers = line_numbers
         self._lock = threading.RLock()
-        self._rx = bytearray()
-        self._next = 1
         self._in_safety = False
-        self._answering = True  # False after a timeout, until the board answers again
         self._closed = False
         self._info: FirmwareInfo | None = None
         # For deadlines of WAIT: the last target and when the move to it should end.
@@ -214,7 +177,7 @@ class Controller:
 
         if isinstance(port, str):
             self.port = port
-            self._ser = self._open(port, baudrate)
+            self._ser = open_port(port, baudrate, self.timeout)
             self._owns_port = True
         elif isinstance(port, serial.SerialBase):
             self.port = str(getattr(port, "port", None) or getattr(port, "name", None) or port)
@@ -225,23 +188,18 @@ class Controller:
         else:
             raise TypeError(f"port must be a port name or a serial.SerialBase, got {port!r}")
         self._saved_timeout = self._ser.timeout
+        self._link = LineLink(self._ser, self.port, line_numbers=line_numbers)
         try:
+            self._link.listen()  # what a board that is not triscan's says names it
             self._sync()
             self.identify()
+            self._link.listen(False)
             self.lasers_off()
             self._read_motion()
         except BaseException:
             self._release_port()
             self._closed = True
             raise
-
-    def _open(self, port: str, baudrate: int) -> serial.SerialBase:
-        register_serial_url_handlers()  # plugin schemes such as sim://
-        try:
-            return serial.serial_for_url(port, baudrate=baudrate, timeout=self.timeout,
-                                         exclusive=True)
-        except (serial.SerialException, OSError, ValueError) as exc:
-            raise PortError(f"cannot open serial port {port}: {_open_reason(exc)}") from exc
 
     # ------------------------------------------------------------------ properties
 
@@ -291,8 +249,10 @@ class Controller:
             If the firmware answers ``error: <reason>``.
         DeviceTimeout
             If no reply comes after ``retries`` resends.
+        PortGone
+            If the port fails (cable pulled).
         PortError
-            If the port fails (cable pulled) or the controller is closed.
+            If the controller is closed.
 
         Notes
         -----
@@ -315,7 +275,7 @@ class Controller:
 
     def _check_line(self, line: str) -> str:
         cmd = line.strip() if isinstance(line, str) else ""
-        limit = MAX_LINE - _FRAME_OVERHEAD if self.line_numbers else MAX_LINE
+        limit = MAX_LINE - FRAME_OVERHEAD if self.line_numbers else MAX_LINE
         if not cmd:
             raise ArgumentError(f"empty command line {line!r}")
         if any(not " " <= c <= "~" for c in cmd) or "*" in cmd:
@@ -328,177 +288,13 @@ class Controller:
         if self._closed:
             raise PortError(f"the controller of {self.port} is closed")
 
-    def _frame(self, cmd: str) -> tuple[int | None, str]:
-        if not self.line_numbers:
-            return None, cmd + "\n"
-        if self._next > _MAX_LINE_NUMBER:
-            self._resync()
-        number = self._next
-        body = f"N{number} {cmd}"
-        return number, f"{body}*{_checksum(body)}\n"
-
     def _transact(self, cmd: str, timeout: float, retries: int | None = None) -> str:
         """One command exchange with resends; no laser safety (callers add it)."""
-        retries = self.retries if retries is None else retries
-        if not self.line_numbers:
-            retries = 0  # without numbers a resend could execute a command twice
-        start = time.monotonic()
-        number, framed = self._frame(cmd)
-        attempts = 0
-        resynced = False
-        while True:
-            attempts += 1
-            self._discard_input()
-            log.debug("%s > %s", self.port, framed.rstrip())
-            self._write(framed.encode("ascii"))
-            reply = self._read_reply(time.monotonic() + timeout)
-            if reply is None:
-                if attempts <= retries:
-                    log.info("no reply to %r from %s within %.2f s; sending it again",
-                             cmd, self.port, timeout)
-                    continue
-                if number is not None:
-                    self._next = number + 1  # it may have been executed; a mismatch resyncs
-                self._answering = False
-                times = "once" if attempts == 1 else f"{attempts} times"
-                raise DeviceTimeout(cmd, self.port, time.monotonic() - start, f"sent {times}")
-            self._answering = True
-            ok, text = reply
-            if ok:
-                if number is not None:
-                    self._next = number + 1
-                return text
-            if text in _TRANSIT_ERRORS and attempts <= retries:
-                log.info("%s received %r damaged (%s); sending it again", self.port, cmd, text)
-                continue
-            expected = _EXPECTED_RE.fullmatch(text)
-            if expected and number is not None and not resynced:
-                # The firmware did not execute this line; it lost count (restarted?).
-                log.warning("%s expected line %s but was sent line %d (did the board "
-                            "restart?); restarting line numbers", self.port,
-                            expected.group(1), number)
-                self._resync()
-                number, framed = self._frame(cmd)
-                resynced = True
-                attempts = 0
-                continue
-            if number is not None and text not in _TRANSIT_ERRORS and not expected:
-                self._next = number + 1  # the line was accepted, the command refused
-            raise FirmwareError(cmd, self.port, text)
+        return self._link.transact(cmd, timeout, self.retries if retries is None else retries)
 
     def _sync(self) -> None:
-        """Find the firmware's replies in the byte stream and restart line numbers.
-
-        A board that resets when the port opens (Arduino auto-reset) may need
-        a second or two; PING is repeated every half second meanwhile.
-        """
-        body = "N0 PING" if self.line_numbers else "PING"
-        framed = (f"{body}*{_checksum(body)}\n" if self.line_numbers else "PING\n").encode()
-        start = time.monotonic()
-        deadline = start + self.timeout * (self.retries + 1)
-        interval = min(self.timeout, 0.5)
-        sent = 0
-        last_error = ""
-        self._discard_input()
-        self._write(b"\n")  # ends any partial line left in the firmware's buffer
-        while True:
-            now = time.monotonic()
-            if now >= deadline:
-                detail = f"while connecting; sent {sent} times"
-                if last_error:
-                    detail += f"; last answer 'error: {last_error}'"
-                raise DeviceTimeout("PING", self.port, now - start, detail)
-            log.debug("%s > %s", self.port, framed.decode().rstrip())
-            self._write(framed)
-            sent += 1
-            attempt_end = min(deadline, now + interval)
-            while (reply := self._read_reply(attempt_end)) is not None:
-                ok, text = reply
-                if ok:
-                    break
-                last_error = text  # maybe the answer to the partial line; keep reading
-            if reply is not None:
-                break
-        if sent > 1:
-            # a late answer to an earlier PING must not pass for the next reply
-            drain_end = time.monotonic() + min(self.timeout, 0.1)
-            while self._read_line(drain_end) is not None:
-                pass
-        self._next = 1
-
-    def _resync(self) -> None:
-        body = "N0 PING"
-        framed = f"{body}*{_checksum(body)}\n".encode()
-        start = time.monotonic()
-        for _ in range(self.retries + 1):
-            self._discard_input()
-            log.debug("%s > %s", self.port, body)
-            self._write(framed)
-            reply = self._read_reply(time.monotonic() + self.timeout)
-            if reply is not None and reply[0]:
-                self._next = 1
-                return
-        raise DeviceTimeout("PING", self.port, time.monotonic() - start,
-                            "while restarting line numbers")
-
-    def _read_reply(self, deadline: float) -> tuple[bool, str] | None:
-        """Read lines until a reply (ok, data) or (False, reason); None at the deadline."""
-        while True:
-            raw = self._read_line(deadline)
-            if raw is None:
-                return None
-            reply = self._parse_reply(raw)
-            if reply is None:
-                log.debug("%s < (ignored) %r", self.port, raw)
-                continue
-            log.debug("%s < %s", self.port, ("ok " if reply[0] else "error: ") + reply[1])
-            return reply
-
-    @staticmethod
-    def _parse_reply(raw: bytes) -> tuple[bool, str] | None:
-        if raw.startswith(b"#"):  # comments start exactly at the start of a line
-            return None
-        text = "".join(c for c in raw.decode("latin-1") if " " <= c <= "~")
-        match = _REPLY_RE.search(text)
-        if match is None:
-            return None
-        if match.group("reason") is not None:
-            return False, match.group("reason").strip()
-        return True, (match.group("data") or "").strip()
-
-    def _read_line(self, deadline: float) -> bytes | None:
-        while True:
-            newline = self._rx.find(b"\n")
-            if newline >= 0:
-                line = bytes(self._rx[:newline])
-                del self._rx[: newline + 1]
-                return line
-            if len(self._rx) > _RX_LIMIT:
-                log.debug("%s: discarding %d bytes without newline", self.port, len(self._rx))
-                self._rx.clear()
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return None
-            try:
-                self._ser.timeout = remaining
-                chunk = self._ser.read(max(1, min(self._ser.in_waiting, _RX_LIMIT)))
-            except (serial.SerialException, OSError) as exc:
-                raise PortError(f"lost serial port {self.port}: {exc}") from exc
-            self._rx += chunk
-
-    def _write(self, data: bytes) -> None:
-        try:
-            self._ser.write(data)
-        except (serial.SerialException, OSError) as exc:
-            raise PortError(f"lost serial port {self.port}: {exc}") from exc
-
-    def _discard_input(self) -> None:
-        # Late replies of earlier attempts must not be taken for this one's.
-        self._rx.clear()
-        try:
-            self._ser.reset_input_buffer()
-        except (serial.SerialException, OSError) as exc:
-            raise PortError(f"lost serial port {self.port}: {exc}") from exc
+        """Find the firmware's replies and restart line numbers (PING for the whole deadline)."""
+        self._link.sync(self.timeout, self.retries)
 
     def _safety_off(self) -> None:
         """After a failed command: lasers off, best effort, never raising."""
@@ -531,17 +327,24 @@ class Controller:
 
         Raises
         ------
+        NoTriscanFirmware
+            If the reply has no protocol version or ID is refused: another
+            firmware answers (the message adds what else it said while connecting).
         ProtocolError
-            If the reply lacks the fields or names another protocol version.
+            If the reply names another protocol version or no valid laser count.
         """
-        data = self.command("ID")
-        fields = _fields(data)
+        try:
+            data = self.command("ID")
+        except FirmwareError as exc:  # every triscan firmware knows ID
+            raise self._not_triscan(f"device on {self.port} refused ID ({exc.reason}); is it "
+                                    "a triscan firmware?", exc.reason) from exc
+        fields = parse_fields(data)
         try:
             protocol = int(fields["protocol"])
         except (KeyError, ValueError):
-            raise ProtocolError(
-                f"device on {self.port} answered ID with {data!r}, which has no protocol "
-                "version; is it a triscan firmware?") from None
+            raise self._not_triscan(f"device on {self.port} answered ID with {data!r}, which "
+                                    "has no protocol version; is it a triscan firmware?",
+                                    data) from None
         if protocol != SUPPORTED_PROTOCOL:
             newer = "triscan" if protocol > SUPPORTED_PROTOCOL else "the firmware"
             raise ProtocolError(
@@ -557,6 +360,12 @@ class Controller:
         info = FirmwareInfo(fields.get("name", "?"), fields.get("version", "?"), protocol, lasers)
         self._info = info
         return info
+
+    def _not_triscan(self, message: str, reply: str) -> NoTriscanFirmware:
+        # Marlin answers "ok" around its own "echo:..." lines: those name it.
+        chatter = self._link.chatter()
+        also = f" (it also said {', '.join(repr(ln) for ln in chatter[:3])})" if chatter else ""
+        return NoTriscanFirmware(message + also, firmware=other_firmware([reply, *chatter]))
 
     def ping(self) -> None:
         """Check that the board answers (``PING``)."""
@@ -603,7 +412,7 @@ class Controller:
     def _move(self, keyword: str, value: float, wait: bool) -> float:
         """Send ``MOVE``/``MOVEBY``, note when it should end, optionally wait and read POS."""
         start = self._target if self._target is not None else self.position()
-        target = self._float_reply(keyword, self.command(f"{keyword} {_format_number(value)}"))
+        target = self._float_reply(keyword, self.command(f"{keyword} {format_number(value)}"))
         self._expect_move(start, target)
         if not wait:
             return target
@@ -709,10 +518,11 @@ class Controller:
             errors: list[Exception] = []
             # a board that just timed out gets one attempt per laser, so that giving
             # up on a hung board takes seconds, not a minute
-            retries = self.retries if self._answering else 0
+            answering = self._link.answering
+            retries = self.retries if answering else 0
             # The off lines are written whatever happens; waiting long for the replies of a
             # board that stopped answering only delays the user.
-            timeout = self.timeout if self._answering else min(self.timeout, 0.25)
+            timeout = self.timeout if answering else min(self.timeout, 0.25)
             failed: list[int] = []
             try:
                 for i in range(self.lasers):
@@ -779,7 +589,7 @@ class Controller:
         elif isinstance(value, float):
             if not math.isfinite(value):
                 raise ArgumentError(f"setting {name} must be finite, got {value!r}")
-            text = _format_number(value)
+            text = format_number(value)
         elif isinstance(value, str) and _VALUE_RE.fullmatch(value):
             text = value
         else:
@@ -807,7 +617,7 @@ class Controller:
             beyond these are kept as strings.
         """
         data = self.command("STATUS")
-        fields: dict[str, object] = dict(_fields(data))
+        fields: dict[str, object] = dict(parse_fields(data))
         try:
             fields["pos"] = float(str(fields["pos"]))
             fields["moving"] = {"0": False, "1": True}[str(fields["moving"])]
@@ -830,12 +640,15 @@ class Controller:
         """
         with self._lock:
             self.command("RESET")
+            self._link.listen()
             try:
                 self._sync()
+                return self.identify()
             except DeviceError:
                 self._safety_off()
                 raise
-            return self.identify()
+            finally:
+                self._link.listen(False)
 
     # ------------------------------------------------------------------ lifetime
 

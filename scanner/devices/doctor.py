@@ -14,7 +14,6 @@ and a board running another firmware.
 
 from __future__ import annotations
 
-import errno
 import fnmatch
 import grp
 import os
@@ -28,7 +27,25 @@ from typing import Any, Protocol
 from scanner.devices.discovery import CameraInfo, SerialPortInfo, list_cameras, list_serial_ports
 from scanner.devices.hardware import DEFAULT_CAMERA_LAG_S, load_profile
 from scanner.devices.profile import DeviceProfile
-from scanner.errors import DeviceTimeout, FirmwareError, PortError, ProtocolError, TriscanError
+from scanner.devices.serial_lines import open_port as _open_port_at
+from scanner.errors import (
+    CameraBusy,
+    CameraControlMissing,
+    CameraFormatUnavailable,
+    CameraFrameTimeout,
+    CameraNotFound,
+    CameraPermission,
+    DeviceTimeout,
+    FirmwareError,
+    NotACaptureDevice,
+    NoTriscanFirmware,
+    PortBusy,
+    PortError,
+    PortPermission,
+    ProtocolError,
+    TriscanError,
+    WrongBaud,
+)
 
 __all__ = ["CAMERA_TIMEOUT_S", "FIRMWARE_BAUD", "RULES_FILE", "SERIAL_TIMEOUT_S",
            "UDEV_RULES_DIRS", "Finding", "check_camera", "check_groups", "check_profile_camera",
@@ -277,7 +294,8 @@ class _Camera(Protocol):
     def close(self) -> None: ...
 
 
-#: ``opener(path, pixel_format=, size=, buffers=, controls=) -> camera``, raising CameraError.
+#: ``opener(path, pixel_format=, size=, buffers=, controls=) -> camera``, raising a
+#: :class:`~scanner.errors.CameraError` subclass that says what went wrong.
 CameraOpener = Callable[..., _Camera]
 
 
@@ -300,24 +318,20 @@ def _load(profile_path: str | Path | None) -> tuple[DeviceProfile | None, Path |
     return profile, path, None
 
 
-def _format_fix(node: str, msg: str) -> str:
+def _format_fix(node: str, exc: CameraFormatUnavailable) -> str:
     """How to pick a format and size the camera offers, concrete where the error says one."""
-    fmt, size = "F", "WxH"
-    if m := re.search(r"when asked for (\w+) (\d+x\d+) \(it lists \w+ at ([^)]*)\)", msg):
-        fmt = m.group(1)
-        size = next((s for s in m.group(3).replace(",", " ").split() if s != m.group(2)), size)
-    elif m := re.search(r"(?:it offers|use one of) ([^)]*)\)", msg):
-        from scanner.devices.v4l2 import DECODABLE  # what triscan can turn into pixels
+    from scanner.devices.v4l2 import DECODABLE  # what triscan can turn into pixels
 
-        offered = [c.strip() for c in m.group(1).split(",")]
+    fmt, size = "F", "WxH"
+    offered = exc.offered or {}
+    if exc.pixel_format in offered and exc.pixel_format in DECODABLE:
+        # The format is there, at other sizes than the one asked for.
+        fmt = exc.pixel_format
+        size = next((f"{w}x{h}" for w, h in offered[fmt] if (w, h) != exc.size), size)
+    elif offered:
         fmt = next((c for c in DECODABLE if c in offered), fmt)
     return (f"pick one it offers: 'triscan devices show {node}', then "
             f"'triscan devices set --video {node} --format {fmt} --size {size}'")
-
-
-# The messages of Camera.set_controls and V4L2Camera._set_control (not "cannot be opened").
-_CONTROL_ERROR = re.compile(r"has no control|controls?\b.*read-only|refused \w+ =| kept \w+ at "
-                            r"|: \w+ (cannot|must) be |list its controls|read its controls")
 
 
 def _shorten_lists(msg: str, keep: int = 8) -> str:
@@ -333,33 +347,29 @@ def _shorten_lists(msg: str, keep: int = 8) -> str:
 
 
 def _camera_problem(node: str, exc: Exception) -> Finding:
-    """A CameraError (or OSError) of the profile's camera as a finding with its fix."""
+    """A CameraError (or OSError) of the profile's camera as a finding, its fix chosen by type."""
     msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-    low = msg.lower()
     name = f"profile camera {node}"
-    if "no such device" in low or isinstance(exc, FileNotFoundError):
+    if isinstance(exc, CameraNotFound | FileNotFoundError):
         fix = ("run 'triscan devices' to find the camera, then "
                "'triscan devices set --video /dev/videoN'")
-    elif "in use by another program" in low or "busy" in low:
+    elif isinstance(exc, CameraBusy):
         fix = f"close the program using it ('fuser -v {node}' shows which)"
-    elif "permission denied" in low:
+    elif isinstance(exc, CameraPermission | PermissionError):
         fix = "run 'sudo usermod -aG video $USER', then log out and back in"
-    elif any(s in low for s in ("when asked for", "does not offer", "cannot decode",
-                                "offers no capture format", "triscan decodes", "damaged",
-                                "frame, expected")):
-        fix = _format_fix(node, msg)
-    elif _CONTROL_ERROR.search(msg):
+    elif isinstance(exc, CameraFormatUnavailable):
+        fix = _format_fix(node, exc)
+    elif isinstance(exc, CameraControlMissing):
         fix = (f"'triscan devices show {node}' lists the controls and their ranges; set valid "
                f"ones with 'triscan devices set --video {node} --control NAME=VALUE'")
-    elif "delivered no" in low:
+    elif isinstance(exc, CameraFrameTimeout):
         fix = ("plug the camera into a USB port directly (not a hub) and close other programs "
                "streaming from it; if it still sends nothing, pick a smaller size with "
                f"'triscan devices set --video {node} --size WxH'")
-    elif "does not capture video" in low or "not a v4l2 device" in low \
-            or "cannot stream" in low:
+    elif isinstance(exc, NotACaptureDevice):
         fix = ("run 'triscan devices' to find the capture node, then "
                "'triscan devices set --video /dev/videoN'")
-    else:  # disconnected, or an error this check does not know
+    else:  # CameraGone, or an error this check does not know
         fix = "unplug and replug the camera, then run 'triscan doctor' again"
     return Finding(name, False, _shorten_lists(msg), fix)
 
@@ -450,110 +460,66 @@ def check_profile_camera(profile_path: str | Path | None = None, *,
 # ---------------------------------------------------------------------- serial
 
 
-def _open_exclusive(device: str) -> str:
-    """``""`` when the port opens exclusively, else why not."""
-    import serial
+def _open_exclusive(device: str) -> None:
+    """Open the port for this process alone and close it again.
 
-    try:
-        port = serial.Serial(device, FIRMWARE_BAUD, timeout=0.5, exclusive=True)
-    except serial.SerialException as exc:
-        err = getattr(exc, "errno", None)
-        if err in (errno.EBUSY, errno.EAGAIN) or "busy" in str(exc).lower() \
-                or "lock" in str(exc).lower():
-            return "busy"
-        if err == errno.EACCES or "permission" in str(exc).lower():
-            return "permission"
-        return str(exc).splitlines()[0]
-    port.close()
-    return ""
-
-
-def _heard(data: bytes) -> list[str]:
-    """Text lines among bytes read from a port (garbage of a wrong baud rate left out)."""
-    out = []
-    for raw in data.decode("latin-1").split("\n"):
-        line = raw.strip("\r\0 \t")
-        printable = sum(" " <= c <= "~" for c in line)
-        if len(line) >= 2 and printable >= 0.9 * len(line) and not line.startswith("#") \
-                and line[:60] not in out:
-            out.append(line[:60])
-    return out
+    Raises
+    ------
+    PortBusy, PortPermission, PortNotFound, PortError
+        Why it cannot be opened (one line naming the port).
+    """
+    _open_port_at(device, FIRMWARE_BAUD, 0.5).close()
 
 
 def _identify(device: str, baudrate: int = FIRMWARE_BAUD, *,
               timeout_s: float | None = None) -> str:
     """``"name version, protocol N"`` of the firmware on ``device``, raising DeviceError.
 
-    Everything the port says is recorded, so that a board whose firmware never
-    gives a protocol-1 reply (GRBL, Marlin) is reported by what it did say,
-    as a :class:`ProtocolError`, rather than as silence.
+    The controller tells a board that never gives a protocol-1 reply apart by
+    what it said: another firmware (:class:`~scanner.errors.NoTriscanFirmware`),
+    bytes that form no line (:class:`~scanner.errors.WrongBaud`) or nothing
+    (:class:`~scanner.errors.DeviceTimeout`).
     """
-    import serial
-
-    from scanner.devices.controller import Controller, _open_reason
-    from scanner.devices.plugins import register_serial_url_handlers
+    from scanner.devices.controller import Controller
 
     timeout_s = SERIAL_TIMEOUT_S if timeout_s is None else timeout_s
-    register_serial_url_handlers()  # sim:// and other plugin schemes
-    try:
-        port = serial.serial_for_url(device, baudrate=baudrate, timeout=timeout_s,
-                                     exclusive=True)
-    except (serial.SerialException, OSError, ValueError) as exc:
-        raise PortError(f"cannot open serial port {device}: {_open_reason(exc)}") from None
-    heard = bytearray()
-    read = port.read
-
-    def recording_read(size: int = 1) -> bytes:
-        data = read(size)
-        if len(heard) < 4096:
-            heard.extend(data)
-        return data
-
-    port.read = recording_read  # type: ignore[method-assign]
-    try:
-        with Controller(port, timeout=timeout_s, retries=0) as controller:
-            info = controller.info
-    except DeviceTimeout as exc:
-        lines = _heard(bytes(heard)) if exc.command == "PING" else []
-        if lines:  # something answered while connecting, but never a protocol-1 reply
-            shown = ", ".join(repr(line) for line in lines[:2])
-            raise ProtocolError(f"device on {device} answered {shown} but never a protocol-1 "
-                                "reply") from exc
-        raise
-    except (ProtocolError, FirmwareError) as exc:
-        # Marlin answers "ok" around its own "echo:..." lines: those name it.
-        chatter = [ln for ln in _heard(bytes(heard)) if not re.match(r"ok\b|error: ", ln)]
-        if chatter:
-            shown = ", ".join(repr(line) for line in chatter[:3])
-            raise ProtocolError(f"{str(exc).splitlines()[0]} (it also said {shown})") from exc
-        raise
-    finally:
-        port.close()
+    with Controller(device, baudrate=baudrate, timeout=timeout_s, retries=0) as controller:
+        info = controller.info
     return f"{info.name} {info.version}, protocol {info.protocol}"
 
 
-#: Words in what a board answered -> the firmware that answers like that.
-_OTHER_FIRMWARE = (("grbl", "GRBL (the Horus/Ciclop firmware is GRBL)"),
-                   ("marlin", "Marlin (3D-printer firmware)"),
-                   ("echo:", "Marlin (3D-printer firmware)"),
-                   ("fabscan", "FabScanPi firmware"),
-                   ("horus", "Horus firmware"))
+#: :attr:`NoTriscanFirmware.firmware` -> what to call it in a finding.
+_FIRMWARE_ABOUT = {"GRBL": "GRBL (the Horus/Ciclop firmware is GRBL)",
+                   "Marlin": "Marlin (3D-printer firmware)",
+                   "FabScanPi": "FabScanPi firmware",
+                   "Horus": "Horus firmware"}
+
+_BUSY_FIX = ("close the program using it (serial monitor, Horus, "
+             "ModemManager: 'sudo systemctl stop ModemManager')")
+_DIALOUT_FIX = "add yourself to group dialout (see above)"
 
 
 def _serial_problem(name: str, device: str, exc: Exception, note: str = "") -> Finding:
-    """A failure to identify the firmware as a finding with its fix."""
+    """A failure to identify the firmware as a finding, its fix chosen by the error's type."""
     flash = f"flash the triscan firmware: 'triscan firmware flash --port {device}'"
     detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
     if isinstance(exc, DeviceTimeout):
-        waited = f"{getattr(exc, 'waited_s', SERIAL_TIMEOUT_S):.2g}"
-        cmd = getattr(exc, "command", "")
-        return Finding(name, False, f"no reply{f' to {cmd}' if cmd else ''} in {waited} s: no "
+        return Finding(name, False, f"no reply to {exc.command} in {exc.waited_s:.2g} s: no "
                                     f"triscan firmware (or it is still booting){note}", flash)
-    if isinstance(exc, ProtocolError | FirmwareError):
-        low = detail.lower()
-        who = next((w for key, w in _OTHER_FIRMWARE if key in low), "")
+    if isinstance(exc, NoTriscanFirmware):
+        who = _FIRMWARE_ABOUT.get(exc.firmware, exc.firmware) if exc.firmware else ""
         what = f"another firmware answers, {who}" if who else "wrong firmware"
         return Finding(name, False, f"{what}: {detail}{note}", flash)
+    if isinstance(exc, WrongBaud):
+        return Finding(name, False, f"{detail}{note}",
+                       f"flash the triscan firmware, which talks at {FIRMWARE_BAUD} baud: "
+                       f"'triscan firmware flash --port {device}'")
+    if isinstance(exc, ProtocolError | FirmwareError):  # triscan's, of another version
+        return Finding(name, False, f"wrong firmware: {detail}{note}", flash)
+    if isinstance(exc, PortBusy):
+        return Finding(name, False, "held by another program", _BUSY_FIX)
+    if isinstance(exc, PortPermission):
+        return Finding(name, False, "permission denied", _DIALOUT_FIX)
     return Finding(name, False, f"{detail}{note}", "unplug and replug the board, then run "
                                                     "'triscan doctor' again")
 
@@ -566,7 +532,7 @@ def _same_port(a: str, b: str) -> bool:
 def check_serial(ports: Sequence[SerialPortInfo] | None = None, *,
                  profile: DeviceProfile | None = None,
                  identify: Callable[[str, int], str] | None = None,
-                 open_port: Callable[[str], str] = _open_exclusive) -> list[Finding]:
+                 open_port: Callable[[str], None] = _open_exclusive) -> list[Finding]:
     """Whether a scanner board is plugged in, free, and runs triscan's firmware.
 
     Parameters
@@ -583,8 +549,9 @@ def check_serial(ports: Sequence[SerialPortInfo] | None = None, *,
         :class:`~scanner.errors.DeviceError` on failure (default: a
         :class:`~scanner.devices.controller.Controller` with a 2 s deadline).
     open_port : callable
-        ``open_port(port) -> ""`` or why it cannot be opened (``"busy"``,
-        ``"permission"``, or the error); not used for URLs.
+        ``open_port(port)``: opens the port exclusively and closes it again,
+        raising :class:`~scanner.errors.PortBusy`, :class:`~scanner.errors.PortPermission`
+        or another :class:`~scanner.errors.PortError` when it cannot; not used for URLs.
 
     Returns
     -------
@@ -611,18 +578,18 @@ def check_serial(ports: Sequence[SerialPortInfo] | None = None, *,
                         "plug in the scanner's board (Arduino) and run 'triscan devices'")]
     for p in found:
         name = f"serial {p.device}"
-        why = "" if "://" in p.device else open_port(p.device)
-        if why == "busy":
-            out.append(Finding(name, False, "held by another program",
-                               "close the program using it (serial monitor, Horus, "
-                               "ModemManager: 'sudo systemctl stop ModemManager')"))
+        try:
+            if "://" not in p.device:
+                open_port(p.device)
+        except PortBusy:
+            out.append(Finding(name, False, "held by another program", _BUSY_FIX))
             continue
-        if why == "permission":
-            out.append(Finding(name, False, "permission denied",
-                               "add yourself to group dialout (see above)"))
+        except PortPermission:
+            out.append(Finding(name, False, "permission denied", _DIALOUT_FIX))
             continue
-        if why:
-            out.append(Finding(name, False, why, "unplug and replug the board"))
+        except PortError as exc:  # absent since it was listed, or an error of its own
+            out.append(Finding(name, False, str(exc).splitlines()[0] or type(exc).__name__,
+                               "unplug and replug the board"))
             continue
         mine = sp is not None and _same_port(sp.port, p.device)
         out.append(_check_board(p, sp.port if mine and sp else p.device,

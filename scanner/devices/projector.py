@@ -15,15 +15,13 @@ import time
 
 import numpy as np
 
-from scanner.errors import DeviceError
+# ProjectorError lives with the other typed errors; it is re-exported here, where
+# projector code has always found it.
+from scanner.errors import ProjectorError
 
 log = logging.getLogger(__name__)
 
 __all__ = ["Projector", "ProjectorError"]
-
-
-class ProjectorError(DeviceError):
-    """Raised when a projector cannot show a pattern (display gone, window closed)."""
 
 
 class Projector(abc.ABC):
@@ -97,7 +95,8 @@ class Projector(abc.ABC):
 
     @abc.abstractmethod
     def _show(self, image: np.ndarray) -> None:
-        """Display ``image`` (already checked); raise :class:`ProjectorError` on failure."""
+        """Display ``image`` (already checked); raise :class:`~scanner.errors.ProjectorGone`
+        when the display is lost, :class:`ProjectorError` for another failure."""
 
     def _close(self) -> None:  # noqa: B027 - optional hook
         """Release backend resources."""

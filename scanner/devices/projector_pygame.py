@@ -19,7 +19,7 @@ import numpy as np
 
 from scanner.devices.camera import Camera
 from scanner.devices.projector import Projector, ProjectorError
-from scanner.errors import InputError
+from scanner.errors import InputError, ProjectorGone
 
 log = logging.getLogger(__name__)
 
@@ -81,14 +81,15 @@ class PygameProjector(Projector):
 
     def _show(self, image: np.ndarray) -> None:
         pg = self._pg
-        pg.event.pump()  # keep the window alive; a closed display is an error, not a hang
         rgb = np.repeat(image[:, :, None], 3, axis=2) if image.ndim == 2 else image[:, :, ::-1]
         try:
+            pg.event.pump()  # keep the window alive; a closed display is an error, not a hang
             # surfarray is (x, y): transpose from the image's (row, column).
             pg.surfarray.blit_array(self._screen, np.ascontiguousarray(rgb.transpose(1, 0, 2)))
             pg.display.flip()
         except pg.error as exc:
-            raise ProjectorError(f"projector {self.name}: {exc}") from None
+            # SDL fails a blit or flip only when the display or its window is gone.
+            raise ProjectorGone(f"projector {self.name}: {' '.join(str(exc).split())}") from None
 
     def screen(self) -> np.ndarray:
         """What the window shows now, (H, W, 3) uint8 BGR (for tests and checks)."""

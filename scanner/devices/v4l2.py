@@ -27,7 +27,17 @@ import cv2
 import numpy as np
 
 from scanner.devices.camera import Camera, Control, FormatInfo
-from scanner.errors import CameraError
+from scanner.errors import (
+    CameraBusy,
+    CameraControlMissing,
+    CameraError,
+    CameraFormatUnavailable,
+    CameraFrameTimeout,
+    CameraGone,
+    CameraNotFound,
+    CameraPermission,
+    NotACaptureDevice,
+)
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +46,8 @@ __all__ = ["DECODABLE", "V4L2Camera", "open_camera"]
 #: Pixel formats this backend turns into BGR, in the order ``pixel_format="auto"`` tries them.
 DECODABLE = ("MJPG", "YUYV", "BGR3", "RGB3", "NV12", "GREY")
 _MAX_CORRUPT = 10  # consecutive undecodable frames before the camera counts as broken
+# errno of an ioctl or read on a camera that has been unplugged (or whose driver was reset).
+_GONE = (errno.ENODEV, errno.EIO, errno.ENXIO, errno.EPIPE)
 
 try:  # linuxpy is a dependency; importing lazily keeps `triscan --help` quick.
     from linuxpy.video import device as _lp
@@ -83,11 +95,21 @@ class V4L2Camera(Camera):
 
     Raises
     ------
+    CameraNotFound
+        For a missing node.
+    CameraPermission
+        For a node this user may not open (video group).
+    NotACaptureDevice
+        For a node that does not capture video or cannot stream.
+    CameraBusy
+        For a device in use by another program.
+    CameraFormatUnavailable
+        For a format or size the camera does not offer, or a camera that
+        delivers another format than negotiated.
+    CameraControlMissing
+        For ``controls`` the camera lacks or refuses.
     CameraError
-        For a missing node, no permission (video group), a node that does not
-        capture video, a device in use by another program, a format or size the
-        camera does not offer, or a camera that delivers another format than
-        negotiated.  Each message names the device and says what to do.
+        For anything else; each message names the device and says what to do.
     """
 
     def __init__(self, path: str | Path, *, pixel_format: str = "auto",
@@ -110,11 +132,11 @@ class V4L2Camera(Camera):
             info = self._dev.info
             caps = self._ioctl(lambda d: info.device_capabilities, what="identify itself")
             if _raw.Capability.VIDEO_CAPTURE not in caps:
-                raise CameraError(f"camera {self.path} ({info.card}) does not capture video; "
-                                  "`triscan devices` lists the capture nodes")
+                raise NotACaptureDevice(f"camera {self.path} ({info.card}) does not capture "
+                                        "video; `triscan devices` lists the capture nodes")
             if _raw.Capability.STREAMING not in caps:
-                raise CameraError(f"camera {self.path} ({info.card}) cannot stream to memory "
-                                  "buffers")
+                raise NotACaptureDevice(f"camera {self.path} ({info.card}) cannot stream to "
+                                        "memory buffers")
             self.driver, self.card, self.bus = info.driver, info.card, info.bus_info
             fmt = self._negotiate(pixel_format, size)
             super().__init__(self.path, (fmt.width, fmt.height), timestamp_lag_s=timestamp_lag_s)
@@ -156,7 +178,8 @@ class V4L2Camera(Camera):
             info = self._dev.info
             caps = self._ioctl(lambda d: info.device_capabilities, what="identify itself")
             if _raw.Capability.VIDEO_CAPTURE not in caps:
-                raise CameraError(f"camera {self.path} ({info.card}) does not capture video")
+                raise NotACaptureDevice(f"camera {self.path} ({info.card}) does not capture "
+                                        "video")
             fmt = self._ioctl(_lp.get_format, _raw.BufType.VIDEO_CAPTURE, what="read its format")
             about = {"driver": info.driver, "card": info.card, "bus": info.bus_info,
                      "current": f"{_fourcc(int(fmt.pixel_format))} {fmt.width}x{fmt.height}"}
@@ -171,28 +194,38 @@ class V4L2Camera(Camera):
             dev.open()
             return dev
         except FileNotFoundError:
-            raise CameraError(f"camera {path}: no such device (is it plugged in? "
-                              "`triscan devices` lists the cameras)") from None
+            raise CameraNotFound(f"camera {path}: no such device (is it plugged in? "
+                                 "`triscan devices` lists the cameras)") from None
         except PermissionError:
-            raise CameraError(f"camera {path}: permission denied (add yourself to the video "
-                              "group: sudo usermod -aG video $USER, then log in again)") from None
+            raise CameraPermission(f"camera {path}: permission denied (add yourself to the "
+                                   "video group: sudo usermod -aG video $USER, then log in "
+                                   "again)") from None
         except OSError as exc:
             if exc.errno == errno.ENOTTY:
-                raise CameraError(f"camera {path} is not a V4L2 device") from None
-            raise CameraError(f"camera {path} cannot be opened: {_os_message(exc)}") from None
+                raise NotACaptureDevice(f"camera {path} is not a V4L2 device") from None
+            if exc.errno == errno.EBUSY:
+                raise CameraBusy(f"camera {path} is in use by another program (close it; "
+                                 f"`fuser -v {path}` shows which)") from None
+            # The node is there but its device is not (unplugged after udev made the node).
+            kind = CameraNotFound if exc.errno in (errno.ENODEV, errno.ENXIO) else CameraError
+            raise kind(f"camera {path} cannot be opened: {_os_message(exc)}") from None
 
     def _ioctl(self, fn, *args, what: str):
-        """Call a linuxpy ioctl wrapper; OSError becomes a CameraError saying what failed."""
+        """Call a linuxpy ioctl wrapper; OSError becomes a CameraError saying what failed.
+
+        EBUSY is :class:`CameraBusy`, a lost device :class:`CameraGone`, ENOTTY
+        :class:`NotACaptureDevice`; anything else a plain :class:`CameraError`.
+        """
         try:
             return fn(self._dev, *args)
         except OSError as exc:
             if exc.errno == errno.EBUSY:
-                raise CameraError(f"camera {self.path} is in use by another program (close it; "
-                                  f"`fuser -v {self.path}` shows which)") from None
-            if exc.errno in (errno.ENODEV, errno.EIO, errno.ENXIO):
-                raise CameraError(f"camera {self.path} disconnected") from None
+                raise CameraBusy(f"camera {self.path} is in use by another program (close it; "
+                                 f"`fuser -v {self.path}` shows which)") from None
+            if exc.errno in _GONE:
+                raise CameraGone(f"camera {self.path} disconnected") from None
             if exc.errno == errno.ENOTTY:
-                raise CameraError(f"camera {self.path} is not a V4L2 device") from None
+                raise NotACaptureDevice(f"camera {self.path} is not a V4L2 device") from None
             raise CameraError(f"camera {self.path} could not {what}: {_os_message(exc)}") from None
 
     def formats(self) -> list[FormatInfo]:
@@ -218,21 +251,26 @@ class V4L2Camera(Camera):
 
     def _negotiate(self, pixel_format: str, size: tuple[int, int] | None):  # -> linuxpy Format
         offered = {f.fourcc: f for f in self.formats()}
-        if not offered:
-            raise CameraError(f"camera {self.path} offers no capture format")
         want = pixel_format.upper()
+        asked = {"pixel_format": None if want == "AUTO" else want,
+                 "size": None if size is None else (int(size[0]), int(size[1])),
+                 "offered": {c: list(f.sizes) for c, f in offered.items()}}
+        if not offered:
+            raise CameraFormatUnavailable(f"camera {self.path} offers no capture format",
+                                          **asked)
         if want == "AUTO":
             usable = [c for c in DECODABLE if c in offered]
             if not usable:
-                raise CameraError(f"camera {self.path} offers {', '.join(offered)}; triscan "
-                                  f"decodes {', '.join(DECODABLE)}")
+                raise CameraFormatUnavailable(f"camera {self.path} offers {', '.join(offered)}; "
+                                              f"triscan decodes {', '.join(DECODABLE)}", **asked)
             want = usable[0]
         elif want not in offered:
-            raise CameraError(f"camera {self.path} does not offer {want} (it offers "
-                              f"{', '.join(offered)})")
+            raise CameraFormatUnavailable(f"camera {self.path} does not offer {want} (it offers "
+                                          f"{', '.join(offered)})", **asked)
         elif want not in DECODABLE:
-            raise CameraError(f"camera {self.path}: triscan cannot decode {want} (use one of "
-                              f"{', '.join(c for c in DECODABLE if c in offered)})")
+            raise CameraFormatUnavailable(
+                f"camera {self.path}: triscan cannot decode {want} (use one of "
+                f"{', '.join(c for c in DECODABLE if c in offered)})", **asked)
         sizes = offered[want].sizes
         if size is None:
             size = sizes[0]
@@ -242,8 +280,10 @@ class V4L2Camera(Camera):
         got_fourcc = _fourcc(int(got.pixel_format))
         if (got_fourcc, got.width, got.height) != (want, w, h):
             listed = ", ".join(f"{a}x{b}" for a, b in sizes[:12])
-            raise CameraError(f"camera {self.path} delivers {got_fourcc} {got.width}x{got.height}"
-                              f" when asked for {want} {w}x{h} (it lists {want} at {listed})")
+            raise CameraFormatUnavailable(
+                f"camera {self.path} delivers {got_fourcc} {got.width}x{got.height} when asked "
+                f"for {want} {w}x{h} (it lists {want} at {listed})",
+                **{**asked, "pixel_format": want, "size": (w, h)})
         self.pixel_format = want
         self._bytes_per_line = int(got.bytes_per_line)
         self._image_bytes = int(got.size)
@@ -288,14 +328,14 @@ class V4L2Camera(Camera):
         while True:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                raise CameraError(f"camera {self.path} delivered no fresh frame within "
-                                  f"{timeout:.1f} s")
+                raise CameraFrameTimeout(f"camera {self.path} delivered no fresh frame within "
+                                         f"{timeout:.1f} s")
             try:
                 ready, _, broken = select.select([fd], [], [fd], remaining)
             except (OSError, ValueError):
-                raise CameraError(f"camera {self.path} disconnected") from None
+                raise CameraGone(f"camera {self.path} disconnected") from None
             if broken and not ready:
-                raise CameraError(f"camera {self.path} disconnected")
+                raise CameraGone(f"camera {self.path} disconnected")
             if not ready:
                 continue
             try:
@@ -303,8 +343,8 @@ class V4L2Camera(Camera):
             except BlockingIOError:
                 continue
             except OSError as exc:
-                if exc.errno in (errno.ENODEV, errno.EIO, errno.ENXIO, errno.EPIPE):
-                    raise CameraError(f"camera {self.path} disconnected") from None
+                if exc.errno in _GONE:
+                    raise CameraGone(f"camera {self.path} disconnected") from None
                 raise CameraError(f"camera {self.path}: reading a frame failed: "
                                   f"{_os_message(exc)}") from None
             stamp = self._frame_time(buf)
@@ -322,8 +362,11 @@ class V4L2Camera(Camera):
                 self._corrupt += 1
                 log.debug("camera %s: dropped a damaged frame", self.path)
                 if self._corrupt >= _MAX_CORRUPT:
-                    raise CameraError(f"camera {self.path} delivered {self._corrupt} damaged "
-                                      f"{self.pixel_format} frames in a row")
+                    # Frames arrive but none decodes: the format is what fails, not the link.
+                    raise CameraFormatUnavailable(
+                        f"camera {self.path} delivered {self._corrupt} damaged "
+                        f"{self.pixel_format} frames in a row", pixel_format=self.pixel_format,
+                        size=self.size)
                 continue
             self._corrupt = 0
             return image, stamp
@@ -332,8 +375,8 @@ class V4L2Camera(Camera):
         try:
             _lp.enqueue_buffer_raw(self._dev, buf)
         except OSError as exc:
-            if exc.errno in (errno.ENODEV, errno.EIO, errno.ENXIO):
-                raise CameraError(f"camera {self.path} disconnected") from None
+            if exc.errno in _GONE:
+                raise CameraGone(f"camera {self.path} disconnected") from None
             raise CameraError(f"camera {self.path}: requeueing a buffer failed: "
                               f"{_os_message(exc)}") from None
 
@@ -425,12 +468,13 @@ class V4L2Camera(Camera):
         try:
             _lp.set_controls_values(self._dev, [(info, int(value))])
         except OSError as exc:
-            if exc.errno in (errno.ENODEV, errno.EIO, errno.ENXIO):
-                raise CameraError(f"camera {self.path} disconnected") from None
+            if exc.errno in _GONE:
+                raise CameraGone(f"camera {self.path} disconnected") from None
             why = {errno.EACCES: "an automatic mode overrides it",
                    errno.EBUSY: "it cannot change while streaming",
                    errno.ERANGE: "out of range"}.get(exc.errno or 0, _os_message(exc))
-            raise CameraError(f"camera {self.path} refused {name} = {value}: {why}") from None
+            raise CameraControlMissing(f"camera {self.path} refused {name} = {value}: "
+                                       f"{why}") from None
 
     def _exposure_s(self) -> float | None:
         try:
