@@ -190,7 +190,7 @@ def test_bad_files_are_told_apart_by_type(tmp_path: Path) -> None:
         scanner.load_calibration(tmp_path / "absent.json")
     assert not isinstance(missing.value, scanner.BadFile)
     (tmp_path / "x.ply").write_bytes(b"not a ply at all")
-    with pytest.raises(scanner.BadFile, match="x.ply"):
+    with pytest.raises(scanner.BadFile, match=r"x\.ply"):
         scanner.read_ply(tmp_path / "x.ply")
     (tmp_path / "s").mkdir()
     (tmp_path / "s" / "session.json").write_text('{"format": "triscan-session", "version": 9}')

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from scanner.devices.discovery import CameraInfo, SerialPortInfo, list_cameras, list_serial_ports
+from scanner.devices.firmware import udev_rule
 from scanner.devices.hardware import DEFAULT_CAMERA_LAG_S, load_profile
 from scanner.devices.profile import DeviceProfile
 from scanner.devices.serial_lines import open_port as _open_port_at
@@ -61,8 +62,8 @@ CAMERA_TIMEOUT_S = 3.0
 #: name further down).
 UDEV_RULES_DIRS = ("/etc/udev/rules.d", "/run/udev/rules.d", "/lib/udev/rules.d",
                    "/usr/lib/udev/rules.d")
-#: The udev rules shipped with triscan (in the source tree, next to the package).
-RULES_FILE = Path(__file__).resolve().parents[2] / "firmware" / "99-triscan.rules"
+#: The udev rules shipped with triscan (package data: a checkout's firmware/, or the wheel's).
+RULES_FILE = udev_rule()
 
 
 @dataclass(frozen=True)
