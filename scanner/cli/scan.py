@@ -134,9 +134,7 @@ def cmd_scan(args: argparse.Namespace) -> int:
     steps = ModelSteps(models, out)
     options = _rig_options(args)
     with open_rig(options) as rig:
-        say(rig.describe())
-        for note in rig.notes():
-            say(f"note: {note}")
+        say(rig.describe())  # its notes come as the job's warnings
         if args.calibration is None:
             cal_path = out.with_suffix(".calibration.json")
             rig.exact_calibration().save(cal_path)
