@@ -13,14 +13,33 @@ wrongly decoded pixels.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
-from scanner.io.calibration_file import ProjectorCalibration
-from scanner.processing.geometry import CameraModel
+from scanner.processing.geometry import CameraModel, RigidTransform
 
-__all__ = ["ProcamPoints", "consistent_mask", "depth_edges", "points_from_maps",
-           "triangulate_columns", "triangulate_rays"]
+__all__ = ["ProcamPoints", "ProjectorModel", "consistent_mask", "depth_edges",
+           "points_from_maps", "triangulate_columns", "triangulate_rays"]
+
+
+class ProjectorModel(Protocol):
+    """What triangulation needs of a projector: a calibrated projector
+    (:class:`scanner.io.calibration_file.ProjectorCalibration`) is one.
+
+    Attributes
+    ----------
+    model : CameraModel
+        Projector intrinsics and distortion (an inverse camera).
+    camera_to_projector : RigidTransform
+        Maps camera-frame points (mm) to the projector frame.
+    """
+
+    @property
+    def model(self) -> CameraModel: ...
+
+    @property
+    def camera_to_projector(self) -> RigidTransform: ...
 
 
 @dataclass(frozen=True)
@@ -53,7 +72,7 @@ def _check_pixels(a: np.ndarray, name: str) -> np.ndarray:
 
 
 def triangulate_columns(cam_pixels: np.ndarray, proj_x: np.ndarray, camera: CameraModel,
-                        projector: ProjectorCalibration, *, iterations: int = 4) -> np.ndarray:
+                        projector: ProjectorModel, *, iterations: int = 4) -> np.ndarray:
     """Camera rays against the surfaces of decoded projector columns.
 
     Parameters
@@ -63,7 +82,7 @@ def triangulate_columns(cam_pixels: np.ndarray, proj_x: np.ndarray, camera: Came
     proj_x : (N,) array
         Decoded projector column of each, projector pixels (distorted).
     camera : CameraModel
-    projector : ProjectorCalibration
+    projector : ProjectorModel
     iterations : int
         Fixed-point iterations for the projector row (distortion couples it
         with the column); 4 reaches 1e-6 px for ordinary lenses.
@@ -102,7 +121,7 @@ def triangulate_columns(cam_pixels: np.ndarray, proj_x: np.ndarray, camera: Came
 
 
 def triangulate_rays(cam_pixels: np.ndarray, proj_pixels: np.ndarray, camera: CameraModel,
-                     projector: ProjectorCalibration, *, max_gap_mm: float = 1.0,
+                     projector: ProjectorModel, *, max_gap_mm: float = 1.0,
                      max_error_px: float = 2.0, iterations: int = 3) -> ProcamPoints:
     """Optimal triangulation of camera and projector rays, with a gate.
 
@@ -113,7 +132,7 @@ def triangulate_rays(cam_pixels: np.ndarray, proj_pixels: np.ndarray, camera: Ca
     proj_pixels : (N, 2) array
         Decoded projector pixels ``(x, y)`` of each (distorted).
     camera : CameraModel
-    projector : ProjectorCalibration
+    projector : ProjectorModel
     max_gap_mm : float
         Rays that pass farther apart than this are not the same point.
     max_error_px : float
@@ -267,7 +286,7 @@ def depth_edges(pixels: np.ndarray, points: np.ndarray, shape: tuple[int, int], 
 
 
 def points_from_maps(proj_x: np.ndarray, proj_y: np.ndarray | None, mask: np.ndarray,
-                     camera: CameraModel, projector: ProjectorCalibration, *,
+                     camera: CameraModel, projector: ProjectorModel, *,
                      max_gap_mm: float = 1.0, max_error_px: float = 2.0,
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Triangulate every valid pixel of decoded maps.
@@ -280,7 +299,7 @@ def points_from_maps(proj_x: np.ndarray, proj_y: np.ndarray | None, mask: np.nda
     mask : (H, W) bool array
         Pixels decoded validly.
     camera : CameraModel
-    projector : ProjectorCalibration
+    projector : ProjectorModel
     max_gap_mm, max_error_px : float
         The gate of :func:`triangulate_rays` (columns and rows only).
 
