@@ -1,17 +1,27 @@
 """Benchmark of laser stripe extraction on synthetic 1280x960 BGR frame pairs.
 
 Run ``python bench/bench_extract.py`` from the repository root.  Prints, for
-:func:`scanner.processing.laser.extract_line` and the Horus-style
-:func:`scanner.processing.laser.extract_line_baseline`, the frames per second on one core
-(median of several repetitions) and the sub-pixel error against the known
-stripe centres, with the ratios.
+:func:`scanner.processing.laser.extract_line` and for Horus' own method
+(:func:`scanner.processing.laser.extract_line_baseline`), the frames per second
+on one core (median of several repetitions) and the sub-pixel error against the
+known stripe centres, with the ratios to the Horus baseline run in the same
+process.  Horus rows:
+
+* ``Horus`` (the anchor): Horus' scanning defaults as Horus runs them, laser-off
+  frame subtracted ("remove background" on), threshold 50, 5x5 box blur,
+  window +-8 px, centre of mass, SGF refinement along the rows;
+* ``Horus, no SGF``: the same with Horus' refinement "None";
+* ``Horus, raw frame``: "remove background" off (the laser-on frame alone).
 
 Frames: a textured, unevenly lit scene (red channel up to ~90 levels, so some
-of it is above the baseline's threshold, as on a real desk), a curved stripe
-whose width (sigma 0.9-2.5 px) and brightness (50-220 levels) vary along it,
-rows without laser (occlusions), a band of reflections, a saturated band, and
-read + shot noise.  A second set on a black background shows the baseline at
-its best.
+of it is above the baseline's threshold, as on a real desk), a smooth curved
+stripe (a continuous surface) whose width (sigma 0.9-2.5 px) and brightness
+(50-220 levels) vary along it, rows without laser (occlusions), a band of
+reflections, a saturated band, and read + shot noise.  A second set on a black
+background shows the baseline at its best.  ``--jitter`` adds an independent
+random sub-pixel offset to each row's true centre (the benchmark before
+2026-12-16): no real surface does that, and it penalises Horus' row-averaging
+blur and SGF, which assume a continuous stripe.
 """
 
 from __future__ import annotations
@@ -39,8 +49,11 @@ from scanner.processing.laser import LaserLine, extract_line, extract_line_basel
 H, W = 960, 1280
 
 
-def make_scene(seed: int, textured: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def make_scene(seed: int, textured: bool, jitter: bool = False
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One laser-on / laser-off pair and the true stripe centres.
+
+    ``jitter`` adds an independent uniform [-0.5, 0.5) px offset to each row's centre.
 
     Returns
     -------
@@ -67,7 +80,8 @@ def make_scene(seed: int, textured: bool) -> tuple[np.ndarray, np.ndarray, np.nd
 
     # A curved object profile with a random sub-pixel part.
     centres = 640.0 + 90.0 * np.sin(v / 150.0 + seed) + 25.0 * np.cos(v / 47.0)
-    centres = np.round(centres) + rng.uniform(-0.5, 0.5, H)
+    if jitter:
+        centres = np.round(centres) + rng.uniform(-0.5, 0.5, H)
     sigma = 0.9 + 1.6 * (0.5 + 0.5 * np.sin(v / 210.0 + 2 * seed))
     amp = 50.0 + 170.0 * (0.5 + 0.5 * np.cos(v / 90.0 + seed))
     present = np.ones(H, bool)
@@ -100,14 +114,21 @@ def make_scene(seed: int, textured: bool) -> tuple[np.ndarray, np.ndarray, np.nd
     return sensor(bgr_on), sensor(bgr_off), truth
 
 
-def time_fps(fn: Callable[[], object], repeats: int) -> float:
-    fn()  # warm-up
-    times = []
+def time_fps(fns: list[Callable[[], object]], repeats: int) -> list[float]:
+    """Frames per second of each of ``fns``: 1 / median of ``repeats`` timed calls.
+
+    The calls are interleaved (one of each per round), so a change in the machine's
+    load during the run affects every method alike and the ratios stay fair.
+    """
+    for fn in fns:
+        fn()  # warm-up
+    times: list[list[float]] = [[] for _ in fns]
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1.0 / statistics.median(times)
+        for k, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    return [1.0 / statistics.median(t) for t in times]
 
 
 def error_stats(line: LaserLine, truth: np.ndarray) -> tuple[np.ndarray, int]:
@@ -117,69 +138,76 @@ def error_stats(line: LaserLine, truth: np.ndarray) -> tuple[np.ndarray, int]:
     return line.cols[known] - t[known], int(np.count_nonzero(~known))
 
 
+def _methods() -> list[tuple[str, Callable[[np.ndarray, np.ndarray], LaserLine]]]:
+    """(name, extractor(on, off)); the first Horus row is the anchor of the ratios."""
+    return [
+        ("triscan extract_line", extract_line),
+        ("Horus (off subtracted, defaults)", lambda on, off: extract_line_baseline(on, off)),
+        ("Horus, no SGF", lambda on, off: extract_line_baseline(on, off, refinement="none")),
+        ("Horus, raw frame (no off)", lambda on, off: extract_line_baseline(on)),
+    ]
+
+
 def report(name: str, pairs: list, repeats: int) -> None:
-    ours_err, base_err, ours_false, base_false, n_truth = [], [], 0, 0, 0
-    ours_fps, base_fps = [], []
+    methods = _methods()
+    errs: list[list[np.ndarray]] = [[] for _ in methods]
+    false = [0] * len(methods)
+    fps: list[list[float]] = [[] for _ in methods]
+    n_truth = 0
     for on, off, truth in pairs:
-        ours = extract_line(on, off)
-        base = extract_line_baseline(on)
-        e, f = error_stats(ours, truth)
-        ours_err.append(e)
-        ours_false += f
-        e, f = error_stats(base, truth)
-        base_err.append(e)
-        base_false += f
         n_truth += int(np.count_nonzero(np.isfinite(truth)))
+        for k, (_, fn) in enumerate(methods):
+            e, f = error_stats(fn(on, off), truth)
+            errs[k].append(e)
+            false[k] += f
         if repeats:
-            ours_fps.append(time_fps(lambda on=on, off=off: extract_line(on, off), repeats))
-            base_fps.append(time_fps(lambda on=on: extract_line_baseline(on), repeats))
-    eo, eb = np.concatenate(ours_err), np.concatenate(base_err)
+            calls = [lambda fn=fn, on=on, off=off: fn(on, off) for _, fn in methods]
+            for k, f in enumerate(time_fps(calls, repeats)):
+                fps[k].append(f)
 
     def rms(e: np.ndarray) -> float:
         return float(np.sqrt(np.mean(e**2))) if e.size else float("nan")
 
     print(f"\n== {name}: {len(pairs)} frame pairs {W}x{H} BGR uint8 ==")
+    head = "| method | RMS px | RMS, abs err < 2 px | rows found | outliers > 2 px | false rows |"
     if repeats:
-        fo, fb = statistics.median(ours_fps), statistics.median(base_fps)
-        print(
-            f"speed, 1 core   extract_line {fo:8.1f} frames/s   baseline {fb:8.1f} frames/s"
-            f"   ratio {fo / fb:5.2f}"
-        )
-    ro, rb = rms(eo), rms(eb)
-    io, ib = eo[np.abs(eo) < 2.0], eb[np.abs(eb) < 2.0]
-    print(
-        f"RMS error       extract_line {ro:8.4f} px         baseline {rb:8.4f} px"
-        f"         ratio {rb / ro:6.1f}x"
-    )
-    print(
-        f"RMS, |err|<2px  extract_line {rms(io):8.4f} px         baseline {rms(ib):8.4f} px"
-        f"         ratio {rms(ib) / rms(io):6.1f}x"
-    )
-    print(
-        f"rows found      extract_line {eo.size:5d} / {n_truth}"
-        f"        baseline {eb.size:5d} / {n_truth}"
-    )
-    print(
-        f"outliers >2 px  extract_line {eo.size - io.size:5d}"
-        f"              baseline {eb.size - ib.size:5d}"
-    )
-    print(
-        f"rows reported without laser or ambiguous: extract_line {ours_false}, "
-        f"baseline {base_false}"
-    )
+        head += " frames/s (1 core) |"
+    print(head)
+    print("|---" * (head.count("|") - 1) + "|")
+    stats = []
+    for k, (label, _) in enumerate(methods):
+        e = np.concatenate(errs[k])
+        inl = e[np.abs(e) < 2.0]
+        stats.append((rms(e), rms(inl), statistics.median(fps[k]) if repeats else None))
+        line = (f"| {label} | {rms(e):.4f} | {rms(inl):.4f} | {e.size} / {n_truth} | "
+                f"{e.size - inl.size} | {false[k]} |")
+        if repeats:
+            line += f" {stats[k][2]:.1f} |"
+        print(line)
+    (ro, rio, fo), (rb, rib, fb) = stats[0], stats[1]
+    msg = f"ratio Horus / triscan: RMS {rb / ro:.1f}x, RMS of |err| < 2 px {rib / rio:.1f}x"
+    if repeats:
+        msg += f"; speed triscan / Horus {fo / fb:.2f}"
+    print(msg)
+    for k in (2, 3):
+        print(f"ratio {methods[k][0]} / triscan: RMS {stats[k][0] / ro:.1f}x, "
+              f"RMS of |err| < 2 px {stats[k][1] / rio:.1f}x")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pairs", type=int, default=6, help="frame pairs per scene type")
     parser.add_argument("--repeats", type=int, default=15, help="timed runs per frame pair")
+    parser.add_argument("--jitter", action="store_true",
+                        help="random sub-pixel offset per row in the true centres")
     args = parser.parse_args()
 
     cv2.setNumThreads(1)
-    textured = [make_scene(seed, textured=True) for seed in range(args.pairs)]
-    dark = [make_scene(100 + seed, textured=False) for seed in range(args.pairs)]
-    report("textured scene (timed)", textured, args.repeats)
-    report("black background (baseline at its best)", dark, 0)
+    textured = [make_scene(seed, True, args.jitter) for seed in range(args.pairs)]
+    dark = [make_scene(100 + seed, False, args.jitter) for seed in range(args.pairs)]
+    jit = ", per-row jitter" if args.jitter else ""
+    report(f"textured scene (timed){jit}", textured, args.repeats)
+    report(f"black background (baseline at its best){jit}", dark, 0)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -103,9 +104,10 @@ def test_noisy_frames_beat_centre_of_mass(sigma: float) -> None:
     rms = np.sqrt(np.mean(errors(line, centres) ** 2))
     assert rms < 0.1
 
-    base = extract_line_baseline(on, threshold=50.0)
-    base_rms = np.sqrt(np.mean(errors(base, centres) ** 2))
-    assert rms < 0.5 * base_rms
+    for base_off in (None, off):  # Horus with and without its background removal
+        base = extract_line_baseline(on, base_off, threshold=50.0)
+        base_rms = np.sqrt(np.mean(errors(base, centres) ** 2))
+        assert rms < 0.5 * base_rms
 
 
 def test_rows_without_laser_are_not_returned() -> None:
@@ -274,11 +276,121 @@ def test_laser_line_container() -> None:
 
 def test_baseline_centre_of_mass() -> None:
     on, _, centres = make_pair(gaps=(slice(0, 20),), seed=16)
-    line = extract_line_baseline(on)
+    # Blur, window and SGF off: the plain per-row centre of mass of the thresholded image.
+    line = extract_line_baseline(on, blur=0, window=None, refinement="none")
     np.testing.assert_array_equal(line.rows, np.arange(20, H))
     assert np.sqrt(np.mean(errors(line, centres) ** 2)) < 0.2
     with pytest.raises(ValueError, match="channel"):
         extract_line_baseline(on, channel=3)
+
+
+def smooth_pair(
+    texture: float, seed: int = 0, sigma: float = 1.5
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Laser-on / laser-off BGR pair of a smooth stripe (a continuous surface, as Horus'
+    row-averaging blur and SGF assume) on a textured background, and its true centres."""
+    rng = np.random.default_rng(seed)
+    v = np.arange(H)
+    centres = 0.4 * W + 0.12 * v + 6.0 * np.sin(v / 30.0)
+    # Low-frequency albedo patches (which a 5x5 box blur does not average away).
+    blobs = cv2.GaussianBlur(rng.random((H, W)), (0, 0), 6.0)
+    blobs = (blobs - blobs.min()) / (blobs.max() - blobs.min())
+    background = 10.0 + texture * blobs
+
+    def shoot(img: np.ndarray) -> np.ndarray:
+        img = img + rng.normal(0.0, 1.5, img.shape)
+        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+    off = np.stack([background, background, background], axis=-1)
+    on = off.copy()
+    on[..., 2] += gaussian_rows(centres, sigma, 150.0)
+    return shoot(on), shoot(off), centres
+
+
+def test_baseline_horus_defaults_with_background_removal() -> None:
+    # Texture up to 70 levels: above Horus' threshold of 50 in the raw frame.
+    on, off, centres = smooth_pair(texture=60.0, seed=2)
+    line = extract_line_baseline(on, off)
+    np.testing.assert_array_equal(line.rows, np.arange(H))
+    rms = np.sqrt(np.mean(errors(line, centres) ** 2))
+    assert rms < 0.15
+    assert np.all(line.width <= 2 * 8 + 1)  # the window
+    # Without the laser-off frame the texture above threshold inside the window pulls
+    # the centre of mass off the stripe.
+    raw = extract_line_baseline(on)
+    assert np.sqrt(np.mean(errors(raw, centres) ** 2)) > 2 * rms
+    # triscan's extraction on the same pair is better still.
+    ours = extract_line(on, off)
+    assert np.sqrt(np.mean(errors(ours, centres) ** 2)) < 0.5 * rms
+
+
+def test_baseline_background_removal_drops_rows_without_laser() -> None:
+    on, off, _ = smooth_pair(texture=80.0, seed=3)
+    on[100:140] = off[100:140]  # the laser is occluded in these rows
+    raw = extract_line_baseline(on)
+    assert np.isin(np.arange(100, 140), raw.rows).all()  # texture taken for the laser
+    line = extract_line_baseline(on, off)
+    assert not np.isin(np.arange(100, 140), line.rows).any()
+
+
+def test_baseline_window_ignores_a_far_reflection() -> None:
+    on, off, centres = smooth_pair(texture=0.0, seed=4)
+    # Dimmer than the stripe at its peak but with more light in all.
+    reflection = gaussian_rows(centres + 30.0, 3.0, 90.0)
+    on[..., 2] = np.clip(on[..., 2] + np.rint(reflection), 0, 255).astype(np.uint8)
+    kw = {"refinement": "none"}
+    near = extract_line_baseline(on, off, **kw)
+    assert np.sqrt(np.mean(errors(near, centres) ** 2)) < 0.25
+    wide = extract_line_baseline(on, off, window=None, **kw)
+    assert np.mean(errors(wide, centres)) > 5.0  # pulled towards the reflection
+
+
+def test_baseline_sgf_smooths_within_runs_only() -> None:
+    # Two runs of rows at constant but different columns, split by rows without laser:
+    # smoothing across the gap would blend them.
+    centres = np.full(H, np.nan)
+    centres[10:100] = 100.0
+    centres[110:200] = 200.0
+    img = np.clip(np.rint(gaussian_rows(centres, 1.5, 200.0)), 0, 255).astype(np.uint8)
+    line = extract_line_baseline(img)
+    # The 5x5 box blur spreads each run by up to 2 rows; the gap stays.
+    assert set(range(10, 100)) | set(range(110, 200)) <= set(line.rows)
+    assert set(line.rows) <= set(range(8, 102)) | set(range(108, 202))
+    np.testing.assert_allclose(line.cols, np.where(line.rows < 105, 100.0, 200.0), atol=1e-3)
+    # Noise along the rows is smoothed: SGF lowers the row-to-row scatter.
+    on, off, centres = smooth_pair(texture=0.0, seed=5, sigma=1.0)
+    plain = errors(extract_line_baseline(on, off, refinement="none"), centres)
+    sgf = errors(extract_line_baseline(on, off), centres)
+    assert np.std(np.diff(sgf)) < 0.5 * np.std(np.diff(plain))
+
+
+def test_baseline_uint16_matches_uint8() -> None:
+    on8, off8, _ = smooth_pair(texture=60.0, seed=6)
+    on16, off16 = on8.astype(np.uint16) * 257, off8.astype(np.uint16) * 257
+    # No blur: Horus' box blur rounds to the frame's integer levels, which differ.
+    a = extract_line_baseline(on8, off8, blur=0)
+    b = extract_line_baseline(on16, off16, blur=0)
+    np.testing.assert_array_equal(a.rows, b.rows)
+    np.testing.assert_allclose(a.cols, b.cols, atol=1e-4)
+    np.testing.assert_allclose(a.peak, b.peak)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"threshold": -1.0}, "threshold"),
+        ({"threshold": float("nan")}, "threshold"),
+        ({"blur": -1}, "blur"),
+        ({"blur": 1.5}, "blur"),
+        ({"window": -2}, "window"),
+        ({"refinement": "ransac"}, "refinement"),
+        ({"off": np.zeros((10, 12, 3), np.uint8)}, "differ"),
+        ({"off": np.zeros((10, 10, 3), np.uint16)}, "differ"),
+    ],
+)
+def test_baseline_bad_settings_raise(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        extract_line_baseline(np.zeros((10, 10, 3), np.uint8), **kwargs)
 
 
 @pytest.mark.parametrize(

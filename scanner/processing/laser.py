@@ -45,6 +45,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.ndimage import gaussian_filter1d
 
 __all__ = [
     "LaserLine",
@@ -70,11 +71,11 @@ class LaserLine:
         pixels (OpenCV convention, pixel centres at integers).
     peak : (M,) float64 array
         Peak contrast of the stripe, 8-bit levels (of the weighted on - off
-        difference for :func:`extract_line`, of the raw channel for
+        difference for :func:`extract_line`, of the segmented channel for
         :func:`extract_line_baseline`).
     width : (M,) float64 array
         Apparent width, pixels: full width at half maximum for
-        :func:`extract_line`, number of pixels above threshold for the baseline.
+        :func:`extract_line`, number of non-zero segmented pixels for the baseline.
     """
 
     rows: np.ndarray
@@ -555,53 +556,158 @@ def _in_runs(
     return np.bincount(run_id)[run_id] >= min_run
 
 
-def extract_line_baseline(on: np.ndarray, threshold: float = 50.0, channel: int = 2) -> LaserLine:
-    """Plain Horus-style extraction, for comparison in benchmarks.
+# What Horus (bq/horus) does by default when scanning, paraphrased from
+# src/horus/engine/algorithms/image_capture.py (capture_laser(s): with "remove
+# background" on, a laser-off frame is taken and subtracted with cv2.subtract, i.e.
+# saturating at 0, from each laser-on frame), src/horus/engine/algorithms/
+# laser_segmentation.py (compute_2d_points: red channel, threshold-to-zero, box blur,
+# threshold again, a window around each row's maximum, centre of mass per row with
+# column weights 0..W-1, then the "SGF" refinement) and the scan defaults in
+# src/horus/util/profile.py (remove background on, threshold 50, blur 2 = 5x5 box,
+# window 8, refinement SGF).  Horus applies no undistortion by default either.
+_HORUS_SGF_SIGMA = 2.0  # rows; fixed in Horus' segmented Gaussian filter
 
-    Thresholds the raw laser-on image (no laser-off subtraction) and takes the
-    intensity-weighted centre of mass of the pixels above the threshold in each
-    row.
+
+def _horus_sgf(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Horus' "segmented Gaussian filter" of stripe columns along the rows.
+
+    Parameters
+    ----------
+    rows : (M,) int64 array
+        Rows with a stripe point, increasing.
+    cols : (M,) float64 array
+        Their stripe columns, pixels.
+
+    Returns
+    -------
+    (M,) float64 array
+        ``cols`` smoothed with a Gaussian of sigma 2 rows (scipy's default
+        reflecting border, truncated at 4 sigma) separately within each run of
+        consecutive rows, pixels.
+    """
+    if cols.size < 2:
+        return cols
+    # Horus splits at rows without a point (zero row sum), so a gap in the stripe is
+    # never smoothed across.
+    breaks = np.flatnonzero(np.diff(rows) != 1) + 1
+    out = np.empty_like(cols)
+    for a, b in zip(np.r_[0, breaks], np.r_[breaks, cols.size], strict=True):
+        out[a:b] = gaussian_filter1d(cols[a:b], _HORUS_SGF_SIGMA)
+    return out
+
+
+def extract_line_baseline(
+    on: np.ndarray,
+    off: np.ndarray | None = None,
+    *,
+    threshold: float = 50.0,
+    blur: int = 2,
+    window: int | None = 8,
+    refinement: str = "sgf",
+    channel: int = 2,
+) -> LaserLine:
+    """Horus' laser line extraction with its scanning defaults, for the benchmarks.
+
+    Steps, as Horus runs them: with ``off``, the saturating difference
+    ``on - off`` (Horus' "remove background"); the laser channel; pixels at or
+    below ``threshold`` set to 0; a ``(2 * blur + 1)`` square box blur and the
+    threshold again; in each row everything farther than ``window`` columns
+    from the row's maximum set to 0; the intensity-weighted centre of mass of
+    each row; then (``refinement="sgf"``) the columns smoothed along the rows
+    with a Gaussian of sigma 2 rows within each run of consecutive rows; the
+    columns clipped to the image.  Arithmetic stays in the frame's integer type
+    as in Horus (the blur rounds).  The results equal Horus' own steps; the
+    code is vectorised (Horus loops over rows in Python for the window), so
+    its speed is that of the method, not of Horus' program.
 
     Parameters
     ----------
     on : (H, W, 3) or (H, W) uint8 or uint16 array
         Frame with the laser on.
+    off : array like ``on``, optional
+        The same view with the laser off.  Without it the raw laser-on frame is
+        segmented (Horus with "remove background" off).
     threshold : float
-        Pixels at or below this level (8-bit levels; x 257 for uint16) are ignored.
+        Threshold-to-zero level, 8-bit levels (x 257 for uint16).  Horus' default 50.
+    blur : int
+        Box blur half-size, pixels: kernel ``2 * blur + 1``; 0 = none.  Horus' default 2.
+    window : int or None
+        Half-width, pixels, of the window kept around each row's maximum; None =
+        no window.  Horus' default 8.
+    refinement : {"sgf", "none"}
+        Horus' segmented Gaussian filter along the rows (its scanning default),
+        or the plain centre of mass per row.
     channel : int
-        Channel of a 3-channel frame to use (2 = red in BGR); ignored for grayscale.
+        Channel of a 3-channel frame (2 = red in BGR; Horus takes R of its RGB
+        frames); ignored for grayscale.
 
     Returns
     -------
     LaserLine
-        Rows with at least one pixel above threshold; ``peak`` is the row's
-        maximum level (8-bit levels), ``width`` the count of pixels above threshold.
+        Rows whose segmented image is not all 0; ``cols`` in pixels; ``peak`` the
+        row's maximum of the segmented image (8-bit levels); ``width`` its count
+        of non-zero pixels.
 
     Raises
     ------
     ValueError
-        If the frame has the wrong shape or dtype, or ``channel`` is not 0, 1 or 2.
+        If a frame has the wrong shape or dtype, ``on`` and ``off`` differ, or a
+        setting is out of range.
     """
     _check_frame(on, "on")
-    if on.ndim == 3:
-        if channel not in (0, 1, 2):
-            raise ValueError(f"channel must be 0, 1 or 2, got {channel!r}")
-        img = cv2.extractChannel(on, channel)
+    if off is not None:
+        _check_frame(off, "off")
+        if off.shape != on.shape or off.dtype != on.dtype:
+            raise ValueError(
+                f"on and off frames differ: {on.shape} {on.dtype} vs {off.shape} {off.dtype}"
+            )
+    if on.ndim == 3 and channel not in (0, 1, 2):
+        raise ValueError(f"channel must be 0, 1 or 2, got {channel!r}")
+    if not (isinstance(threshold, int | float) and math.isfinite(threshold) and threshold >= 0):
+        raise ValueError(f"threshold must be a finite number >= 0, got {threshold!r}")
+    if isinstance(blur, bool) or not isinstance(blur, int | np.integer) or blur < 0:
+        raise ValueError(f"blur must be an int >= 0, got {blur!r}")
+    if window is not None and (
+        isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 0
+    ):
+        raise ValueError(f"window must be an int >= 0 or None, got {window!r}")
+    if refinement not in ("sgf", "none"):
+        raise ValueError(f"refinement must be 'sgf' or 'none', got {refinement!r}")
+
+    # Horus subtracts the whole colour frame; the saturating subtraction works per
+    # channel, so taking the channel first gives the same image with a third of the work.
+    img = on if on.ndim == 2 else cv2.extractChannel(on, channel)
+    if off is not None:
+        img = cv2.subtract(img, off if off.ndim == 2 else cv2.extractChannel(off, channel))
+    scale = _U16_PER_U8 if on.dtype == np.uint16 else 1.0
+    level = float(threshold) * scale
+    img = cv2.threshold(img, level, 0, cv2.THRESH_TOZERO)[1]
+    if blur > 0:
+        img = cv2.blur(img, (2 * blur + 1, 2 * blur + 1))
+        img = cv2.threshold(img, level, 0, cv2.THRESH_TOZERO)[1]
+    h, w = img.shape
+    if window is None:
+        cols_of = np.broadcast_to(np.arange(w), (h, w))
+        vals = img.astype(np.float64)
     else:
-        img = on
-    scale = 1.0 / _U16_PER_U8 if on.dtype == np.uint16 else 1.0
-    a = img.astype(np.float32)
-    if scale != 1.0:
-        a *= np.float32(scale)
-    # THRESH_TOZERO keeps a pixel only if a > threshold.
-    cv2.threshold(a, float(threshold), 0.0, cv2.THRESH_TOZERO, dst=a)
-    mass = a.sum(axis=1, dtype=np.float64)
-    moment = a @ np.arange(a.shape[1], dtype=np.float32)
-    ok = mass > 0
-    rows = np.flatnonzero(ok)
+        # Only the window around each row's maximum is read, so nothing outside it needs
+        # zeroing.  Horus builds the window in a Python loop over rows and, for a maximum
+        # closer than `window` to the left edge, its negative slice start empties the
+        # row; here the window is clipped at the edges instead (no effect away from them).
+        cols_of = img.argmax(axis=1)[:, None] + np.arange(-window, window + 1)
+        inside = (cols_of >= 0) & (cols_of < w)
+        cols_of = np.clip(cols_of, 0, w - 1)
+        vals = np.where(inside, img[np.arange(h)[:, None], cols_of], 0).astype(np.float64)
+    mass = vals.sum(axis=1)
+    rows = np.flatnonzero(mass > 0)
+    vals = vals[rows]
+    cols = (vals * cols_of[rows]).sum(axis=1) / mass[rows]
+    if refinement == "sgf":
+        cols = _horus_sgf(rows, cols)
+    cols = np.clip(cols, 0.0, w - 1.0)
     return LaserLine(
         rows=rows,
-        cols=moment[ok] / mass[ok],
-        peak=a[ok].max(axis=1),
-        width=np.count_nonzero(a[ok], axis=1),
+        cols=cols,
+        peak=vals.max(axis=1) / scale,
+        width=np.count_nonzero(vals, axis=1),
     )
