@@ -1,0 +1,16 @@
+"""The rendered simulator: a whole scanner in software, behind the same contracts as hardware.
+
+It plugs into :mod:`scanner` only through entry points: ``triscan.backends``
+(:func:`sim.backend.open_simulator`, a :class:`~scanner.devices.rig.Rig`) and
+``triscan.serial_url_handlers`` (the ``sim://`` serial port), so ``scanner``
+never imports it.
+
+* :mod:`sim.backend`: the simulated rig (``SimRig``), its exact calibration and board placer.
+* :mod:`sim.rig`: geometry and optics of the scanner; :mod:`sim.objects`: the objects;
+  :mod:`sim.render`: ray-cast camera frames; :mod:`sim.camera`, :mod:`sim.projector`:
+  the devices; :mod:`sim.board`: the person who holds the calibration board.
+* :mod:`sim.firmware` (with :mod:`sim.protocol` and :mod:`sim.motion`): the virtual board,
+  reached through :mod:`sim.transport` and :mod:`sim.urlhandler`; :mod:`sim.simavr` runs
+  the real C firmware instead.
+* :mod:`sim.truth`: scans measured against the exact mesh.
+"""
