@@ -13,6 +13,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING, TypeVar
 
 from scanner.cli.common import (
     add_device_options,
@@ -23,8 +24,17 @@ from scanner.cli.common import (
     progress_bar,
     resolution,
 )
-from scanner.devices.rig import SimulatorOptions, open_rig
+from scanner.devices.open import open_rig
+from scanner.devices.rig import SimulatorOptions
 from scanner.errors import InputError
+
+if TYPE_CHECKING:
+    from calibration.procam_routine import ProcamView
+    from calibration.routine import PromptPlacer
+    from scanner.cli.common import ProgressBar
+    from scanner.pipeline.job import Job
+
+R = TypeVar("R")
 
 __all__ = ["add_parser", "cmd_calibrate"]
 
@@ -123,7 +133,8 @@ def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int
     import numpy as np
 
     from calibration.board import BoardSpec
-    from calibration.procam_routine import capture_procam, observe_folders, solve_procam
+    from calibration.jobs import ProjectorCalibrationJob
+    from calibration.procam_routine import observe_folders, solve_procam
     from scanner.io.calibration_file import Calibration
     from scanner.processing.structured import GrayCodeSpec
 
@@ -146,15 +157,12 @@ def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int
             print(f"{rig.describe()}; board {board}, {args.views} poses", file=sys.stderr)
             bar = progress_bar(args.views, disabled=args.no_progress, desc="calibrating",
                                 unit="pose")
-            try:
-                views = capture_procam(rig.camera, rig.projector, placer, spec, board,
-                                       args.views, store=args.save_images,
-                                       progress=lambda d, n: bar.update(1))
-            finally:
-                bar.close()
-            image_size = rig.camera.size
+            job = ProjectorCalibrationJob(rig, board, views=args.views, spec=spec, base=base,
+                                          store=args.save_images, placer=placer)
+            outcome = _run_job(job, bar=bar)
         finally:
             rig.close()
+        cal, result, notes = outcome.calibration, outcome.result, outcome.notes
     elif not folders:
         # Live on the real rig: the projector on its display, the profile's camera.
         from calibration.routine import PromptPlacer
@@ -169,9 +177,10 @@ def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int
             spec = GrayCodeSpec(*hw.projector.size)
             print(f"camera {hw.camera.name}, projector {hw.projector.name}; board {board}, "
                   f"{args.views} poses", file=sys.stderr)
-            views = capture_procam(hw.camera, hw.projector, PromptPlacer(0.0), spec, board,
-                                   args.views, store=args.save_images)
-            image_size = hw.camera.size
+            job = ProjectorCalibrationJob(hw, board, views=args.views, spec=spec, base=base,
+                                          store=args.save_images)
+            outcome = _run_job(job, prompt=PromptPlacer(0.0))
+        cal, result, notes = outcome.calibration, outcome.result, outcome.notes
     else:
         if args.projector_size is None:
             raise InputError("calibrate projector: --projector-size WxH is needed")
@@ -184,14 +193,10 @@ def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int
         if img is None:
             raise InputError(f"capture folder {folders[0]}: cannot read its first image")
         image_size = (img.shape[1], img.shape[0])
-    for v in views:
-        got = 0 if v.projection is None else int(v.projection.ok.sum())
-        print(f"{v.name}: {v.decoded_fraction * 100:.1f} % of pixels decoded; "
-              + (f"{got} of {len(v.detection.ids)} corners with projector coordinates"
-                 if v.detection.ok else f"board not found: {v.detection.reason}"),
-              file=sys.stderr)
-    cal, result, notes = solve_procam(views, board, (spec.width, spec.height), image_size,
-                                      base=base)
+        for v in views:
+            print(_pose_line(v), file=sys.stderr)
+        cal, result, notes = solve_procam(views, board, (spec.width, spec.height), image_size,
+                                          base=base)
     cal.save(out)
     k = result.projector.matrix
     t = result.camera_to_projector.translation
@@ -217,11 +222,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise InputError("--projector-size and --calibration belong to 'calibrate projector'")
     from calibration.board import BoardSpec
     from calibration.report import write_report
-    from calibration.routine import (
-        observe_folder,
-        parse_lasers,
-        solve,
-    )
+    from calibration.routine import observe_folder, parse_lasers, solve
     from scanner.io.calibration_file import Calibration
 
     out = check_output(args.out)
@@ -248,20 +249,19 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                                            dataclasses.replace(settings, **overrides))
         print(f"read {len(obs.views)} hand-held views and {len(obs.table)} table views from "
               f"{args.from_dir}", file=sys.stderr)
+        if not obs.table:
+            return _camera_only(obs, settings, args, out, report_path, t0)
+        outcome = solve(obs, settings, camera=camera)
+    elif not args.sim:
+        if args.origin_height is None:
+            raise InputError("--origin-height MM is needed: measure the height of the "
+                             "board's lowest corner row above the table")
+        outcome = _calibrate_hardware(args, board, lasers, camera)
+    elif args.port or args.video:
+        raise InputError("--port and --video cannot be combined with --sim (the simulator "
+                         "has its own board and camera)")
     else:
-        if not args.sim:
-            if args.origin_height is None:
-                raise InputError("--origin-height MM is needed: measure the height of the "
-                                 "board's lowest corner row above the table")
-            obs, settings = _calibrate_hardware(args, board, lasers, camera)
-        elif args.port or args.video:
-            raise InputError("--port and --video cannot be combined with --sim (the simulator "
-                             "has its own board and camera)")
-        else:
-            obs, settings = _calibrate_sim(args, board, lasers, camera)
-    if not obs.table:
-        return _camera_only(obs, settings, args, out, report_path, t0)
-    outcome = solve(obs, settings, camera=camera)
+        outcome = _calibrate_sim(args, board, lasers, camera)
     cal = outcome.calibration
     cal.save(out)
     write_report(outcome.report, report_path)
@@ -287,9 +287,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def _calibrate_sim(args: argparse.Namespace, board, lasers, camera):
-    """Capture the calibration views on the simulator (unattended)."""
+    """Calibrate the simulator (unattended), as a :class:`~calibration.jobs.CalibrationJob`."""
     from calibration.board import BoardSpec
-    from calibration.routine import CalibrationSettings, ImageStore, capture, default_angles
+    from calibration.jobs import CalibrationJob
+    from calibration.routine import CalibrationSettings, ImageStore, default_angles
 
     rig = open_rig(SimulatorOptions(seed=args.seed, width=args.resolution[0],
                                     height=args.resolution[1], noise=not args.no_noise,
@@ -308,29 +309,19 @@ def _calibrate_sim(args: argparse.Namespace, board, lasers, camera):
               "the table)", file=sys.stderr)
         store = (ImageStore(args.save_images, settings, rig.camera.size)
                  if args.save_images else None)
-        total = (0 if camera else settings.views) + len(settings.angles_deg)
-        bar = progress_bar(total, disabled=args.no_progress, desc="calibrating",
-                            unit="frame")
-        try:
-            obs = capture(rig.controller, rig.camera, placer, settings,
-                          intrinsics=camera is None, store=store,
-                          progress=lambda phase, done, n: bar.update(1))
-        finally:
-            bar.close()
+        job = CalibrationJob(rig, settings, camera=camera, store=store, placer=placer)
+        bar = progress_bar(job.total, disabled=args.no_progress, desc="calibrating",
+                           unit="frame")
+        return _run_job(job, bar=bar)
     finally:
         rig.close()
-    return obs, settings
 
 
 def _calibrate_hardware(args: argparse.Namespace, board, lasers, camera):
-    """Capture the calibration views on the real scanner, prompting for each placement."""
-    from calibration.routine import (
-        CalibrationSettings,
-        ImageStore,
-        PromptPlacer,
-        capture,
-        default_angles,
-    )
+    """Calibrate the real scanner as a :class:`~calibration.jobs.CalibrationJob`, prompting
+    on the terminal for each board placement."""
+    from calibration.jobs import CalibrationJob
+    from calibration.routine import CalibrationSettings, ImageStore, PromptPlacer, default_angles
     from scanner.devices.hardware import open_hardware, print_notes
 
     settings = CalibrationSettings(board, args.origin_height, lasers,
@@ -343,9 +334,55 @@ def _calibrate_hardware(args: argparse.Namespace, board, lasers, camera):
               f"{hw.camera.size[0]}x{hw.camera.size[1]}; board {board}", file=sys.stderr)
         store = (ImageStore(args.save_images, settings, hw.camera.size)
                  if args.save_images else None)
-        obs = capture(hw.controller, hw.camera, placer, settings, intrinsics=camera is None,
-                      store=store)
-    return obs, settings
+        job = CalibrationJob(hw, settings, camera=camera, store=store)
+        return _run_job(job, prompt=placer)
+
+
+def _run_job(job: Job[R | None], *, bar: ProgressBar | None = None,
+             prompt: PromptPlacer | None = None) -> R:
+    """Run a calibration job in this thread and return what it solved.
+
+    ``bar`` (a progress bar) moves with the job; ``prompt`` (a
+    :class:`~calibration.routine.PromptPlacer`) asks the person at the terminal for
+    each board placement the job asks for.  Each projector pose's line is said once
+    the capture is over, also when the solve then fails.
+    """
+    from calibration.jobs import TABLE, PlaceBoard, ProcamViewResult
+
+    poses: list[str] = []
+
+    def listener(event: object) -> None:
+        if isinstance(event, PlaceBoard) and prompt is not None:
+            if event.what == TABLE:
+                prompt.stand_on_table()
+            else:
+                prompt.hold_view(event.index, event.total, event.hint)
+            event.placed()
+        elif isinstance(event, ProcamViewResult):
+            poses.append(_pose_line(event.view))
+
+    job.subscribe(listener)
+    if bar is not None:
+        job.subscribe(bar)
+    try:
+        result = job.run()
+    finally:
+        if bar is not None:
+            bar.close()
+        # After the bar and the prompts, together: the poses side by side.
+        for line in poses:
+            print(line, file=sys.stderr)
+    if result is None:  # only a stop() from elsewhere; Ctrl-C raises
+        raise InputError(f"{job.name} stopped: {job.stop_requested}")
+    return result
+
+
+def _pose_line(view: ProcamView) -> str:
+    """What one projector calibration pose gave, one line."""
+    got = 0 if view.projection is None else int(view.projection.ok.sum())
+    return (f"{view.name}: {view.decoded_fraction * 100:.1f} % of pixels decoded; "
+            + (f"{got} of {len(view.detection.ids)} corners with projector coordinates"
+               if view.detection.ok else f"board not found: {view.detection.reason}"))
 
 
 def _camera_only(obs, settings, args: argparse.Namespace, out: Path, report_path: Path,

@@ -10,6 +10,9 @@ intrinsics and its pose relative to the camera
 (:func:`calibration.projector.calibrate_projector`).  The camera comes from an
 earlier calibration (``--calibration``, which also gives the turntable) or from
 the all-white frames themselves.
+
+:class:`calibration.jobs.ProjectorCalibrationJob` runs capture and solve as an
+observable job.
 """
 
 from __future__ import annotations
@@ -100,6 +103,7 @@ def capture_procam(
     store: Path | None = None,
     timeout_s: float = 5.0,
     progress: Callable[[int, int], None] | None = None,
+    view_done: Callable[[int, ProcamView], None] | None = None,
 ) -> list[ProcamView]:
     """Show the patterns on the board in ``views`` poses and observe each.
 
@@ -120,6 +124,8 @@ def capture_procam(
         Deadline for each frame.
     progress : callable or None
         ``progress(done, total)`` after each pose.
+    view_done : callable or None
+        ``view_done(index, view)`` after each pose (0-based), the projector blank.
 
     Notes
     -----
@@ -144,6 +150,8 @@ def capture_procam(
                                        [cv2.IMWRITE_PNG_COMPRESSION, 1]):
                         raise InputError(f"cannot write calibration image in {folder}")
             out.append(observe_capture(grey, spec, board, f"capture_{k}"))
+            if view_done is not None:
+                view_done(k, out[-1])
             if progress is not None:
                 progress(k + 1, views)
     finally:

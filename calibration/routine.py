@@ -19,6 +19,10 @@ each laser plane from its stripe points on the board
 (:mod:`calibration.laser_plane`).  Every failure is a
 :class:`~scanner.errors.CalibrationError` with one line that says which step
 failed and why.
+
+:class:`calibration.jobs.CalibrationJob` runs capture and solve as an
+observable job (an event per view; board placements as events a front end
+answers).
 """
 
 from __future__ import annotations
@@ -53,8 +57,8 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "BoardPlacer", "CalibrationOutcome", "CalibrationSettings", "ImageStore", "Observations",
-    "PromptPlacer", "TableView", "capture", "observe_folder", "observe_table_view", "parse_lasers",
-    "solve", "solve_camera",
+    "PromptPlacer", "TableView", "capture", "hold_view_text", "observe_folder",
+    "observe_table_view", "parse_lasers", "solve", "solve_camera", "stand_on_table_text",
 ]
 
 MANIFEST = "manifest.json"
@@ -161,6 +165,33 @@ class BoardPlacer(Protocol):
         """Stand the board on the table facing the camera; return when it is there."""
 
 
+def hold_view_text(index: int, total: int, hint: str) -> str:
+    """What a person is asked for hand-held view ``index`` (0-based) of ``total``.
+
+    Parameters
+    ----------
+    index, total : int
+        The view, and how many there are.
+    hint : str
+        Which part of the image still lacks corners; empty for none.
+    """
+    extra = f" {hint}." if hint else ""
+    return (f"view {index + 1}/{total}: hold the board still, tilted 20-40° from the last "
+            f"pose, whole pattern in view.{extra}")
+
+
+def stand_on_table_text(origin_height_mm: float) -> str:
+    """What a person is asked before the turntable phase.
+
+    Parameters
+    ----------
+    origin_height_mm : float
+        Height of the board's lowest corner row above the table, mm (as measured).
+    """
+    return ("stand the board on the turntable facing the camera, about 2 cm in front of the "
+            f"centre, lowest corner row {origin_height_mm:g} mm above the table")
+
+
 class PromptPlacer:
     """A person at the terminal, prompted for each board placement.
 
@@ -186,14 +217,11 @@ class PromptPlacer:
 
     def hold_view(self, index: int, total: int, hint: str) -> None:
         """Ask for the next hand-held pose, with the coverage hint."""
-        extra = f" {hint}." if hint else ""
-        self._ask(f"view {index + 1}/{total}: hold the board still, tilted 20-40° from the "
-                  f"last pose, whole pattern in view.{extra}")
+        self._ask(hold_view_text(index, total, hint))
 
     def stand_on_table(self) -> None:
         """Ask for the board to be stood on the table."""
-        self._ask("stand the board on the turntable facing the camera, about 2 cm in front of "
-                  f"the centre, lowest corner row {self.origin_height_mm:g} mm above the table")
+        self._ask(stand_on_table_text(self.origin_height_mm))
 
 
 class ImageStore:
@@ -335,6 +363,8 @@ def capture(
     intrinsics: bool = True,
     store: ImageStore | None = None,
     progress: Callable[[str, int, int], None] | None = None,
+    view_done: Callable[[int, Detection], None] | None = None,
+    table_done: Callable[[int, TableView], None] | None = None,
 ) -> Observations:
     """Run the capture phases on the scanner.
 
@@ -352,6 +382,11 @@ def capture(
         Also write every frame to a folder.
     progress : callable or None
         Called as ``progress(phase, done, total)``.
+    view_done : callable or None
+        Called as ``view_done(index, detection)`` after each hand-held view (0-based).
+    table_done : callable or None
+        Called as ``table_done(index, view)`` after each table angle, lasers off; an
+        exception it raises (a job's stop) ends the capture there.
 
     Returns
     -------
@@ -381,6 +416,8 @@ def capture(
                     log.warning("view %d: %s", k + 1, det.reason)
                 if store is not None:
                     store.add_view(k, frame.image)
+                if view_done is not None:
+                    view_done(k, det)
                 if progress is not None:
                     progress("camera", k + 1, settings.views)
             if len(found) < 4:
@@ -404,6 +441,8 @@ def capture(
             if store is not None:
                 store.add_table(k, angle, off.image, ons)
             obs.table.append(observe_table_view(angle, off.image, ons, settings))
+            if table_done is not None:
+                table_done(k, obs.table[-1])
             if progress is not None:
                 progress("table", k + 1, len(settings.angles_deg))
         controller.move_to(0.0)
