@@ -133,7 +133,9 @@ class ProgressBar:
     def write(self, line: str) -> None:
         """A line above the bar."""
         if self._bar is not None:
-            self._bar.write(line)
+            import sys
+
+            self._bar.write(line, file=sys.stderr)
         else:
             say(line)
 

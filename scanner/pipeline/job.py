@@ -153,8 +153,8 @@ class Job(Generic[R]):
             listener(event)
 
     def warn(self, message: str) -> None:
-        """Emit a :class:`Warned` event (and log it)."""
-        log.warning("%s", message)
+        """Emit a :class:`Warned` event (logged at INFO: the listeners show it)."""
+        log.info("%s", message)
         self.emit(Warned(message))
 
     def progress(self, done: int, total: int, *, first: int = 0, phase: str = "") -> None:
