@@ -196,3 +196,24 @@ def test_bad_files_are_told_apart_by_type(tmp_path: Path) -> None:
     (tmp_path / "s" / "session.json").write_text('{"format": "triscan-session", "version": 9}')
     with pytest.raises(scanner.BadFile, match="version 9"):
         scanner.read_session(tmp_path / "s")
+
+
+def test_calibration_package_example_runs_as_written(tmp_path: Path) -> None:
+    """The example in ``calibration``'s docstring (its public API), as a script."""
+    import calibration
+
+    doc = calibration.__doc__ or ""
+    block = doc[doc.index("    import calibration"):doc.index("On hardware")]
+    script = tmp_path / "calibrate.py"
+    script.write_text("\n".join(line[4:] for line in block.splitlines()) + "\n")
+    proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "ViewResult" in proc.stdout and "Finished" in proc.stdout
+    cal = scanner.load_calibration(tmp_path / "calibration.json")
+    with scanner.open_rig(scanner.SimulatorOptions(width=640, height=480)) as rig:
+        truth = rig.exact_calibration()
+    fx, fx_true = cal.camera.matrix[0, 0], truth.camera.matrix[0, 0]
+    assert abs(fx - fx_true) < 0.01 * fx_true
+    assert {las.name for las in cal.lasers} == {las.name for las in truth.lasers}
+    assert (tmp_path / "calibration.png").stat().st_size > 10_000
