@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from scanner.cli.common import (
     EXIT_ERROR,
@@ -25,6 +26,13 @@ from scanner.cli.common import (
 )
 from scanner.cli.models import add_model_options, model_settings
 from scanner.errors import InputError, StorageError
+
+if TYPE_CHECKING:
+    from scanner.devices.rig import RigOptions
+    from scanner.io.calibration_file import Calibration
+    from scanner.pipeline.models import ModelSteps
+    from scanner.pipeline.plan import Outputs
+    from scanner.pipeline.scan_job import ScanFiles, ScanJob
 
 __all__ = ["add_parser", "cmd_scan", "run_job"]
 
@@ -83,7 +91,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     scan.set_defaults(func=cmd_scan)
 
 
-def _rig_options(args: argparse.Namespace):  # -> RigOptions
+def _rig_options(args: argparse.Namespace) -> RigOptions:
+    """The rig ``--sim`` and the device options describe."""
     from scanner.devices.rig import HardwareOptions, SimulatorOptions, parse_sim_faults
 
     structured = args.mode == "structured"
@@ -158,8 +167,8 @@ def cmd_scan(args: argparse.Namespace) -> int:
         return run_job(job, calibration, outputs, steps, no_progress=args.no_progress)
 
 
-def run_job(job, calibration, outputs, models, *, no_progress: bool,
-            title: str | None = None) -> int:
+def run_job(job: ScanJob, calibration: Calibration, outputs: Outputs, models: ModelSteps, *,
+            no_progress: bool, title: str | None = None) -> int:
     """Run a scan job with a progress bar, write its files and say what happened; the exit
     status (``triscan scan`` and ``triscan resume``)."""
     from scanner.pipeline.scan_job import finish_scan
@@ -178,7 +187,7 @@ def run_job(job, calibration, outputs, models, *, no_progress: bool,
                                    f" (rendering {render_s:.1f} s, triscan "
                                    f"{elapsed - render_s:.1f} s)")
 
-    def written(files) -> None:
+    def written(files: ScanFiles) -> None:
         say(f"{len(files.points)} points from {result.steps_done} of {result.steps_total} "
             f"steps written to {files.cloud}; preview {files.preview}; {timing}")
 
