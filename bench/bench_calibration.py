@@ -11,6 +11,11 @@ Finally it scans an object with the calibrated file and with the exact one
 and prints both errors, their ratio, and how well the left and right laser
 clouds agree.
 
+Rigs and scans go through the public API (``scanner.open_rig``, ``scanner.ScanJob``),
+the routine through the ``calibration`` package's :func:`~calibration.routine.capture`
+and :func:`~calibration.routine.solve`; the truth is the simulator's
+(``rig.ground_truth``, ``rig.rig``, ``rig.obj``).
+
 Run: ``python bench/bench_calibration.py [--boards chessboard:9x6:15mm,charuco:11x8:15mm:11mm]
 [--seeds 1,2] [--object vase] [--steps 200]``.
 """
@@ -23,14 +28,12 @@ import time
 
 import numpy as np
 
+import scanner
 from calibration.board import BoardSpec
 from calibration.laser_plane import board_points
 from calibration.routine import CalibrationSettings, Observations, capture, solve
 from calibration.turntable import solve_board_pose
-from scanner.devices.controller import Controller
-from scanner.pipeline.laser_scan import ScanSettings, run_scan
 from scanner.processing.geometry import Plane
-from sim.backend import create_rig
 from sim.truth import evaluate, laser_agreement
 
 BARS = {"fx_pct": 0.2, "cx_px": 1.0, "plane_deg": 0.05, "plane_mm": 0.05, "axis_deg": 0.05,
@@ -88,19 +91,17 @@ def _baseline(obs: Observations, settings: CalibrationSettings, camera, truth) -
 
 def bench_board(spec_text: str, seed: int, obj: str, steps: int) -> dict[str, float]:
     spec = BoardSpec.parse(spec_text)
-    rig = create_rig(seed=seed)
-    truth = rig.ground_truth
-    placer = rig.board_placer(spec, views=16)
-    settings = CalibrationSettings(spec, placer.origin_height_mm)
-    t0 = time.perf_counter()
-    with Controller(rig.port) as ctl:
-        obs = capture(ctl, rig.camera, placer, settings)
-    t_capture = time.perf_counter() - t0
-    render = rig.camera.render_seconds
+    with scanner.open_rig(scanner.SimulatorOptions(seed=seed)) as rig:
+        truth = rig.ground_truth
+        placer = rig.board_placer(spec, views=16)
+        settings = CalibrationSettings(spec, placer.origin_height_mm)
+        t0 = time.perf_counter()
+        obs = capture(rig.controller, rig.camera, placer, settings)
+        t_capture = time.perf_counter() - t0
+        render = rig.simulation_seconds
     t1 = time.perf_counter()
     out = solve(obs, settings)
     t_solve = time.perf_counter() - t1
-    rig.close()
     cal = out.calibration
     k, k0 = cal.camera.matrix, truth.camera.matrix
     r = {
@@ -123,12 +124,13 @@ def bench_board(spec_text: str, seed: int, obj: str, steps: int) -> dict[str, fl
 
     # A scan with the calibrated file against one with the exact calibration.
     for name, c in (("truth", truth), ("cal", cal)):
-        scan_rig = create_rig(object=obj, seed=seed + 100)
-        with Controller(scan_rig.port) as ctl:
-            res = run_scan(ctl, scan_rig.camera, c, ScanSettings(steps=steps))
-        acc = evaluate(scan_rig.rig, scan_rig.obj, res.cloud.points, samples=20000, seed=seed)
+        with scanner.open_rig(scanner.SimulatorOptions(object=obj, seed=seed + 100)) as scan_rig:
+            res = scanner.ScanJob(scan_rig, c, scanner.ScanSettings(steps=steps)).run()
+            if res.error is not None:
+                raise SystemExit(f"the {obj} scan stopped: {res.stopped_by}")
+            acc = evaluate(scan_rig.rig, scan_rig.obj, res.cloud.points, samples=20000,
+                           seed=seed)
         agree, _ = laser_agreement(res.cloud)
-        scan_rig.close()
         r[f"scan_{name}_rms"], r[f"scan_{name}_p95"] = acc.rms_mm, acc.p95_mm
         r[f"scan_{name}_cov"], r[f"scan_{name}_lr"] = acc.coverage, agree
     return r

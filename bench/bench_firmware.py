@@ -12,6 +12,12 @@ AVR toolchain and simavr; ``./install.sh`` installs them).  Prints:
   through `VirtualFirmware` / `VirtualSerial` in this process as a baseline,
   with the ratios;
 * how fast simavr ran: simulated time per wall-clock time during the run.
+
+Both boards are simulated rigs opened through the public API
+(``scanner.open_rig(scanner.SimulatorOptions(firmware="simavr"))`` and the
+default ``firmware="virtual"``); the round trips go through each rig's own
+serial port (the simulator's ``port``: the pty, or the in-process serial
+object), below the :class:`~scanner.devices.controller.Controller`.
 """
 
 from __future__ import annotations
@@ -27,12 +33,13 @@ import serial
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sim.firmware import VirtualFirmware
-from sim.simavr import SimavrBoard, build_firmware
-from sim.transport import VirtualSerial
+import scanner
+from sim.simavr import build_firmware
 
 FLASH_BYTES = 32 * 1024 - 512  # ATmega328P flash less the Uno's Optiboot
 RAM_BYTES = 2 * 1024
+# The camera is not under test: a small one, so that opening the rig renders little.
+CAMERA = {"width": 64, "height": 48, "noise": False}
 
 
 def section_sizes(elf: Path) -> dict[str, int]:
@@ -122,29 +129,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pos", type=int, default=200, help="POS round trips")
     args = parser.parse_args(argv)
 
-    elf, harness = build_firmware()
+    elf, _ = build_firmware()
     print_memory(elf)
     print()
 
-    board = SimavrBoard(elf, harness)
-    try:
-        port = serial.Serial(board.port, 115200, timeout=2.0)
+    with scanner.open_rig(scanner.SimulatorOptions(firmware="simavr", **CAMERA)) as rig:
+        board = rig.firmware  # the real firmware in simavr, behind the pty rig.port
+        port = serial.Serial(rig.port, 115200, timeout=2.0)
         try:
             wall0, sim0 = time.monotonic(), board.sim_us
             avr = measure(port, args.pings, args.pos)
             sim_speed = (board.sim_us - sim0) / 1e6 / (time.monotonic() - wall0)
         finally:
             port.close()
-    finally:
-        board.close()
 
-    fw = VirtualFirmware()
-    vport = VirtualSerial(fw, timeout=2.0)
-    try:
+    with scanner.open_rig(scanner.SimulatorOptions(**CAMERA)) as rig:
+        vport = rig.port  # the Python virtual firmware behind an in-process serial object
+        vport.timeout = 2.0
         virtual = measure(vport, args.pings, args.pos)
-    finally:
-        vport.close()
-        fw.close()
 
     print("round trip through the port (write a line, read its reply), milliseconds")
     print(f"  {'command':8s} {'n':>5s} {'simavr med':>11s} {'p95':>7s} "

@@ -19,6 +19,9 @@ the recovered relative pose; then the finished model, Poisson meshes of both
 poses joined (closed, ``trim 0``, and trimmed), measured like the above against
 the block's outer surface (underside included, now that it was seen).
 
+The scans go through the public API (``scanner.open_rig``, ``scanner.ScanJob``);
+the truth they are measured against is the simulator's (``rig.obj``).
+
 Run: ``python bench/bench_mesh.py [--objects vase,star] [--steps 200] [--depths 8,9]``.
 """
 
@@ -29,29 +32,28 @@ import time
 
 import numpy as np
 
-from scanner.devices.controller import Controller
+import scanner
 from scanner.models.cloud import PointCloud, clean, voxel_down
 from scanner.models.lasers import merge_lasers
 from scanner.models.mesh import Mesh, ball_pivot_mesh, poisson_mesh
 from scanner.models.register import register, rotation_angle_deg, transform_cloud
-from scanner.pipeline.laser_scan import ScanSettings, run_scan
-from sim.backend import create_rig
 from sim.objects import SimObject, parse_pose, turn_object
 from sim.truth import outer_surface_samples, surface_distances
 
 
 def scan(obj: str, steps: int, seed: int, size: tuple[int, int], pose: str = ""
          ) -> tuple[SimObject, PointCloud, float]:
-    rig = create_rig(object=obj, pose=pose, width=size[0], height=size[1], seed=seed)
-    t0 = time.perf_counter()
-    try:
-        with Controller(rig.port) as ctl:
-            ctl.set_setting("speed", 36000)
-            ctl.set_setting("accel", 1000000)
-            result = run_scan(ctl, rig.camera, rig.ground_truth, ScanSettings(steps=steps))
+    options = scanner.SimulatorOptions(object=obj, pose=pose, width=size[0], height=size[1],
+                                       seed=seed)
+    with scanner.open_rig(options) as rig:
+        t0 = time.perf_counter()
+        rig.controller.set_setting("speed", 36000)
+        rig.controller.set_setting("accel", 1000000)
+        result = scanner.ScanJob(rig, rig.exact_calibration(),
+                                 scanner.ScanSettings(steps=steps)).run()
+        if result.error is not None:
+            raise SystemExit(f"the {obj} scan stopped: {result.stopped_by}")
         return rig.obj, result.cloud, time.perf_counter() - t0
-    finally:
-        rig.close()
 
 
 def figures(d: np.ndarray) -> str:

@@ -11,25 +11,28 @@
    then the projector calibrated with that camera, then a scan with the
    resulting file.
 
+Rigs and scans go through the public API (``scanner.open_rig``, ``scanner.ScanJob``
+with :class:`scanner.StructuredSettings`), the calibrations through the
+``calibration`` package's routines; the truth is the simulator's
+(``exact_calibration()``, ``rig.rig.projector_truth()``, ``rig.obj``).  The
+exact-calibration scans of 3. are those of 2. (same object, steps and seed: the
+simulator renders the same frames), so they are run once.
+
 Run: ``python bench/bench_structured.py [--objects vase,star,cube] [--steps 12] [--views 8]``.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 
 import numpy as np
 
+import scanner
 from calibration.board import BoardSpec
 from calibration.procam_routine import capture_procam, solve_procam
 from calibration.routine import CalibrationSettings, capture, solve
-from scanner.devices.controller import Controller
-from scanner.io.calibration_file import ProjectorCalibration
-from scanner.pipeline.structured_scan import StructuredSettings, run_structured_scan
 from scanner.processing.structured import GrayCodeSpec
-from sim.backend import create_rig
 from sim.truth import evaluate
 
 BOARD = BoardSpec.parse("chessboard:9x6:15mm")
@@ -40,32 +43,39 @@ def _rot_deg(r: np.ndarray) -> float:
 
 
 def calibrate(views: int, seed: int, base=None):
-    rig = create_rig(seed=seed, projector=True)
-    placer = rig.board_placer(BOARD, views=views, for_projector=True)
-    t0 = time.perf_counter()
-    obs = capture_procam(rig.camera, rig.projector, placer, GrayCodeSpec(*rig.projector.size),
-                         BOARD, views)
-    t_capture = time.perf_counter() - t0
-    cal, result, _ = solve_procam(obs, BOARD, rig.projector.size, rig.camera.size, base=base)
-    truth = rig.rig.projector_truth()
-    rig.close()
+    with scanner.open_rig(scanner.SimulatorOptions(seed=seed, projector=True)) as rig:
+        placer = rig.board_placer(BOARD, views=views, for_projector=True)
+        t0 = time.perf_counter()
+        obs = capture_procam(rig.camera, rig.projector, placer,
+                             GrayCodeSpec(*rig.projector.size), BOARD, views)
+        t_capture = time.perf_counter() - t0
+        cal, result, _ = solve_procam(obs, BOARD, rig.projector.size, rig.camera.size,
+                                      base=base)
+        truth = rig.rig.projector_truth()
     return cal, result, truth, t_capture
 
 
+_EXACT: dict[tuple, tuple] = {}  # (object, steps, seed, patterns) -> a scan with the truth
+
+
 def scan(obj: str, steps: int, seed: int, cal=None, patterns: str = "phase"):
-    rig = create_rig(object=obj, seed=seed, projector=True)
+    key = (obj, steps, seed, patterns)
+    if cal is None and key in _EXACT:
+        return _EXACT[key]
+    with scanner.open_rig(scanner.SimulatorOptions(object=obj, seed=seed, projector=True)) as rig:
+        job = scanner.ScanJob(rig, cal or rig.exact_calibration(),
+                              scanner.StructuredSettings(steps=steps, patterns=patterns))
+        t0 = time.perf_counter()
+        res = job.run()
+        wall = time.perf_counter() - t0
+        if res.error is not None:
+            raise SystemExit(f"the {obj} scan stopped: {res.stopped_by}")
+        acc = evaluate(rig.rig, rig.obj, res.cloud.points)
+        render = rig.simulation_seconds
+    out = acc, wall, render, res.seconds
     if cal is None:
-        model, pose = rig.rig.projector_truth()
-        cal = dataclasses.replace(rig.ground_truth, projector=ProjectorCalibration(model, pose))
-    t0 = time.perf_counter()
-    with Controller(rig.port) as ctl:
-        res = run_structured_scan(ctl, rig.camera, rig.projector, cal,
-                                  StructuredSettings(steps=steps, patterns=patterns))
-    wall = time.perf_counter() - t0
-    acc = evaluate(rig.rig, rig.obj, res.cloud.points)
-    render = rig.camera.render_seconds
-    rig.close()
-    return acc, wall, render, res.seconds
+        _EXACT[key] = out
+    return out
 
 
 def main() -> None:
@@ -99,13 +109,11 @@ def main() -> None:
               f"({gacc.rms_mm / acc.rms_mm:.1f}x the phase-shift RMS) [bar 0.1 mm]")
 
     print("\n== the whole chain: turntable from the laser routine, projector, scan")
-    rig = create_rig(seed=args.seed + 1, projector=True)
-    placer = rig.board_placer(BOARD)
-    settings = CalibrationSettings(BOARD, placer.origin_height_mm)
-    with Controller(rig.port) as ctl:
-        obs = capture(ctl, rig.camera, placer, settings)
+    with scanner.open_rig(scanner.SimulatorOptions(seed=args.seed + 1, projector=True)) as rig:
+        placer = rig.board_placer(BOARD)
+        settings = CalibrationSettings(BOARD, placer.origin_height_mm)
+        obs = capture(rig.controller, rig.camera, placer, settings)
     base = solve(obs, settings).calibration
-    rig.close()
     full, res2, (model2, pose2), _ = calibrate(args.views, args.seed + 2, base=base)
     t2 = res2.camera_to_projector.translation
     print(f"projector fx {100 * abs(res2.projector.matrix[0, 0] / model2.matrix[0, 0] - 1):.4f} %,"
