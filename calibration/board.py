@@ -370,7 +370,7 @@ class BoardSpec:
         n = self.n_corners
         # Found with findChessboardCornersSB (EXHAUSTIVE: more robust, no cost when the
         # board is there), but its positions are not kept.  On supersampled synthetic
-        # views like those of tests/test_board.py (random poses up to 40° tilt, squares
+        # views like those of tests/calibration/test_board.py (random poses up to 40° tilt, squares
         # 15-45 px, blur sigma 0.6-2 px), measured corner error: SB alone 0.06-0.28 px
         # RMS (1.4 px max, worst for small or blurred squares); SB with ACCURACY
         # 0.04-0.24 px RMS (1.3 px max); findChessboardCorners or SB + cornerSubPix

@@ -56,7 +56,7 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     # Deselect rather than skip: without a board (or a V4L2 device) these tests do not
-    # exist for this run; the V4L2 ones run inside the vivid guest (tests/test_vivid.py).
+    # exist for this run; the V4L2 ones run inside the vivid guest (tests/devices/test_vivid.py).
     board = bool(config.getoption("hardware"))
     display = config.getoption("hardware_display") is not None
     v4l2 = bool(config.getoption("hardware_camera") or os.environ.get("TRISCAN_V4L2_DEVICE"))

@@ -21,5 +21,5 @@ Drivers and tools: :mod:`~scanner.devices.v4l2` (Linux cameras),
 :mod:`~scanner.devices.firmware`, :mod:`~scanner.devices.plugins` (backends found
 by entry point).  A new camera backend is a :class:`~scanner.devices.camera.Camera`
 subclass in a module here, beside ``v4l2.py``; it is tested by the contract suite
-``tests/test_camera_contract.py``.
+``tests/devices/test_camera_contract.py``.
 """

@@ -11,7 +11,7 @@ Only the standard library is used, so that this file also runs on its own::
 
     python tests/vivid/guest.py -- ls -l /dev/video0
     python tests/vivid/guest.py -e TRISCAN_V4L2_DEVICE=/dev/video0 -- \\
-        .venv/bin/python -m pytest tests/test_camera_contract.py -q
+        .venv/bin/python -m pytest tests/devices/test_camera_contract.py -q
 
 Environment: ``TRISCAN_VIVID_CACHE`` (where build.sh caches the kernel and initramfs),
 ``TRISCAN_VIVID_ACCEL`` (``kvm`` or ``tcg``; by default KVM only where the CPU shows

@@ -37,7 +37,7 @@ BOARD = np.array([(c * SQUARE_MM, r * SQUARE_MM, 0.0) for r in range(ROWS) for c
 BOARD_CENTRE = BOARD.mean(axis=0)
 SCENE_CENTRE = np.array([0.0, 0.0, 550.0])
 
-REAL_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "realdata" / "procam-graycode"
+REAL_DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "realdata" / "procam-graycode"
 
 
 def rotation(ax_deg: float, ay_deg: float, az_deg: float) -> np.ndarray:

@@ -15,12 +15,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cliutil import assert_one_line_error, triscan
 
 from scanner.io.mesh_files import read_mesh
 from scanner.io.ply import read_ply
 from sim.objects import SimObject, load_object, parse_pose, turn_object
 from sim.truth import outer_surface_samples, surface_distances
-from tests.cliutil import assert_one_line_error, triscan
 
 # 640 x 480 and 60 steps: enough for registration to work, small enough for the default run.
 SCAN = ["--sim", "--object", "block", "--resolution", "640x480", "--steps", "60",

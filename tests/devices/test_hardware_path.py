@@ -1,13 +1,13 @@
 """The real-hardware commands end to end on a real V4L2 device (vivid in the qemu guest).
 
 The board is the virtual firmware behind its ``sim://`` URL (the serial path is
-covered by tests/test_protocol.py against the C firmware); the camera is a real
+covered by tests/devices/test_protocol.py against the C firmware); the camera is a real
 kernel device, so ``devices``, ``devices show``, ``devices set``, ``doctor`` and
 ``scan`` run exactly as on a user's machine.  vivid shows a test pattern, not a
 lit object, so the scan finds few or no stripes: what is checked is that every
 step runs through the V4L2 backend, the profile's laser and texture controls
 are applied by name, and the lasers end off.  Deselected without a device
-(conftest.py); tests/test_vivid.py runs them inside the guest.
+(conftest.py); tests/devices/test_vivid.py runs them inside the guest.
 """
 
 from __future__ import annotations

@@ -7,10 +7,10 @@
 ``v4l2``
     the V4L2 backend (:class:`scanner.devices.v4l2.V4L2Camera`) on the device in
     ``$TRISCAN_V4L2_DEVICE`` (the ``vivid`` virtual camera inside the qemu guest
-    that ``tests/test_vivid.py`` boots) or given with ``--hardware-camera DEVICE``.
+    that ``tests/devices/test_vivid.py`` boots) or given with ``--hardware-camera DEVICE``.
 
 Without a device there is no ``v4l2`` parameter on this run (the host run
-reaches V4L2 through ``tests/test_vivid.py``).  The tests at the end marked
+reaches V4L2 through ``tests/devices/test_vivid.py``).  The tests at the end marked
 ``real camera`` need what vivid lacks (MJPG, exposure, white balance): they
 run with ``--hardware-camera`` and are skipped otherwise, counted as skipped.
 """

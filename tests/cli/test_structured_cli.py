@@ -12,7 +12,7 @@ from cliutil import assert_one_line_error, triscan
 
 from sim.rig import default_rig
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "procam-graycode"
+REAL = Path(__file__).resolve().parents[2].parent / "shared" / "realdata" / "procam-graycode"
 needs_real = pytest.mark.skipif(not REAL.is_dir(), reason=f"real captures not present at {REAL}")
 
 

@@ -37,7 +37,7 @@ from sim.urlhandler.protocol_sim import parse_url
 if TYPE_CHECKING:  # the classes come through fixtures; conftest is not imported at run time
     from conftest import ProtocolBoard, VirtualBoard
 
-PROTOCOL_MD = Path(__file__).resolve().parents[1] / "firmware" / "PROTOCOL.md"
+PROTOCOL_MD = Path(__file__).resolve().parents[2] / "firmware" / "PROTOCOL.md"
 
 # The error reasons the protocol promises (PROTOCOL.md section 8), variable parts left off.
 SPEC_REASONS = (

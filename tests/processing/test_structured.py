@@ -29,7 +29,7 @@ from scanner.processing.structured import (
     wrapped_phase,
 )
 
-REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "realdata" / "procam-graycode"
+REAL = Path(__file__).resolve().parents[2] / ".." / "shared" / "realdata" / "procam-graycode"
 
 # Synthetic rig: projector and camera sizes (neither a power of two), supersampling.
 PW, PH = 320, 240

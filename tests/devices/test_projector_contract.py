@@ -13,7 +13,7 @@ is written against the interface only and runs on every backend through the
     a ``PygameProjector`` on the real display given with ``--hardware-display N``
     (SDL display index; it flashes patterns there); deselected without it.
 
-``measure_latency`` is not repeated here: ``tests/test_structured_sim.py``
+``measure_latency`` is not repeated here: ``tests/pipeline/test_structured_sim.py``
 (``test_projector_latency_is_measured_not_guessed``) measures it on a sim rig.
 """
 

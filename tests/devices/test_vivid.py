@@ -2,7 +2,7 @@
 
 This machine's kernel has no video devices, so one test boots a small guest with
 Debian's kernel and the ``vivid`` virtual camera and runs
-``tests/test_camera_contract.py`` there with ``TRISCAN_V4L2_DEVICE=/dev/video0``, then
+``tests/devices/test_camera_contract.py`` there with ``TRISCAN_V4L2_DEVICE=/dev/video0``, then
 reads the guest's junit report: a ``v4l2`` test skipped inside the guest would otherwise
 pass here unseen. Without qemu or a static busybox that test is skipped, except under CI
 (``CI`` set), where ``./install.sh`` has installed them and their absence is a failure.
@@ -35,7 +35,7 @@ from vivid.guest import (
 
 # Run inside the guest: the camera contract and the real-hardware commands on vivid.
 # The contract ends by pressing vivid's Disconnect button, so it runs last.
-GUEST_TESTS = ("tests/test_hardware_path.py", "tests/test_camera_contract.py")
+GUEST_TESTS = ("tests/devices/test_hardware_path.py", "tests/devices/test_camera_contract.py")
 GUEST_TIMEOUT_S = 600.0  # TCG on CI's two cores; a run takes well under a minute here
 
 
