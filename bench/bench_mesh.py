@@ -3,8 +3,8 @@
 For each object: a full-size laser scan (1280x960 camera, noise on, ``--steps``
 table positions; the table turned fast, since motion is not under test), then
 
-* the two lasers' agreement (:func:`scanner.models.mesh.merge_lasers`);
-* cleaning (:func:`scanner.models.mesh.clean`), with what each stage removed;
+* the two lasers' agreement (:func:`scanner.models.lasers.merge_lasers`);
+* cleaning (:func:`scanner.models.cloud.clean`), with what each stage removed;
 * screened Poisson at each ``--depths`` and ball pivoting on the cloud thinned
   to ``--ball-voxel`` mm: points, triangles, watertight, time, and the
   distance between the mesh and the true one in both directions: samples of

@@ -33,19 +33,17 @@ import time
 import cv2
 import numpy as np
 
-from scanner.devices.controller import Controller
-from scanner.pipeline.laser_scan import ScanSettings, run_scan
+import scanner
 from scanner.processing.geometry import CameraModel
 from scanner.processing.laser import extract_line, extract_line_baseline
 from scanner.processing.triangulate import camera_to_object, triangulate_laser
-from sim.backend import create_rig
 from sim.truth import evaluate, surface_distances
 
 
 def bench_object(name: str, steps: int, seed: int) -> dict[str, float]:
-    rig = create_rig(object=name, seed=seed)
-    cal = rig.ground_truth
-    settings = ScanSettings(steps=steps)
+    rig = scanner.open_rig(scanner.SimulatorOptions(object=name, seed=seed))
+    cal = rig.exact_calibration()
+    settings = scanner.ScanSettings(steps=steps)
     pinhole = CameraModel(cal.camera.matrix, np.zeros(5), cal.camera.size)
     horus_pts: list[np.ndarray] = []
     raw_pts: list[np.ndarray] = []
@@ -77,10 +75,11 @@ def bench_object(name: str, steps: int, seed: int) -> dict[str, float]:
         hook_seconds[0] += time.perf_counter() - t
 
     t0 = time.perf_counter()
-    with Controller(rig.port) as ctl:
-        result = run_scan(ctl, rig.camera, cal, settings, frame_hook=hook)
+    result = scanner.ScanJob(rig, cal, settings, frame_hook=hook).run()
+    if not result.complete:
+        raise SystemExit(f"bench_scan: the scan of {name} stopped: {result.stopped_by}")
     wall = time.perf_counter() - t0 - hook_seconds[0]
-    render = rig.camera.render_seconds
+    render = rig.simulation_seconds
     acc = evaluate(rig.rig, rig.obj, result.cloud.points, samples=30000, seed=seed)
     rows = {label: _errors(rig, pts) for label, pts in (
         ("Horus (off subtracted, defaults)", horus_pts),

@@ -25,7 +25,7 @@ from scanner.cli.common import (
     resolution,
 )
 from scanner.devices.open import open_rig
-from scanner.devices.rig import SimulatorOptions
+from scanner.devices.rig import HardwareOptions, SimulatorOptions
 from scanner.errors import InputError
 
 if TYPE_CHECKING:
@@ -166,11 +166,12 @@ def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int
     elif not folders:
         # Live on the real rig: the projector on its display, the profile's camera.
         from calibration.routine import PromptPlacer
-        from scanner.devices.hardware import open_hardware, print_notes
 
-        with open_hardware(args.profile, video=args.video, display=args.display, board=False,
-                           projector=True) as hw:
-            print_notes(hw)
+        with open_rig(HardwareOptions(profile=args.profile, video=args.video,
+                                      display=args.display, board=False,
+                                      projector=True)) as hw:
+            for note in hw.notes():
+                print(f"note: {note}", file=sys.stderr)
             if args.projector_size and tuple(args.projector_size) != hw.projector.size:
                 raise InputError(f"--projector-size: {hw.projector.name} is "
                                  f"{hw.projector.size[0]}x{hw.projector.size[1]}")
@@ -322,14 +323,14 @@ def _calibrate_hardware(args: argparse.Namespace, board, lasers, camera):
     on the terminal for each board placement."""
     from calibration.jobs import CalibrationJob
     from calibration.routine import CalibrationSettings, ImageStore, PromptPlacer, default_angles
-    from scanner.devices.hardware import open_hardware, print_notes
 
     settings = CalibrationSettings(board, args.origin_height, lasers,
                                    angles_deg=args.angles or default_angles(), views=args.views)
     placer = PromptPlacer(args.origin_height)
-    with open_hardware(args.profile, port=args.port, video=args.video,
-                       timeout_s=args.timeout) as hw:
-        print_notes(hw)
+    with open_rig(HardwareOptions(profile=args.profile, port=args.port, video=args.video,
+                                  timeout_s=args.timeout)) as hw:
+        for note in hw.notes():
+            print(f"note: {note}", file=sys.stderr)
         print(f"board on {hw.controller.port}, camera {hw.camera.name} "
               f"{hw.camera.size[0]}x{hw.camera.size[1]}; board {board}", file=sys.stderr)
         store = (ImageStore(args.save_images, settings, hw.camera.size)

@@ -5,7 +5,7 @@ Per pose (a *capture*: one folder of frames in the order of
 last): decode the patterns into projector coordinates per camera pixel, find
 the board corners in the all-white frame, and give each corner projector
 coordinates by a robust local fit of the decoded maps around it
-(:func:`calibration.projector.corner_projector_points`).  Then the projector's
+(:func:`calibration.projector_corners.corner_projector_points`).  Then the projector's
 intrinsics and its pose relative to the camera
 (:func:`calibration.projector.calibrate_projector`).  The camera comes from an
 earlier calibration (``--calibration``, which also gives the turntable) or from

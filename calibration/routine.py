@@ -46,8 +46,8 @@ from calibration.intrinsics import IntrinsicsResult, calibrate_camera, coverage_
 from calibration.laser_plane import PlaneFit, board_points, fit_plane, uniform_background
 from calibration.report import ReportData
 from calibration.turntable import TurntableFit, fit_turntable
+from scanner.devices.board import Board
 from scanner.devices.camera import Camera
-from scanner.devices.controller import Controller
 from scanner.errors import CalibrationError, InputError
 from scanner.io.calibration_file import Calibration, LaserCalibration
 from scanner.processing.geometry import CameraModel, Plane
@@ -355,7 +355,7 @@ def observe_table_view(angle_deg: float, off: np.ndarray, ons: dict[str, np.ndar
 
 
 def capture(
-    controller: Controller,
+    controller: Board,
     camera: Camera,
     placer: BoardPlacer,
     settings: CalibrationSettings,
@@ -370,7 +370,7 @@ def capture(
 
     Parameters
     ----------
-    controller : Controller
+    controller : Board
         Turntable and lasers.
     camera : Camera
     placer : BoardPlacer

@@ -4,19 +4,22 @@ This is the public API: the command line (:mod:`scanner.cli`), the tests, the
 benchmarks and the web UI all go through these names.  A complete simulated
 scan, recorded in a session and meshed::
 
-    from pathlib import Path
     import scanner
 
-    with scanner.open_rig(scanner.SimulatorOptions(width=640, height=480)) as rig:
+    options = scanner.SimulatorOptions(width=640, height=480, noise=False)
+    with scanner.open_rig(options) as rig:
         calibration = rig.exact_calibration()  # real rig: scanner.load_calibration(FILE)
         job = scanner.ScanJob(rig, calibration, scanner.ScanSettings(steps=60),
                               session="vase.session")
         job.subscribe(print)                    # StepDone, Stopped, Finished, ... events
         result = job.run()                      # or job.start() ... job.wait()
-    files = scanner.finish_scan(result, calibration, scanner.Outputs(Path("vase.ply")),
+    files = scanner.finish_scan(result, calibration, scanner.Outputs("vase.ply"),
                                 session_dir=job.session_dir)
-    mesh, _ = scanner.mesh_cloud(files.points, scanner.MeshOptions(), source="vase.ply")
+    mesh, _ = scanner.mesh_cloud(files.points, scanner.MeshOptions(depth=8), say=print)
     scanner.write_mesh(mesh, "vase.stl")
+
+(README.md, "Scripting triscan from Python", has the same with a listener and a
+reconstruction; ``tests/test_api.py`` runs both.)
 
 Where things are
 ----------------
@@ -38,8 +41,13 @@ Files and models
     :func:`mesh_cloud`, :func:`register_and_join`, :func:`read_ply`/:func:`write_ply`,
     :func:`read_mesh`/:func:`write_mesh`, :func:`render_preview`,
     :func:`write_session_report`.
+Devices
+    The contracts every backend implements: :class:`Camera`, :class:`Projector`,
+    :class:`Board` (what scans need of the turntable board; :class:`Controller` is
+    the serial implementation every board and the simulator's firmware talk to).
 Calibration
-    :func:`load_calibration` and :class:`Calibration` (the versioned file); the
+    :func:`load_calibration`, :func:`save_calibration` and :class:`Calibration` (the
+    versioned file); the
     calibration routines, as jobs, are the :mod:`calibration` package.
 Errors
     :class:`TriscanError` and its typed subclasses (:mod:`scanner.errors`).
@@ -70,12 +78,15 @@ from scanner.errors import (
     DiskFull,
     FirmwareError,
     InputError,
+    NotACaptureDevice,
     NoTriscanFirmware,
     PortBusy,
     PortError,
     PortGone,
     PortNotFound,
     PortPermission,
+    ProjectorError,
+    ProjectorGone,
     ProtocolError,
     StorageError,
     TriscanError,
@@ -83,11 +94,16 @@ from scanner.errors import (
 )
 
 if TYPE_CHECKING:
+    from scanner.devices.board import Board
+    from scanner.devices.camera import Camera, Frame
+    from scanner.devices.controller import Controller
     from scanner.devices.open import open_rig
+    from scanner.devices.projector import Projector
     from scanner.devices.rig import (
         BoardPlacer,
         HardwareOptions,
         Rig,
+        RigOptions,
         SimulatorOptions,
     )
     from scanner.io.calibration_file import (
@@ -97,7 +113,7 @@ if TYPE_CHECKING:
     )
     from scanner.io.mesh_files import read_mesh, write_mesh
     from scanner.io.ply import read_ply, write_ply
-    from scanner.io.session import Session, read_session
+    from scanner.io.session import Session, SessionWriter, read_session
     from scanner.models.cloud import PointCloud, estimate_normals
     from scanner.models.mesh import Mesh
     from scanner.pipeline.job import (
@@ -105,6 +121,7 @@ if TYPE_CHECKING:
         Failed,
         Finished,
         Job,
+        JobStopped,
         Paused,
         Progress,
         Resumed,
@@ -138,18 +155,22 @@ __version__ = "0.2.0"
 
 #: Public name -> the module that defines it (imported on first use).
 _LAZY = {
-    **dict.fromkeys(("BoardPlacer", "HardwareOptions", "Rig", "SimulatorOptions"),
+    **dict.fromkeys(("BoardPlacer", "HardwareOptions", "Rig", "RigOptions", "SimulatorOptions"),
                     "scanner.devices.rig"),
+    "Board": "scanner.devices.board",
+    **dict.fromkeys(("Camera", "Frame"), "scanner.devices.camera"),
+    "Controller": "scanner.devices.controller",
+    "Projector": "scanner.devices.projector",
     "open_rig": "scanner.devices.open",
     **dict.fromkeys(("Calibration", "LaserCalibration", "ProjectorCalibration"),
                     "scanner.io.calibration_file"),
     **dict.fromkeys(("read_mesh", "write_mesh"), "scanner.io.mesh_files"),
     **dict.fromkeys(("read_ply", "write_ply"), "scanner.io.ply"),
-    **dict.fromkeys(("Session", "read_session"), "scanner.io.session"),
+    **dict.fromkeys(("Session", "SessionWriter", "read_session"), "scanner.io.session"),
     **dict.fromkeys(("PointCloud", "estimate_normals"), "scanner.models.cloud"),
     "Mesh": "scanner.models.mesh",
-    **dict.fromkeys(("Event", "Failed", "Finished", "Job", "Paused", "Progress", "Resumed",
-                     "Started", "Stopped", "Warned"), "scanner.pipeline.job"),
+    **dict.fromkeys(("Event", "Failed", "Finished", "Job", "JobStopped", "Paused", "Progress",
+                     "Resumed", "Started", "Stopped", "Warned"), "scanner.pipeline.job"),
     **dict.fromkeys(("ScanResult", "ScanSettings"), "scanner.pipeline.laser_scan"),
     **dict.fromkeys(("MeshOptions", "ModelSettings", "ModelSteps", "mesh_cloud",
                      "register_and_join"), "scanner.pipeline.models"),
@@ -163,21 +184,22 @@ _LAZY = {
     "write_session_report": "scanner.report.session_report",
 }
 
-__all__ = ["BadCalibrationFile", "BadFile", "BoardPlacer", "Calibration", "CalibrationError",
-           "CameraBusy",
-           "CameraControlMissing", "CameraError", "CameraFormatUnavailable", "CameraFrameTimeout",
-           "CameraGone", "CameraNotFound", "CameraPermission", "DeviceError", "DeviceTimeout",
-           "DiskFull", "Event", "Failed", "Finished", "FirmwareError", "HardwareOptions",
-           "InputError", "Job", "LaserCalibration", "LineParams", "Mesh", "MeshOptions",
-           "ModelSettings", "ModelSteps", "NoTriscanFirmware", "Outputs", "Paused", "PointCloud",
-           "PortBusy", "PortError", "PortGone", "PortNotFound", "PortPermission", "Progress",
-           "ProjectorCalibration", "ProtocolError", "Resumed", "Rig", "ScanFiles", "ScanJob",
-           "ScanPlan", "ScanResult", "ScanSettings", "Session", "SimulatorOptions", "Started",
-           "StepDone", "Stopped", "StorageError", "StructuredSettings", "TriscanError", "Warned",
-           "WrongBaud", "estimate_normals", "finish_scan", "load_calibration", "mesh_cloud",
-           "open_rig", "read_mesh", "read_ply", "read_session", "reconstruct",
+__all__ = ["BadCalibrationFile", "BadFile", "Board", "BoardPlacer", "Calibration",
+           "CalibrationError", "Camera", "CameraBusy", "CameraControlMissing", "CameraError",
+           "CameraFormatUnavailable", "CameraFrameTimeout", "CameraGone", "CameraNotFound",
+           "CameraPermission", "Controller", "DeviceError", "DeviceTimeout", "DiskFull", "Event",
+           "Failed", "Finished", "FirmwareError", "Frame", "HardwareOptions", "InputError", "Job",
+           "JobStopped", "LaserCalibration", "LineParams", "Mesh", "MeshOptions", "ModelSettings",
+           "ModelSteps", "NoTriscanFirmware", "NotACaptureDevice", "Outputs", "Paused",
+           "PointCloud", "PortBusy", "PortError", "PortGone", "PortNotFound", "PortPermission",
+           "Progress", "Projector", "ProjectorCalibration", "ProjectorError", "ProjectorGone",
+           "ProtocolError", "Resumed", "Rig", "RigOptions", "ScanFiles", "ScanJob", "ScanPlan",
+           "ScanResult", "ScanSettings", "Session", "SessionWriter", "SimulatorOptions",
+           "Started", "StepDone", "Stopped", "StorageError", "StructuredSettings", "TriscanError",
+           "Warned", "WrongBaud", "estimate_normals", "finish_scan", "load_calibration",
+           "mesh_cloud", "open_rig", "read_mesh", "read_ply", "read_session", "reconstruct",
            "register_and_join", "render_mesh_preview", "render_preview", "resume_session",
-           "write_mesh", "write_ply", "write_session_report"]
+           "save_calibration", "write_mesh", "write_ply", "write_session_report"]
 
 
 def load_calibration(path: Any) -> Calibration:
@@ -195,6 +217,22 @@ def load_calibration(path: Any) -> Calibration:
     from scanner.io.calibration_file import Calibration
 
     return Calibration.load(path)
+
+
+def save_calibration(calibration: Calibration, path: Any) -> None:
+    """Write a calibration file (atomically: a crash never leaves half a file).
+
+    Parameters
+    ----------
+    calibration : Calibration
+    path : str or Path
+
+    Raises
+    ------
+    CalibrationError
+        Naming the file when it cannot be written.
+    """
+    calibration.save(path)
 
 
 def __getattr__(name: str) -> Any:

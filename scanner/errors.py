@@ -181,7 +181,6 @@ class DiskFull(StorageError):
     """Raised when the disk (or quota) is full while writing."""
 
 
-# Appended with the typed device errors.
 
 
 class NotACaptureDevice(CameraError):

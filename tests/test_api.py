@@ -44,8 +44,10 @@ def test_readme_script_runs_as_written(tmp_path: Path) -> None:
     assert (tmp_path / "vase.session" / "report.html").is_file()
     # The listener printed from StepDone events (every 20th step).
     assert proc.stdout.count(" points, ") >= 3, proc.stdout
-    # `reconstruct` with one laser and a higher floor gives fewer points, all above it.
     assert re.search(r"\d+ points, \d+ triangles", proc.stdout)
+    # `reconstruct` with one laser and a higher floor gives fewer points.
+    left = re.search(r"left laser alone, 2 mm above the table: (\d+) points", proc.stdout)
+    assert left and 0 < int(left.group(1)) < len(cloud), proc.stdout
 
 
 def _sim(**kw) -> scanner.SimulatorOptions:
@@ -217,3 +219,32 @@ def test_calibration_package_example_runs_as_written(tmp_path: Path) -> None:
     assert abs(fx - fx_true) < 0.01 * fx_true
     assert {las.name for las in cal.lasers} == {las.name for las in truth.lasers}
     assert (tmp_path / "calibration.png").stat().st_size > 10_000
+
+
+def test_v1_laser_session_reconstructs_its_steps_with_other_settings(tmp_path: Path) -> None:
+    shutil.copytree(V1 / "laser_v1", tmp_path / "laser_v1")
+    same = scanner.reconstruct(tmp_path / "laser_v1")
+    want = scanner.read_ply(V1 / "laser_v1_uninterrupted.ply")
+    recorded = np.isin(want.step, sorted(scanner.read_session(tmp_path / "laser_v1").records))
+    assert np.array_equal(same.points, want.points[recorded])
+    left = scanner.reconstruct(tmp_path / "laser_v1", lasers=("left",), min_z_mm=20.0)
+    assert 0 < len(left) < len(same) and left.points[:, 2].min() >= 20.0
+    assert set(np.unique(left.laser).tolist()) == {0}
+
+
+def test_a_setting_this_triscan_does_not_know_is_named_not_dropped(tmp_path: Path) -> None:
+    import json
+
+    shutil.copytree(V1 / "structured_v1", tmp_path / "s")
+    doc = json.loads((tmp_path / "s" / "session.json").read_text())
+    doc["settings"]["focus_stacking"] = True
+    (tmp_path / "s" / "session.json").write_text(json.dumps(doc))
+    with pytest.raises(scanner.InputError, match="focus_stacking"):
+        scanner.reconstruct(tmp_path / "s")
+
+
+def test_every_rig_gives_the_board_contract() -> None:
+    for firmware in ("virtual", "simavr"):
+        with scanner.open_rig(_sim(firmware=firmware)) as rig:
+            assert isinstance(rig.controller, scanner.Board)
+            assert rig.controller.move_to(90.0) == pytest.approx(90.0, abs=0.1)

@@ -194,17 +194,21 @@ def cmd_devices_set(args: argparse.Namespace) -> int:
 
 def cmd_devices_latency(args: argparse.Namespace) -> int:
     """``triscan devices latency``: measure, print, store in the profile."""
-    from scanner.devices.hardware import load_profile, open_hardware, print_notes
+    from scanner.devices.hardware import load_profile
     from scanner.devices.latency import measure_camera_lag
+    from scanner.devices.open import open_rig
     from scanner.devices.profile import CameraProfile, ProjectorProfile
     from scanner.devices.projector_pygame import measure_latency
+    from scanner.devices.rig import HardwareOptions
 
     if args.sim:
         return _latency_sim(args)
     profile, path = load_profile(args.profile)
-    with open_hardware(args.profile, port=args.port, video=args.video, display=args.display,
-                       board=not args.no_laser, projector=args.projector) as hw:
-        print_notes(hw)
+    with open_rig(HardwareOptions(profile=args.profile, port=args.port, video=args.video,
+                                  display=args.display, board=not args.no_laser,
+                                  projector=args.projector)) as hw:
+        for note in hw.notes():
+            print(f"note: {note}", file=sys.stderr)
         cam = hw.camera
         if hw.has_board:
             m = measure_camera_lag(hw.controller, cam, args.laser)

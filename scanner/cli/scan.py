@@ -146,7 +146,11 @@ def cmd_scan(args: argparse.Namespace) -> int:
         say(rig.describe())  # its notes come as the job's warnings
         if args.calibration is None:
             cal_path = out.with_suffix(".calibration.json")
-            rig.exact_calibration().save(cal_path)
+            exact = rig.exact_calibration()
+            if exact is None:  # _rig_options asks real rigs for --calibration first
+                raise InputError(f"{rig.describe()} has no exact calibration: give "
+                                 "--calibration FILE")
+            exact.save(cal_path)
             say(f"simulator's exact calibration written to {cal_path}")
         else:
             cal_path = args.calibration

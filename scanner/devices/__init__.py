@@ -3,7 +3,7 @@
 Contracts (the simulator in ``sim/`` implements the same ones):
 
 * :mod:`scanner.devices.rig`: :class:`~scanner.devices.rig.Rig` (a whole scanner,
-  opened by :func:`~scanner.devices.rig.open_rig` from a
+  opened by :func:`~scanner.devices.open.open_rig` from a
   :class:`~scanner.devices.rig.SimulatorOptions` or
   :class:`~scanner.devices.rig.HardwareOptions`), and the
   :class:`~scanner.devices.rig.BoardPlacer` protocol of calibration.

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from scanner.devices.board import Board
 from scanner.devices.camera import Camera
-from scanner.devices.controller import Controller
 from scanner.errors import CameraError, DeviceError
 
 log = logging.getLogger(__name__)
@@ -67,13 +67,13 @@ def _grey(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).astype(np.float32)
 
 
-def measure_camera_lag(controller: Controller, camera: Camera, laser: int = 0, *,
+def measure_camera_lag(controller: Board, camera: Camera, laser: int = 0, *,
                        switches: int = 8, timeout_s: float = 3.0) -> LagMeasurement:
     """Measure the camera's timestamp lag by switching a laser.
 
     Parameters
     ----------
-    controller : Controller
+    controller : Board
         The board; ``laser`` must light something the camera sees (the table).
     camera : Camera
         Its ``timestamp_lag_s`` is ignored while measuring (set to 0) and restored.

@@ -26,8 +26,8 @@ from typing import TYPE_CHECKING, Any, Protocol
 from scanner.errors import DeviceError, InputError
 
 if TYPE_CHECKING:
+    from scanner.devices.board import Board
     from scanner.devices.camera import Camera
-    from scanner.devices.controller import Controller
     from scanner.devices.projector import Projector
     from scanner.io.calibration_file import Calibration
 
@@ -162,6 +162,10 @@ class HardwareOptions:
 
     kind = "hardware"
 
+    def __post_init__(self) -> None:
+        if self.profile is not None:
+            object.__setattr__(self, "profile", Path(self.profile))
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready, with ``"kind": "hardware"``."""
         doc = dataclasses.asdict(self)
@@ -222,7 +226,7 @@ class Rig(abc.ABC):
 
     @property
     @abc.abstractmethod
-    def controller(self) -> Controller:
+    def controller(self) -> Board:
         """The board (turntable and lasers), identified.
 
         Raises
@@ -274,7 +278,7 @@ class Rig(abc.ABC):
         """Seconds spent simulating the devices (rendering) so far; None on hardware."""
         return None
 
-    def board_if_open(self) -> Controller | None:
+    def board_if_open(self) -> Board | None:
         """The board if it is open now, else None (never opens it)."""
         return self.controller if self.has_board else None
 

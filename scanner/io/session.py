@@ -1,9 +1,11 @@
 """Scan sessions: everything a scan captured, on disk as it goes, to resume or re-process.
 
-Layout of a session directory (format ``triscan-session``, version 1)::
+Layout of a session directory (format ``triscan-session``, version 2; version 1 is
+still read)::
 
-    session.json      what was scanned and how: mode, steps, settings, the source
-                      (simulator parameters or the hardware's port and camera)
+    session.json      what was scanned and how: mode, steps, the scan settings, the rig
+                      (simulator options or the hardware's devices), the model steps and
+                      outputs (:class:`scanner.pipeline.plan.ScanPlan`)
     calibration.json  the calibration the scan used (re-processing may use another)
     devices.json      the device profile, for a hardware scan
     steps.log         one record per completed step, appended and flushed (fsync)

@@ -20,8 +20,8 @@ from typing import Protocol
 
 import numpy as np
 
+from scanner.devices.board import Board
 from scanner.devices.camera import Camera, Frame
-from scanner.devices.controller import Controller
 from scanner.errors import CalibrationError, DeviceError, InputError, StorageError, TriscanError
 from scanner.io.calibration_file import Calibration, LaserCalibration
 from scanner.models.cloud import PointCloud
@@ -32,8 +32,9 @@ from scanner.processing.triangulate import camera_to_object, sample_bilinear, tr
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ScanResult", "ScanSettings", "StepSink", "extract_laser_step", "laser_step_cloud",
-           "laser_step_points", "process_laser_frame", "run_scan"]
+__all__ = ["FrameHook", "ScanResult", "ScanSettings", "StepControl", "StepSink",
+           "extract_laser_step", "laser_step_cloud", "laser_step_points", "process_laser_frame",
+           "run_scan", "stop_reason"]
 
 
 @dataclass(frozen=True)
@@ -238,6 +239,10 @@ def laser_step_cloud(record: dict[str, np.ndarray], step: int, calibration: Cali
     return PointCloud.concatenate(parts) if parts else PointCloud.empty()
 
 
+#: ``frame_hook(step, angle_deg, off_frame, [(laser, on_frame), ...])``: a step's frames.
+FrameHook = Callable[[int, float, Frame, list[tuple[LaserCalibration, Frame]]], None]
+
+
 class StepControl(Protocol):
     """What a scan loop reports to and takes orders from (a :class:`~scanner.pipeline.job.Job`).
 
@@ -268,14 +273,13 @@ class StepSink(Protocol):
 
 
 def run_scan(
-    controller: Controller,
+    controller: Board,
     camera: Camera,
     calibration: Calibration,
     settings: ScanSettings,
     *,
     progress: Callable[[int, int], None] | None = None,
-    frame_hook: Callable[[int, float, Frame, list[tuple[LaserCalibration, Frame]]], None]
-    | None = None,
+    frame_hook: FrameHook | None = None,
     sink: StepSink | None = None,
     control: StepControl | None = None,
 ) -> ScanResult:
@@ -283,7 +287,7 @@ def run_scan(
 
     Parameters
     ----------
-    controller : Controller
+    controller : Board
         The turntable and laser board.
     camera : Camera
         The camera; its frame size must match the calibration.

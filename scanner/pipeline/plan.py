@@ -74,14 +74,21 @@ def settings_from_dict(mode: str, doc: Mapping[str, Any],
     Raises
     ------
     InputError
-        For a change that does not apply to this mode.
+        For a change that does not apply to this mode, or a recorded setting this
+        triscan does not know (named: a setting is never dropped without a word).
     """
     cls = ScanSettings if mode == "laser" else StructuredSettings
     names = {f.name for f in dataclasses.fields(cls)}
-    kwargs = {k: v for k, v in doc.items() if k in names}
+    unknown = sorted(set(doc) - names)
+    if unknown:
+        raise InputError(f"settings: unknown {mode} scan setting {unknown[0]!r}")
+    kwargs = dict(doc)
     if cls is ScanSettings:
         line = dict(kwargs.get("line", {}))
         line_names = {f.name for f in dataclasses.fields(LineParams)}
+        unknown = sorted(set(line) - line_names)
+        if unknown:
+            raise InputError(f"settings: unknown line extraction setting {unknown[0]!r}")
         for k in list(changes):
             if k in line_names:
                 line[k] = changes.pop(k)
@@ -112,6 +119,12 @@ class Outputs:
 
     cloud: Path
     preview: Path | None = None
+
+    def __post_init__(self) -> None:
+        # Scripts pass strings; the paths are Paths from here on.
+        object.__setattr__(self, "cloud", Path(self.cloud))
+        if self.preview is not None:
+            object.__setattr__(self, "preview", Path(self.preview))
 
     @property
     def preview_path(self) -> Path:

@@ -28,7 +28,7 @@ from scanner.io.calibration_file import Calibration
 from scanner.io.session import SessionWriter, read_session
 from scanner.models.cloud import PointCloud
 from scanner.pipeline.job import Job, Progress, Started, Stopped
-from scanner.pipeline.laser_scan import ScanResult, ScanSettings, run_scan
+from scanner.pipeline.laser_scan import FrameHook, ScanResult, ScanSettings, run_scan
 from scanner.pipeline.models import ModelSettings, ModelSteps
 from scanner.pipeline.plan import Outputs, ScanPlan
 from scanner.pipeline.reprocess import session_cloud
@@ -65,7 +65,7 @@ class ScanJob(Job[ScanResult]):
     Parameters
     ----------
     rig : Rig
-        An open rig (:func:`~scanner.devices.rig.open_rig`).
+        An open rig (:func:`~scanner.devices.open.open_rig`).
     calibration : Calibration
         Camera, turntable and lasers (and projector for a structured scan).
     settings : ScanSettings or StructuredSettings
@@ -80,6 +80,9 @@ class ScanJob(Job[ScanResult]):
         what the scan was for; the job itself writes no files but the session.
     close_rig : bool
         Close the rig when the job ends (a rig the job's maker opened for it).
+    frame_hook : callable or None
+        Laser scans: called with each step's frames before they are dropped
+        (see :func:`~scanner.pipeline.laser_scan.run_scan`; benchmarks, raw captures).
 
     Raises
     ------
@@ -95,12 +98,15 @@ class ScanJob(Job[ScanResult]):
                  settings: ScanSettings | StructuredSettings, *,
                  session: str | Path | SessionWriter | None = None, keep_frames: bool = False,
                  models: ModelSettings | None = None, outputs: Outputs | None = None,
-                 close_rig: bool = False) -> None:
+                 close_rig: bool = False, frame_hook: FrameHook | None = None) -> None:
         super().__init__()
         self.rig = rig
         self.calibration = calibration
         self.plan = ScanPlan(settings, rig.options, models or ModelSettings(), outputs)
         self._close_rig = close_rig
+        self._frame_hook = frame_hook
+        if frame_hook is not None and isinstance(settings, StructuredSettings):
+            raise InputError("frame_hook is for laser scans")
         if isinstance(settings, StructuredSettings):
             if rig.projector is None:
                 raise InputError("a structured-light scan needs a rig with a projector")
@@ -161,7 +167,8 @@ class ScanJob(Job[ScanResult]):
                                              control=self)
             else:
                 result = run_scan(rig.controller, rig.camera, self.calibration, settings,
-                                  sink=self.session, control=self)
+                                  sink=self.session, control=self,
+                                  frame_hook=self._frame_hook)
             if self._first and self.session is not None:
                 # Resumed: the cloud of the whole scan is every recorded step's.
                 whole = session_cloud(read_session(self.session.folder), self.calibration,

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from scanner.devices.board import Board
 from scanner.devices.camera import Camera
-from scanner.devices.controller import Controller
 from scanner.devices.projector import Projector
 from scanner.errors import CalibrationError, DeviceError, InputError
 from scanner.io.calibration_file import Calibration
@@ -97,7 +97,7 @@ def _grey(image: np.ndarray) -> np.ndarray:
 
 
 def run_structured_scan(
-    controller: Controller,
+    controller: Board,
     camera: Camera,
     projector: Projector,
     calibration: Calibration,
@@ -111,7 +111,7 @@ def run_structured_scan(
 
     Parameters
     ----------
-    controller : Controller
+    controller : Board
         The turntable board.
     camera : Camera
         Its frame size must match the calibration.
