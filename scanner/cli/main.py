@@ -15,14 +15,24 @@ import sys
 from collections.abc import Sequence
 from importlib.metadata import entry_points
 
-from scanner.cli import decode, devices, doctor, firmware, models, scan, session
+from scanner.cli import (
+    decode,
+    devices,
+    doctor,
+    firmware,
+    merge,
+    mesh,
+    reconstruct,
+    resume,
+    scan,
+)
 from scanner.cli.common import EXIT_ERROR, EXIT_INTERRUPTED
 from scanner.errors import TriscanError
 
 __all__ = ["build_parser", "main"]
 
 #: The commands of :mod:`scanner` itself, in the order ``--help`` lists them.
-COMMANDS = (scan, session, models, devices, doctor, decode, firmware)
+COMMANDS = (scan, resume, reconstruct, mesh, merge, devices, doctor, decode, firmware)
 
 
 def build_parser() -> argparse.ArgumentParser:

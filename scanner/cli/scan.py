@@ -24,7 +24,7 @@ from scanner.cli.common import (
     resolution,
     say,
 )
-from scanner.cli.models import add_model_options, model_settings
+from scanner.cli.model_options import add_model_options, model_settings
 from scanner.errors import InputError, StorageError
 
 if TYPE_CHECKING:

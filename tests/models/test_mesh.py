@@ -1,5 +1,5 @@
 """Laser agreement, cleaning, meshing, mesh files and the mesh preview (scanner.models.mesh,
-scanner.cli.models).
+scanner.cli.mesh).
 
 The scans are small simulated ones (320 x 240 camera, 120 steps, the table
 turned fast) checked against the simulator's true mesh.
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from scanner.cli.models import add_parser
+from scanner.cli.mesh import add_parser
 from scanner.devices.controller import Controller
 from scanner.errors import InputError
 from scanner.io.mesh_files import read_mesh, write_mesh

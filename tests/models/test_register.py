@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from scanner.cli.models import add_parser
+from scanner.cli.merge import add_parser
 from scanner.devices.controller import Controller
 from scanner.errors import InputError
 from scanner.io.ply import read_ply, write_ply
