@@ -49,14 +49,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def cmd_reconstruct(args: argparse.Namespace) -> int:
     """``triscan reconstruct DIR``: points from the recorded steps, with new settings."""
     from scanner.io.calibration_file import Calibration
-    from scanner.io.ply import write_ply
     from scanner.io.session import read_session
-    from scanner.models.cloud import estimate_normals
     from scanner.pipeline.laser_scan import laser_names
     from scanner.pipeline.models import ModelSteps
+    from scanner.pipeline.plan import Outputs
     from scanner.pipeline.reprocess import reconstruct
-    from scanner.report.preview import render_preview
-    from scanner.report.session_report import write_session_report
+    from scanner.pipeline.scan_job import ScanFiles, finish_scan
 
     session = read_session(args.session)
     for problem in session.problems:
@@ -94,21 +92,15 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
                             progress=lambda d, n: bar.update(1), **changes)
     finally:
         bar.close()
-    cloud = estimate_normals(cloud)
-    write_ply(cloud, out)
-    render_preview(cloud, preview)
-    say(f"{len(cloud)} points from {len(session.records)} of {session.steps} steps written "
-        f"to {out}; preview {preview}; {time.perf_counter() - t0:.1f} s")
 
-    def report(mesh=None, shown=None) -> Path:
-        return write_session_report(args.session, out.with_suffix(".html"), cloud,
-                                    calibration, preview,
-                                    title=f"triscan reconstruct {args.session}", mesh=mesh,
-                                    shown=shown)
+    def written(files: ScanFiles) -> None:
+        say(f"{len(files.points)} points from {len(session.records)} of {session.steps} steps "
+            f"written to {files.cloud}; preview {files.preview}; "
+            f"{time.perf_counter() - t0:.1f} s")
 
-    page = report()  # first, so that a failed merge or mesh still leaves the cloud's report
-    mesh, model_cloud = models.run(cloud, out, say)
-    if mesh is not None or model_cloud is not cloud:
-        page = report(mesh, model_cloud)
-    say(f"report {page}")
+    files = finish_scan(cloud, calibration, Outputs(out, preview), models=models,
+                        session_dir=args.session, say=say, written=written,
+                        title=f"triscan reconstruct {args.session}",
+                        report_path=out.with_suffix(".html"))
+    say(f"report {files.report}")
     return 0

@@ -273,18 +273,20 @@ class ScanFiles:
     problems: list[str] = field(default_factory=list)
 
 
-def finish_scan(result: ScanResult, calibration: Calibration, outputs: Outputs, *,
+def finish_scan(result: ScanResult | PointCloud, calibration: Calibration, outputs: Outputs, *,
                 models: ModelSteps | None = None, session_dir: Path | None = None,
                 say: Callable[[str], None] = lambda line: None,
                 title: str | None = None,
-                written: Callable[[ScanFiles], None] | None = None) -> ScanFiles:
+                written: Callable[[ScanFiles], None] | None = None,
+                report_path: Path | None = None) -> ScanFiles:
     """Write a scan's cloud (partial if it stopped), preview and session report, then the
     merged cloud and mesh asked for (only of a complete scan).
 
     Parameters
     ----------
-    result : ScanResult
-        From :meth:`ScanJob.run`.
+    result : ScanResult or PointCloud
+        From :meth:`ScanJob.run`; or a complete cloud, e.g. from :func:`reconstruct`
+        (``triscan reconstruct`` writes its files with this function too).
     calibration : Calibration
         The scan's (for the report's figures).
     outputs : Outputs
@@ -300,17 +302,22 @@ def finish_scan(result: ScanResult, calibration: Calibration, outputs: Outputs, 
     written : callable or None
         Called with the files once the cloud, preview and report are written,
         before the models are made (a front end says so first).
+    report_path : Path or None
+        Where the session's HTML report goes (default ``session_dir/report.html``).
     """
     from scanner.io.ply import write_ply
     from scanner.models.cloud import estimate_normals
     from scanner.report.preview import render_preview
     from scanner.report.session_report import write_session_report
 
+    if isinstance(result, PointCloud):
+        result = ScanResult(result, 1, 1)  # a whole cloud, as a complete scan's
     cloud = estimate_normals(result.cloud)
     target = outputs.cloud if result.complete else outputs.cloud.with_suffix(".partial.ply")
     preview = outputs.preview_path
     files = ScanFiles(target, preview, None, cloud)
     disk_failed = isinstance(result.error, StorageError)
+    page = report_path or (None if session_dir is None else session_dir / "report.html")
 
     def attempt(what: str, write: Callable[[], object]) -> None:
         # The disk that stopped the scan may have no room for these either: then the
@@ -332,7 +339,7 @@ def finish_scan(result: ScanResult, calibration: Calibration, outputs: Outputs, 
 
         def write() -> None:
             files.report = write_session_report(
-                session_dir, session_dir / "report.html", cloud, calibration, preview,
+                session_dir, page, cloud, calibration, preview,
                 title=title or f"triscan scan {session_dir}", mesh=mesh, shown=shown)
 
         attempt("session report", write)
