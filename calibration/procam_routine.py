@@ -164,7 +164,27 @@ def capture_procam(
 
 def observe_folders(folders: Sequence[str | Path], spec: GrayCodeSpec,
                     board: BoardSpec) -> list[ProcamView]:
-    """:func:`observe_capture` for each capture folder (InputError for a bad folder)."""
+    """:func:`observe_capture` for each capture folder.
+
+    Parameters
+    ----------
+    folders : sequence of str or Path
+        Capture folders, frames in ``spec``'s order.
+    spec : GrayCodeSpec
+        The patterns (projector size).
+    board : BoardSpec
+        The printed board.
+
+    Returns
+    -------
+    list of ProcamView
+        One per folder, named after it.
+
+    Raises
+    ------
+    InputError
+        Naming a folder that is missing or holds the wrong frames.
+    """
     views = []
     for folder in folders:
         images = read_capture(folder, spec)

@@ -131,6 +131,11 @@ def parse_lasers(text: str) -> tuple[tuple[str, int], ...]:
 
     Without ``:N`` a laser's output is its position in the list.
 
+    Returns
+    -------
+    tuple of (str, int)
+        ``(name, firmware output)`` per laser, in the order given.
+
     Raises
     ------
     InputError
@@ -543,6 +548,17 @@ def _observe_plain_folder(folder: Path, settings: CalibrationSettings | None,
 
 def solve_camera(obs: Observations, settings: CalibrationSettings) -> IntrinsicsResult:
     """Camera intrinsics from the hand-held views.
+
+    Parameters
+    ----------
+    obs : Observations
+        What :func:`capture` or :func:`observe_folder` gave.
+    settings : CalibrationSettings
+
+    Returns
+    -------
+    IntrinsicsResult
+        Camera model, reprojection RMS (px), the views used and a coverage hint.
 
     Raises
     ------

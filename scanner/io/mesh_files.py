@@ -113,11 +113,23 @@ def read_mesh(path: PathLike) -> Mesh:
     no colours and no normals.  PLY and OBJ give colours and vertex normals
     when the file has them.
 
+    Parameters
+    ----------
+    path : str or Path
+        ``.ply``, ``.stl`` or ``.obj``.
+
+    Returns
+    -------
+    Mesh
+        Vertices (V, 3) float64 in mm, triangles (T, 3) int vertex indices, and
+        vertex colours and normals where the file has them.
+
     Raises
     ------
     InputError
-        ``cannot read mesh <path>: <reason>`` for a missing file, an unknown
-        suffix, or a file with no triangles (not a mesh, or unreadable).
+        ``cannot read mesh <path>: <reason>`` for a missing file or an unknown
+        suffix; :class:`~scanner.errors.BadFile` for a file with no triangles
+        (not a mesh, or unreadable) or non-finite coordinates.
     """
     path = Path(path)
     suffix = _mesh_suffix(path, "read")

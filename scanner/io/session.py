@@ -385,11 +385,23 @@ class Session:
 def read_session(folder: str | Path) -> Session:
     """Read a session: its description and every readable step.
 
+    Parameters
+    ----------
+    folder : str or Path
+        The session directory.
+
+    Returns
+    -------
+    Session
+        ``info`` (``session.json``, version 1 or 2), ``records`` (step -> arrays, see
+        the README's session format) and ``problems`` (what could not be read).
+
     Raises
     ------
     InputError
-        When the folder, ``session.json`` or ``calibration.json`` is missing
-        or ``session.json`` is invalid (naming the file and field).  A damaged
+        When the folder, ``session.json`` or ``calibration.json`` is missing;
+        :class:`~scanner.errors.BadFile` when ``session.json`` is invalid (naming the
+        file and field).  A damaged
         ``steps.log`` is not an error: the readable steps are returned and
         :attr:`Session.problems` says what was lost.
     """

@@ -252,9 +252,13 @@ class StepControl(Protocol):
     step with that step's points.
     """
 
-    def checkpoint(self) -> None: ...
+    def checkpoint(self) -> None:
+        """Wait while paused; raise :class:`~scanner.pipeline.job.JobStopped` to stop."""
+        ...
 
-    def step_done(self, step: int, cloud: PointCloud, done: int, total: int) -> None: ...
+    def step_done(self, step: int, cloud: PointCloud, done: int, total: int) -> None:
+        """Step ``step`` is done, with its object-frame points (mm); ``done`` of ``total``."""
+        ...
 
 
 class StepSink(Protocol):
@@ -269,7 +273,10 @@ class StepSink(Protocol):
     keep_frames: bool
 
     def record(self, step: int, data: dict[str, np.ndarray],
-               frames: dict[str, np.ndarray]) -> None: ...
+               frames: dict[str, np.ndarray]) -> None:
+        """Keep step ``step``: its extracted ``data`` and (if kept) raw ``frames``, by name;
+        on disk before it returns."""
+        ...
 
 
 def run_scan(

@@ -208,6 +208,24 @@ def register_and_join(clouds: Sequence[PointCloud], names: Sequence[str], *,
                       say: Callable[[str], None] = lambda line: None) -> PointCloud:
     """Register every cleaned cloud onto the first and join them in the first one's frame.
 
+    Parameters
+    ----------
+    clouds : sequence of PointCloud
+        Cleaned clouds of one object in different poses (:func:`read_clouds`), mm.
+    names : sequence of str
+        What each cloud is, for messages (file names).
+    voxel_mm : float or None
+        Voxel of the global registration (default: the object's size / 50), mm.
+    seed : int
+        Seed of the global (RANSAC) search.
+    say : callable
+        Takes one line per registered cloud (fitness, RMSE, turn and move).
+
+    Returns
+    -------
+    PointCloud
+        All points in the first cloud's frame, mm.
+
     Raises
     ------
     InputError

@@ -36,10 +36,14 @@ class ProjectorModel(Protocol):
     """
 
     @property
-    def model(self) -> CameraModel: ...
+    def model(self) -> CameraModel:
+        """The projector as an inverse camera: intrinsics and distortion, projector pixels."""
+        ...
 
     @property
-    def camera_to_projector(self) -> RigidTransform: ...
+    def camera_to_projector(self) -> RigidTransform:
+        """Camera frame to projector frame, mm."""
+        ...
 
 
 @dataclass(frozen=True)

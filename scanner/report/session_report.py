@@ -29,7 +29,31 @@ def write_session_report(session_dir: Path, html_path: Path, cloud: PointCloud,
     """The session's HTML report: settings, calibration quality, points per step (of
     ``cloud``), and the 3D view of ``shown`` (default ``cloud``; the merged cloud of a
     multi-pose model, in the frame of its mesh) with the :class:`~scanner.models.mesh.Mesh`
-    ``mesh`` if one was made."""
+    ``mesh`` if one was made.
+
+    Parameters
+    ----------
+    session_dir : Path
+        The session.
+    html_path : Path
+        The page to write.
+    cloud : PointCloud
+        The scan's points (mm; ``step`` counts the points per step).
+    calibration : Calibration
+        For the quality figures.
+    preview : Path
+        The preview PNG to show (left out when it does not exist).
+    title : str
+    mesh : Mesh or None
+        Shown in the 3D view, decimated to :data:`REPORT_MAX_TRIANGLES`.
+    shown : PointCloud or None
+        The cloud for the 3D view when it is not ``cloud``.
+
+    Returns
+    -------
+    Path
+        ``html_path``.
+    """
     session = read_session(session_dir)
     counts = np.bincount(cloud.step, minlength=session.steps) if len(cloud) else \
         np.zeros(session.steps, int)
