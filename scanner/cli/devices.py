@@ -215,16 +215,16 @@ def cmd_devices_latency(args: argparse.Namespace) -> int:
             print(f"camera {cam.name}: {m.summary()}")
             cam.timestamp_lag_s = m.lag_s
             cp = profile.camera if profile.camera and profile.camera.path == cam.name else \
-                CameraProfile(cam.name, getattr(cam, "card", ""), getattr(cam, "pixel_format",
-                                                                           "auto"), cam.size)
+                CameraProfile(cam.name, cam.card, cam.pixel_format, cam.size)
             profile = dataclasses.replace(profile, camera=dataclasses.replace(cp,
                                                                              latency_s=m.lag_s))
         if hw.projector is not None:
             lat = measure_latency(hw.projector, cam)
             print(f"projector {hw.projector.name}: patterns on screen {lat * 1e3:.0f} ms after "
                   "they are sent")
-            disp = int(hw.projector.name.split()[-1])
-            profile = dataclasses.replace(profile, projector=ProjectorProfile(disp, lat))
+            if hw.projector.display is not None:  # a screen: the profile remembers which
+                profile = dataclasses.replace(
+                    profile, projector=ProjectorProfile(hw.projector.display, lat))
     profile.save(path)
     print(f"device profile written to {path}")
     return 0

@@ -165,6 +165,11 @@ class Camera(abc.ABC):
         subtracted from every timestamp.  Measured by ``triscan devices latency``.
     """
 
+    #: The device's own name (V4L2's card, "HD Pro Webcam C920"); empty when it has none.
+    card: str = ""
+    #: The pixel format delivered (``"MJPG"``, ``"YUYV"``, ...), or ``"auto"``.
+    pixel_format: str = "auto"
+
     def __init__(self, name: str, size: tuple[int, int], *, timestamp_lag_s: float = 0.0) -> None:
         self.name = name
         self.size = (int(size[0]), int(size[1]))

@@ -38,6 +38,9 @@ class Projector(abc.ABC):
         real hardware, see the backend).
     """
 
+    #: The display the projector is (SDL index), or None when it is not a screen.
+    display: int | None = None
+
     def __init__(self, name: str, size: tuple[int, int], latency_s: float = 0.0) -> None:
         self.name = name
         self.size = (int(size[0]), int(size[1]))

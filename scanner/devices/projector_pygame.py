@@ -73,6 +73,7 @@ class PygameProjector(Projector):
             raise InputError(f"--display {display} is {native[0]}x{native[1]}, not "
                              f"{size[0]}x{size[1]}: patterns must match its resolution")
         super().__init__(f"display {display}", size, latency_s)
+        self.display = display
         self._pg = pygame
         flags = pygame.NOFRAME | (pygame.FULLSCREEN if os.environ.get("SDL_VIDEODRIVER")
                                   != "dummy" else 0)
