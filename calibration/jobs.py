@@ -117,20 +117,9 @@ class PlaceBoard(Event):
         return self._answer.is_set()
 
 
-@dataclass(frozen=True, kw_only=True)
-class ViewResult(Progress):
-    """A hand-held view is captured: a :class:`~scanner.pipeline.job.Progress` event
-    (``done`` of ``total`` units of the whole job, phase ``"camera"``) with what it gave.
+class BoardFound:
+    """What a view's board detection says, for every per-view result event."""
 
-    Attributes
-    ----------
-    index : int
-        The view, 0-based.
-    detection : Detection
-        The board corners found in it, or why none were.
-    """
-
-    index: int
     detection: Detection
 
     @property
@@ -150,7 +139,24 @@ class ViewResult(Progress):
 
 
 @dataclass(frozen=True, kw_only=True)
-class TableViewResult(Progress):
+class ViewResult(Progress, BoardFound):
+    """A hand-held view is captured: a :class:`~scanner.pipeline.job.Progress` event
+    (``done`` of ``total`` units of the whole job, phase ``"camera"``) with what it gave.
+
+    Attributes
+    ----------
+    index : int
+        The view, 0-based.
+    detection : Detection
+        The board corners found in it, or why none were.
+    """
+
+    index: int
+    detection: Detection
+
+
+@dataclass(frozen=True, kw_only=True)
+class TableViewResult(Progress, BoardFound):
     """A table angle is captured: a :class:`~scanner.pipeline.job.Progress` event (phase
     ``"table"``) with the board corners and each laser's stripe.
 
@@ -171,19 +177,9 @@ class TableViewResult(Progress):
         return self.view.angle_deg
 
     @property
-    def found(self) -> bool:
-        """True when the board was found."""
-        return self.view.detection.ok
-
-    @property
-    def reason(self) -> str:
-        """Why the board was not found; empty when it was."""
-        return self.view.detection.reason
-
-    @property
-    def corners(self) -> np.ndarray:
-        """(K, 2) corner positions found, pixels."""
-        return self.view.detection.image_points
+    def detection(self) -> Detection:
+        """The board corners found in the view, or why none were."""
+        return self.view.detection
 
     @property
     def stripes(self) -> dict[str, np.ndarray]:
@@ -192,7 +188,7 @@ class TableViewResult(Progress):
 
 
 @dataclass(frozen=True, kw_only=True)
-class ProcamViewResult(Progress):
+class ProcamViewResult(Progress, BoardFound):
     """A pose of the board under the patterns is captured: a
     :class:`~scanner.pipeline.job.Progress` event (phase ``"projector"``) with what it gave.
 
@@ -208,19 +204,9 @@ class ProcamViewResult(Progress):
     view: ProcamView
 
     @property
-    def found(self) -> bool:
-        """True when the board was found."""
-        return self.view.detection.ok
-
-    @property
-    def reason(self) -> str:
-        """Why the board was not found; empty when it was."""
-        return self.view.detection.reason
-
-    @property
-    def corners(self) -> np.ndarray:
-        """(K, 2) corner positions found, camera pixels."""
-        return self.view.detection.image_points
+    def detection(self) -> Detection:
+        """The board corners found in the view, or why none were."""
+        return self.view.detection
 
     @property
     def decoded_fraction(self) -> float:
@@ -327,11 +313,6 @@ class _PlacingJob(Job[R]):
                                        f"within {self.placement_timeout_s:g} s")
         self.checkpoint()  # a stop asked for while the board was being placed
 
-    def _step(self, done: int, total: int) -> tuple[float, float | None]:
-        """Elapsed seconds and the estimated seconds left after ``done`` of ``total`` units."""
-        elapsed = 0.0 if self._t0 is None else time.monotonic() - self._t0
-        return elapsed, (elapsed / done * (total - done) if done > 0 else None)
-
     def _capture_stopped(self, work: Callable[[], T]) -> T | None:
         """Run ``work``; a stop ends it with a :class:`Stopped` event and None."""
         try:
@@ -420,12 +401,12 @@ class CalibrationJob(_PlacingJob[CalibrationOutcome | None]):
                                         settings.views, for_projector=False)
 
             def view_done(k: int, detection: Detection) -> None:
-                elapsed, eta = self._step(k + 1, total)
+                elapsed, eta = self.timing(k + 1, total)
                 self.emit(ViewResult(k + 1, total, elapsed, eta, "camera", index=k,
                                      detection=detection))
 
             def table_done(k: int, view: TableView) -> None:
-                elapsed, eta = self._step(views + k + 1, total)
+                elapsed, eta = self.timing(views + k + 1, total)
                 self.emit(TableViewResult(views + k + 1, total, elapsed, eta, "table",
                                           index=k, view=view))
                 self.checkpoint()  # between angles: lasers off, the board standing
@@ -506,7 +487,7 @@ class ProjectorCalibrationJob(_PlacingJob[ProjectorOutcome | None]):
             placer = self._board_placer(0.0, self.board, total, for_projector=True)
 
             def view_done(k: int, view: ProcamView) -> None:
-                elapsed, eta = self._step(k + 1, total)
+                elapsed, eta = self.timing(k + 1, total)
                 self.emit(ProcamViewResult(k + 1, total, elapsed, eta, "projector", index=k,
                                            view=view))
 

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from scanner.errors import InputError
+from scanner.pipeline.job import Progress, Warned
 
 __all__ = ["EXIT_ERROR", "EXIT_INTERRUPTED", "EXIT_USAGE", "ProgressBar", "add_device_options",
            "angles", "check_output", "number_type", "pair", "positive_int", "progress_bar",
@@ -122,8 +123,6 @@ class ProgressBar:
 
     def __call__(self, event: object) -> None:
         """Job listener."""
-        from scanner.pipeline.job import Progress, Warned
-
         if isinstance(event, Progress):  # StepDone too
             if event.done > self._done:
                 self.update(event.done - self._done)

@@ -35,15 +35,17 @@ def cmd_resume(args: argparse.Namespace) -> int:
     from scanner.pipeline.plan import Outputs, ScanPlan
     from scanner.pipeline.scan_job import resume_session
 
-    session = read_session(args.session)
-    for problem in session.problems:
-        say(f"note: {problem}")
+    # The plan alone (session.json), to check the outputs and read the other poses before
+    # any device is opened; resume_session reads the steps.
+    session = read_session(args.session, steps=False)
     plan = ScanPlan.from_session(session)
     outputs = plan.outputs or Outputs(args.session / "scan.ply")
     if args.out is not None:
         outputs = Outputs(check_output(args.out, ".ply", "the point cloud is written as PLY"))
-    models = ModelSteps(plan.models, outputs.cloud)  # the other poses are read first
+    models = ModelSteps(plan.models, outputs.cloud)
     job = resume_session(args.session, outputs=outputs)
+    for problem in job.session.session.problems:
+        say(f"note: {problem}")
     say(job.rig.describe())
     left = session.steps - job.steps_before
     say(f"session {args.session}: {job.steps_before} of {session.steps} steps on disk, "

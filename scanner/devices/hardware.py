@@ -9,7 +9,6 @@ camera path never leaves a laser on.
 from __future__ import annotations
 
 import logging
-import sys
 from pathlib import Path
 
 from scanner.devices.camera import Camera
@@ -222,9 +221,3 @@ def open_hardware(profile_path: str | Path | None = None, *, port: str | None = 
         if proj is not None:
             proj.close()
         raise
-
-
-def print_notes(hw: Hardware) -> None:
-    """Write the hardware's notes to stderr, one ``note:`` line each."""
-    for note in hw.notes():
-        print(f"note: {note}", file=sys.stderr)

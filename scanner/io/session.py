@@ -382,13 +382,16 @@ class Session:
         return image
 
 
-def read_session(folder: str | Path) -> Session:
+def read_session(folder: str | Path, *, steps: bool = True) -> Session:
     """Read a session: its description and every readable step.
 
     Parameters
     ----------
     folder : str or Path
         The session directory.
+    steps : bool
+        Read ``steps.log`` too; False reads only the description (``session.json``),
+        which is all a caller needs that only looks at the plan.
 
     Returns
     -------
@@ -429,7 +432,8 @@ def read_session(folder: str | Path) -> Session:
     if not (folder / "calibration.json").is_file():
         raise InputError(f"{where} has no calibration.json")
     session = Session(folder, info)
-    _read_steps(session, folder / "steps.log")
+    if steps:
+        _read_steps(session, folder / "steps.log")
     return session
 
 

@@ -157,12 +157,17 @@ class Job(Generic[R]):
         log.info("%s", message)
         self.emit(Warned(message))
 
-    def progress(self, done: int, total: int, *, first: int = 0, phase: str = "") -> None:
-        """Emit :class:`Progress`, estimating the time left from the units done in this run
-        (``first``: units already done before it started, e.g. on resume)."""
+    def timing(self, done: int, total: int, *, first: int = 0) -> tuple[float, float | None]:
+        """Seconds since the job started, and the estimated seconds left after ``done`` of
+        ``total`` units (from the units done in this run; ``first`` were done before it
+        started, e.g. on resume); None until one unit is done."""
         elapsed = 0.0 if self._t0 is None else time.monotonic() - self._t0
         ran = done - first
-        eta = elapsed / ran * (total - done) if ran > 0 else None
+        return elapsed, (elapsed / ran * (total - done) if ran > 0 else None)
+
+    def progress(self, done: int, total: int, *, first: int = 0, phase: str = "") -> None:
+        """Emit :class:`Progress` with :meth:`timing`'s estimate."""
+        elapsed, eta = self.timing(done, total, first=first)
         self.emit(Progress(done, total, elapsed, eta, phase))
 
     @property

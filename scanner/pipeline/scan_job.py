@@ -143,15 +143,8 @@ class ScanJob(Job[ScanResult]):
     # StepControl: what the scan loops call.
     def step_done(self, step: int, cloud: PointCloud, done: int, total: int) -> None:
         """Emit :class:`StepDone` (called by the scan loop)."""
-        elapsed = self._elapsed()
-        ran = done - self._first
-        eta = elapsed / ran * (total - done) if ran > 0 else None
+        elapsed, eta = self.timing(done, total, first=self._first)
         self.emit(StepDone(done, total, elapsed, eta, "scan", step=step, cloud=cloud))
-
-    def _elapsed(self) -> float:
-        import time
-
-        return 0.0 if self._t0 is None else time.monotonic() - self._t0
 
     def execute(self) -> ScanResult:
         """Run the scan (see :func:`~scanner.pipeline.laser_scan.run_scan`)."""
