@@ -25,6 +25,7 @@ from scanner.cli import (
     reconstruct,
     resume,
     scan,
+    ui,
 )
 from scanner.cli.common import EXIT_ERROR, EXIT_INTERRUPTED
 from scanner.errors import TriscanError
@@ -32,7 +33,7 @@ from scanner.errors import TriscanError
 __all__ = ["build_parser", "main"]
 
 #: The commands of :mod:`scanner` itself, in the order ``--help`` lists them.
-COMMANDS = (scan, resume, reconstruct, mesh, merge, devices, doctor, decode, firmware)
+COMMANDS = (scan, resume, reconstruct, mesh, merge, devices, doctor, decode, firmware, ui)
 
 
 def build_parser() -> argparse.ArgumentParser:

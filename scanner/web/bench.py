@@ -1,0 +1,868 @@
+"""The web UI's state: one open rig, the live view, the job running, the pages watching.
+
+A :class:`Bench` is what the HTTP and websocket handlers talk to.  It runs
+every job in a thread of its own (a scan, a resume, a reconstruction, a
+calibration) and turns the job's events into page messages; a page that
+connects later (a reload, a second tab) is sent the state and the job's
+points so far.  One page holds the control lock; the others watch.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import logging
+import re
+import struct
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from scanner.errors import CalibrationError, InputError, TriscanError
+from scanner.pipeline.job import (
+    Event,
+    Job,
+    JobStopped,
+    Paused,
+    Progress,
+    Resumed,
+    Stopped,
+    Warned,
+)
+from scanner.pipeline.scan_job import StepDone
+from scanner.web.live import LaserSpec, LiveView
+from scanner.web.overlay import LASER_COLOURS, hex_colour, volume_outline
+
+if TYPE_CHECKING:
+    from scanner.devices.rig import Rig
+    from scanner.io.calibration_file import Calibration
+    from scanner.models.cloud import PointCloud
+    from scanner.pipeline.laser_scan import ScanResult
+    from scanner.pipeline.scan_job import ScanFiles
+    from scanner.web.plugins import BoardSeen, Wizard, WizardRun
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Bench", "ControlError", "UiJob"]
+
+#: Points sent to the page over a whole scan (decimated per step): what a browser shows
+#: smoothly and holds for a long session.
+PAGE_POINTS = 200_000
+#: Longest wait for a board placement, seconds.
+PLACEMENT_TIMEOUT_S = 1800.0
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
+
+
+class ControlError(TriscanError):
+    """A page that does not hold the control lock asked for a change (HTTP 409)."""
+
+
+@dataclass
+class UiJob:
+    """A job as the pages see it (the ``Job`` JSON of API.md)."""
+
+    id: int
+    kind: str
+    job: Job[Any] | None
+    session: str | None = None
+    done: int = 0
+    total: int = 0
+    elapsed_s: float = 0.0
+    eta_s: float | None = None
+    points: int = 0
+    waiting: dict[str, Any] | None = None
+    result: dict[str, Any] | None = None
+    error: str | None = None
+    finished: bool = False
+    chunks: list[bytes] = field(default_factory=list)
+    clouds: list[PointCloud] = field(default_factory=list)
+    thread: threading.Thread | None = None
+    #: The lasers' agreement over the steps so far (the ``step`` message's figures).
+    agreement: dict[str, Any] | None = None
+    #: The calibration wizard's run, for a calibration job.
+    wizard_run: WizardRun | None = None
+
+    @property
+    def state(self) -> str:
+        if self.finished:
+            return "done"
+        return self.job.state if self.job is not None else "running"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"id": self.id, "kind": self.kind, "state": self.state, "done": self.done,
+                "total": self.total, "elapsed_s": round(self.elapsed_s, 2),
+                "eta_s": None if self.eta_s is None else round(self.eta_s, 1),
+                "session": self.session, "points": self.points, "waiting": self.waiting,
+                "result": self.result, "error": self.error}
+
+
+def _points_chunk(step: int, points: np.ndarray, colors: np.ndarray) -> bytes:
+    """The binary point message of API.md."""
+    n = len(points)
+    body = (b"PTS1" + struct.pack("<II", step, n)
+            + np.ascontiguousarray(points, "<f4").tobytes()
+            + np.ascontiguousarray(colors, np.uint8).tobytes())
+    return body + b"\0" * (-len(body) % 4)
+
+
+class Bench:
+    """The rig, the live view, the job and the pages.
+
+    Parameters
+    ----------
+    rig : Rig
+        Open; closed by :meth:`close`.
+    calibration : Calibration or None
+        The calibration scans use (None: calibrate first).
+    calibration_path : Path or None
+        Where it was read from.
+    sessions_dir : Path
+        Sessions, calibrations and every file the pages may download.
+    profile_path : Path
+        The device profile "save to device profile" writes.
+    wizard : Wizard or None
+        The calibration wizard's back end (``triscan.ui`` entry point).
+    """
+
+    def __init__(self, rig: Rig, calibration: Calibration | None, *,
+                 calibration_path: Path | None, sessions_dir: Path, profile_path: Path,
+                 wizard: Wizard | None = None) -> None:
+        self.rig = rig
+        self.calibration = calibration
+        self.calibration_path = calibration_path
+        self.sessions_dir = Path(sessions_dir)
+        self.sessions_dir.mkdir(parents=True, exist_ok=True)
+        self.profile_path = Path(profile_path)
+        self.wizard = wizard
+        self.device_lock = threading.RLock()
+        self._fanout = threading.Lock()
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.clients: dict[str, asyncio.Queue[str | bytes]] = {}
+        self.camera_waiters: set[asyncio.Event] = set()
+        self.holder: str | None = None
+        self._ids = itertools.count(1)
+        self._job_ids = itertools.count(1)
+        self.job: UiJob | None = None
+        self.table_deg = 0.0
+        self.user_controls: dict[str, int] = {}
+        self._placement: threading.Event | None = None
+        self._auto_capture = False
+        self._agreement = ThreadPoolExecutor(1, thread_name_prefix="triscan agreement")
+        self._agreement_busy = False
+        names = [(las.name, las.output) for las in calibration.lasers] if calibration \
+            else [("left", 0), ("right", 1)]
+        self.lasers = [LaserSpec(n, o, LASER_COLOURS[i % len(LASER_COLOURS)])
+                       for i, (n, o) in enumerate(names)]
+        self.live = LiveView(rig, self.lasers, self.device_lock, self._frame_ready)
+        self._update_volume()
+        self._closed = False
+
+    # -- lifetime ---------------------------------------------------------------------
+
+    def start(self, loop: asyncio.AbstractEventLoop) -> None:
+        """Start the live view; page messages go through ``loop``."""
+        self.loop = loop
+        self.live.start()
+
+    def close(self, reason: str = "the UI server was stopped") -> None:
+        """Stop the job (its session stays on disk), then lasers off and the rig closed."""
+        if self._closed:
+            return
+        self._closed = True
+        ui = self.job
+        if ui is not None and not ui.finished and ui.job is not None:
+            ui.job.stop(reason)
+            if self._placement is not None:
+                self._placement.set()
+            if ui.thread is not None:
+                ui.thread.join(timeout=60)
+        self.live.close()
+        self._agreement.shutdown(wait=False, cancel_futures=True)
+        self.rig.close()
+
+    # -- pages ------------------------------------------------------------------------
+
+    def connect(self) -> tuple[str, asyncio.Queue[str | bytes], list[str | bytes]]:
+        """A new page (in the event loop): its client id, its message queue and what it is
+        sent first (hello, state, the job's points so far), none of it twice."""
+        cid = f"c{next(self._ids)}"
+        queue: asyncio.Queue[str | bytes] = asyncio.Queue()
+        with self._fanout:  # a step's points go either into `first` or into the queue
+            self.clients[cid] = queue
+            if self.holder is None:
+                self.holder = cid
+                self._broadcast({"type": "control", "holder": cid})
+            first = self.welcome(cid)
+        return cid, queue, first
+
+    def disconnect(self, cid: str) -> None:
+        """A page went away: its lock is free."""
+        self.clients.pop(cid, None)
+        if self.holder == cid:
+            self.holder = next(iter(self.clients), None)
+            self._broadcast({"type": "control", "holder": self.holder})
+
+    def check_control(self, cid: str | None) -> None:
+        """Raise :class:`ControlError` unless page ``cid`` holds (or now takes) the lock."""
+        if not cid:
+            raise ControlError("header X-Triscan-Client is missing: open the page to "
+                               "control the scanner")
+        if self.holder is None or self.holder not in self.clients:
+            self.holder = cid
+            self._broadcast({"type": "control", "holder": cid})
+        if self.holder != cid:
+            raise ControlError("another tab controls the scanner; press 'Take control' to "
+                               "take over")
+
+    def take_control(self, cid: str) -> dict[str, Any]:
+        """Page ``cid`` takes the lock over."""
+        if cid not in self.clients:
+            raise ControlError(f"client {cid!r} is not connected")
+        self.holder = cid
+        self._broadcast({"type": "control", "holder": cid})
+        return {"holder": cid}
+
+    def _send(self, queue: asyncio.Queue[str | bytes], message: str | bytes) -> None:
+        queue.put_nowait(message)
+
+    def _broadcast(self, message: dict[str, Any] | bytes) -> None:
+        """Send to every page (from any thread)."""
+        import json
+
+        data = message if isinstance(message, bytes) else json.dumps(message)
+        loop = self.loop
+        if loop is None:
+            return
+        for queue in list(self.clients.values()):
+            loop.call_soon_threadsafe(self._send, queue, data)
+
+    def welcome(self, cid: str) -> list[str | bytes]:
+        """What a new page is sent first: hello, state, the job's points so far."""
+        import json
+
+        out: list[str | bytes] = [json.dumps({"type": "hello", "client": cid}),
+                                  json.dumps({"type": "state", **self.state()})]
+        ui = self.job
+        if ui is not None:
+            out.append(json.dumps({"type": "points_reset"}))
+            out.extend(list(ui.chunks))
+        return out
+
+    def _frame_ready(self) -> None:
+        loop = self.loop
+        if loop is None:
+            return
+        for ev in list(self.camera_waiters):
+            loop.call_soon_threadsafe(ev.set)
+
+    # -- state ------------------------------------------------------------------------
+
+    def state(self) -> dict[str, Any]:
+        """The ``State`` JSON of API.md."""
+        from scanner import __version__
+
+        rig = self.rig
+        cal = self.calibration
+        return {
+            "rig": {"describe": rig.describe(), "kind": rig.kind,
+                    "camera": {"name": rig.camera.name, "size": list(rig.camera.size)},
+                    "lasers": [{"name": s.name, "color": hex_colour(s.colour)}
+                               for s in self.lasers],
+                    "has_board": rig.has_board, "has_projector": rig.projector is not None,
+                    "notes": rig.notes()},
+            "calibration": {"path": None if self.calibration_path is None
+                            else str(self.calibration_path),
+                            "url": self.file_url(self.calibration_path),
+                            "source": cal.source if cal else None,
+                            "lasers": [las.name for las in cal.lasers] if cal else [],
+                            "has_projector": bool(cal and cal.projector is not None)},
+            "live": self.live_state(),
+            "job": None if self.job is None else self.job.to_dict(),
+            "control": {"holder": self.holder},
+            "sessions_dir": str(self.sessions_dir),
+            "version": __version__,
+        }
+
+    def live_state(self) -> dict[str, Any]:
+        """The ``Live`` JSON of API.md."""
+        s = self.live.settings
+        return {"lasers_on": list(s.lasers_on), "overlay": dict(s.overlay),
+                "line": {"min_contrast": s.line.min_contrast, "max_width": s.line.max_width},
+                "board": s.board, "table_deg": round(self.table_deg, 3)}
+
+    def file_url(self, path: Path | None) -> str | None:
+        """``/files/...`` of a file under the sessions folder, else None."""
+        if path is None:
+            return None
+        try:
+            rel = Path(path).resolve().relative_to(self.sessions_dir.resolve())
+        except ValueError:
+            return None
+        return "/files/" + rel.as_posix()
+
+    def _update_volume(self) -> None:
+        from scanner.pipeline.laser_scan import ScanSettings
+
+        s = ScanSettings()
+        self.live.volume = [] if self.calibration is None else volume_outline(
+            self.calibration, s.max_radius_mm, s.max_height_mm)
+
+    # -- devices ----------------------------------------------------------------------
+
+    def _idle(self, what: str) -> None:
+        ui = self.job
+        if ui is not None and not ui.finished:
+            raise ControlError(f"{what}: a {ui.kind} is running (stop it first)")
+
+    def controls(self) -> list[dict[str, Any]]:
+        """The camera's controls as the ``Control`` JSON of API.md."""
+        with self.device_lock:
+            have = self.rig.camera.controls()
+        return [{"name": c.name, "kind": c.kind, "minimum": c.minimum, "maximum": c.maximum,
+                 "step": c.step, "default": c.default, "value": c.value,
+                 "menu": {str(k): v for k, v in c.menu.items()}, "writable": c.writable,
+                 "inactive": c.inactive} for c in have.values()]
+
+    def set_controls(self, values: dict[str, Any]) -> dict[str, Any]:
+        """Set camera controls (kept for the next scans); read back."""
+        if not isinstance(values, dict) or not values:
+            raise InputError("values: give {name: value, ...}")
+        for name, value in values.items():
+            if isinstance(value, bool) or not isinstance(value, int | float | str):
+                raise InputError(f"values.{name}: a number or a menu label, got {value!r}")
+        self._idle("camera controls")
+        clean = {k: (int(v) if isinstance(v, float) else v) for k, v in values.items()}
+        with self.device_lock:
+            got = self.rig.camera.set_controls(clean)
+        self.user_controls.update(got)
+        controls = self.controls()
+        self._broadcast({"type": "camera_controls", "controls": controls})
+        return {"values": got, "controls": controls}
+
+    def set_laser(self, name: str, on: bool) -> dict[str, Any]:
+        """Switch a laser of the live view on or off."""
+        if name not in [s.name for s in self.lasers]:
+            raise InputError(f"name: no laser {name!r} (lasers: "
+                             f"{', '.join(s.name for s in self.lasers)})")
+        if not isinstance(on, bool):
+            raise InputError("on: true or false")
+        self._idle("lasers")
+        if not self.rig.has_board:
+            raise InputError("this rig has no board, so no lasers")
+        s = self.live.settings
+        with self.device_lock:
+            s.lasers_on = [x.name for x in self.lasers
+                           if (x.name in s.lasers_on and x.name != name) or (x.name == name
+                                                                             and on)]
+        self._broadcast({"type": "live", **self.live_state()})
+        return {"lasers_on": list(s.lasers_on)}
+
+    def move_table(self, by_deg: float | None, to_deg: float | None) -> dict[str, Any]:
+        """Jog the turntable (by) or move it to an angle (to), degrees."""
+        if (by_deg is None) == (to_deg is None):
+            raise InputError("give by_deg or to_deg")
+        target = self.table_deg + by_deg if by_deg is not None else to_deg
+        if not isinstance(target, int | float) or not -3600 <= target <= 3600:
+            raise InputError(f"table angle {target!r} out of range")
+        self._idle("table")
+        with self.device_lock:
+            self.table_deg = float(self.rig.controller.move_to(float(target)))
+        self._broadcast({"type": "live", **self.live_state()})
+        return {"table_deg": self.table_deg}
+
+    def set_live(self, body: dict[str, Any]) -> dict[str, Any]:
+        """Overlay switches, the stripe extraction and the calibration board of the view."""
+        s = self.live.settings
+        unknown = set(body) - {"overlay", "line", "board"}
+        if unknown:
+            raise InputError(f"live: unknown field {sorted(unknown)[0]!r}")
+        overlay = body.get("overlay") or {}
+        for key, value in overlay.items():
+            if key not in s.overlay or not isinstance(value, bool):
+                raise InputError(f"overlay.{key}: one of {', '.join(s.overlay)}, true/false")
+        line = body.get("line") or {}
+        changes = {}
+        for key, value in line.items():
+            if key not in ("min_contrast", "max_width") or isinstance(value, bool) or \
+                    not isinstance(value, int | float) or not 0 < value <= 255:
+                raise InputError(f"line.{key}: min_contrast or max_width, a number in (0, 255]")
+            changes[key] = float(value)
+        detector = None
+        if "board" in body:
+            if self.wizard is None:
+                raise InputError("board: the calibration wizard is not installed")
+            detector = self.wizard.detector(str(body["board"]))
+        with self.device_lock:
+            s.overlay.update(overlay)
+            if changes:
+                self.live.set_line(**changes)
+            if detector is not None:
+                s.board = str(body["board"])
+                self.live.detector = detector
+        state = self.live_state()
+        self._broadcast({"type": "live", **state})
+        return state
+
+    def save_profile(self) -> dict[str, Any]:
+        """Save the camera's writable control values to the device profile (the laser and
+        pattern frames' ``controls``; the rest of the profile is kept)."""
+        from dataclasses import replace
+
+        from scanner.devices.profile import CameraProfile, DeviceProfile
+
+        self._idle("device profile")
+        profile = DeviceProfile.load(self.profile_path) if self.profile_path.is_file() \
+            else DeviceProfile()
+        camera = self.rig.camera
+        with self.device_lock:
+            have = camera.controls()
+        values = {n: int(c.value) for n, c in have.items()
+                  if c.writable and not c.inactive and c.value is not None
+                  and c.kind in ("integer", "boolean", "menu")}
+        cam = profile.camera
+        if cam is None:
+            cam = CameraProfile(path=camera.name, card=camera.card, size=tuple(camera.size),
+                                controls=values)
+        else:
+            cam = replace(cam, controls={**cam.controls, **values})
+        replace(profile, camera=cam).save(self.profile_path)
+        return {"path": str(self.profile_path), "controls": values}
+
+    # -- jobs -------------------------------------------------------------------------
+
+    def _new_job(self, kind: str, job: Job[Any] | None, session: str | None) -> UiJob:
+        self._idle(f"a new {kind}")
+        ui = UiJob(next(self._job_ids), kind, job, session)
+        self.job = ui
+        self.live.settings.lasers_on = []  # the job leaves them off; so does the page
+        self._broadcast({"type": "points_reset"})
+        if job is not None:
+            job.subscribe(lambda event: self._on_event(ui, event))
+        return ui
+
+    def _launch(self, ui: UiJob, work: Callable[[], dict[str, Any] | None]) -> None:
+        def target() -> None:
+            try:
+                ui.result = work()
+            except JobStopped as exc:
+                ui.error = f"stopped: {exc.reason}"
+            except TriscanError as exc:
+                ui.error = str(exc)
+            except Exception as exc:  # shown to the page, and logged with its traceback
+                log.exception("%s failed", ui.kind)
+                ui.error = f"{ui.kind} failed: {type(exc).__name__}: {exc}"
+            finally:
+                try:
+                    self.live.set_mode("free")
+                finally:
+                    ui.finished = True
+                    ui.waiting = None
+                    self._broadcast({"type": "finished", "job": ui.to_dict()})
+                    if ui.error:
+                        self._broadcast({"type": "failed", "error": ui.error})
+
+        self.live.set_mode("busy", f"{ui.kind} running")
+        ui.thread = threading.Thread(target=target, name=f"triscan ui {ui.kind}", daemon=True)
+        ui.thread.start()
+        self._broadcast({"type": "job", **ui.to_dict()})
+
+    def _on_event(self, ui: UiJob, event: Event) -> None:
+        """A job's event (in the job's thread): cheap work only, the rest is the pages'."""
+        if isinstance(event, StepDone):
+            self._on_step(ui, event)
+        if isinstance(event, Progress):
+            ui.done, ui.total = event.done, event.total
+            ui.elapsed_s, ui.eta_s = event.elapsed_s, event.eta_s
+            self._broadcast({"type": "progress", "done": event.done, "total": event.total,
+                             "elapsed_s": event.elapsed_s, "eta_s": event.eta_s,
+                             "phase": event.phase})
+            if ui.wizard_run is not None:
+                view = ui.wizard_run.message(event)
+                if view is not None:
+                    self._broadcast(view)
+        elif isinstance(event, Warned):
+            self._broadcast({"type": "warning", "message": event.message})
+        elif isinstance(event, Paused | Resumed):
+            self._broadcast({"type": "job", **ui.to_dict()})
+        elif isinstance(event, Stopped):
+            self._broadcast({"type": "warning", "message": f"stopped: {event.reason}"})
+
+    def _on_step(self, ui: UiJob, event: StepDone) -> None:
+        cloud = event.cloud
+        ui.clouds.append(cloud)
+        n = len(cloud)
+        ui.points += n
+        keep = max(1, PAGE_POINTS // max(1, event.total))
+        idx = np.arange(n)
+        if n > keep:
+            idx = np.sort(np.random.default_rng(event.step).choice(n, keep, replace=False))
+        chunk = _points_chunk(event.step, cloud.points[idx], cloud.colors[idx])
+        with self._fanout:
+            ui.chunks.append(chunk)
+            self._broadcast(chunk)
+        per_laser: dict[str, int] = {}
+        if n:
+            lasers, counts = np.unique(cloud.laser, return_counts=True)
+            names = {i: s.name for i, s in enumerate(self.lasers)}
+            per_laser = {names.get(int(k), str(int(k))): int(c)
+                         for k, c in zip(lasers, counts, strict=True)}
+        self._broadcast({"type": "step", "step": event.step, "done": event.done,
+                         "total": event.total, "points": n, "total_points": ui.points,
+                         "per_laser": per_laser, "agreement": None})
+        every = max(1, event.total // 10)
+        if (event.done % every == 0 or event.done == event.total) and len(self.lasers) > 1 \
+                and not self._agreement_busy:
+            self._agreement_busy = True
+            clouds = list(ui.clouds)
+            self._agreement.submit(self._send_agreement, ui, event.done, clouds)
+
+    def _send_agreement(self, ui: UiJob, done: int, clouds: list[PointCloud]) -> None:
+        """The lasers' agreement over the steps so far (a worker thread, not the scan's)."""
+        from scanner.models.cloud import PointCloud
+        from scanner.models.lasers import merge_lasers
+
+        try:
+            whole = PointCloud.concatenate(clouds)
+            _, agreement = merge_lasers(whole)
+            figures = {"rms_mm": None if np.isnan(agreement.rms_mm) else agreement.rms_mm,
+                       "p95_mm": None if np.isnan(agreement.p95_mm) else agreement.p95_mm,
+                       "overlap": agreement.overlap, "summary": agreement.summary()}
+            ui.agreement = figures
+            self._broadcast({"type": "step", "step": None, "done": done, "total": ui.total,
+                             "points": 0, "total_points": ui.points, "per_laser": {},
+                             "agreement": figures})
+        except Exception as exc:  # a figure for the page; never the scan's failure
+            log.warning("laser agreement: %s", exc)
+        finally:
+            self._agreement_busy = False
+
+    def job_action(self, action: str) -> dict[str, Any]:
+        """``pause``, ``resume`` or ``stop`` the running job."""
+        ui = self.job
+        if ui is None or ui.finished or ui.job is None:
+            raise InputError(f"{action}: no job is running")
+        if action == "pause":
+            ui.job.pause()
+        elif action == "resume":
+            ui.job.resume()
+        elif action == "stop":
+            ui.job.stop("stopped from the page")
+            if self._placement is not None:
+                self._placement.set()
+        else:
+            raise InputError(f"unknown job action {action!r}")
+        self._broadcast({"type": "job", **ui.to_dict()})
+        return ui.to_dict()
+
+    # -- scans ------------------------------------------------------------------------
+
+    def _session_name(self, name: Any) -> str:
+        if name in (None, ""):
+            name = datetime.now().strftime("scan-%Y%m%d-%H%M%S")
+            base, k = name, 1
+            while (self.sessions_dir / name).exists():
+                k += 1
+                name = f"{base}-{k}"
+        if not isinstance(name, str) or not NAME_RE.match(name):
+            raise InputError(f"session: {name!r} is not a session name (letters, digits, "
+                             "'.', '_', '-'; at most 80)")
+        if (self.sessions_dir / name).exists():
+            raise InputError(f"session: {name} exists already in {self.sessions_dir}")
+        return name
+
+    def start_scan(self, body: dict[str, Any]) -> dict[str, Any]:
+        """``POST /api/scan``: a scan of the rig, recorded as a session."""
+        from scanner.pipeline.laser_scan import ScanSettings, laser_names
+        from scanner.pipeline.models import MeshOptions, ModelSettings, ModelSteps
+        from scanner.pipeline.plan import Outputs
+        from scanner.pipeline.scan_job import ScanJob
+        from scanner.pipeline.structured_scan import StructuredSettings
+
+        known = {"mode", "steps", "lasers", "session", "keep_frames", "mesh"}
+        unknown = set(body) - known
+        if unknown:
+            raise InputError(f"scan: unknown field {sorted(unknown)[0]!r}")
+        self._idle("scan")
+        cal = self.calibration
+        if cal is None:
+            raise InputError("no calibration: calibrate first (Calibrate tab)")
+        mode = body.get("mode", "laser")
+        if mode not in ("laser", "structured"):
+            raise InputError(f"mode: laser or structured, got {mode!r}")
+        steps = body.get("steps") or (200 if mode == "laser" else 12)
+        if isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= 10000:
+            raise InputError(f"steps: a whole number 1 to 10000, got {steps!r}")
+        keep = body.get("keep_frames", False)
+        if not isinstance(keep, bool):
+            raise InputError("keep_frames: true or false")
+        name = self._session_name(body.get("session"))
+        folder = self.sessions_dir / name
+        mesh = body.get("mesh")
+        models = ModelSettings()
+        outputs = Outputs(folder / "scan.ply")
+        if mesh:
+            if not isinstance(mesh, dict):
+                raise InputError("mesh: null or {method, format}")
+            fmt = mesh.get("format", "stl")
+            if fmt not in ("stl", "obj", "ply"):
+                raise InputError(f"mesh.format: stl, obj or ply, got {fmt!r}")
+            method = mesh.get("method", "poisson")
+            if method not in ("poisson", "ball"):
+                raise InputError(f"mesh.method: poisson or ball, got {method!r}")
+            depth = mesh.get("depth", 9)
+            if isinstance(depth, bool) or not isinstance(depth, int) or not 4 <= depth <= 12:
+                raise InputError(f"mesh.depth: 4 to 12, got {depth!r}")
+            models = ModelSettings(mesh=folder / f"scan.mesh.{fmt}",
+                                   mesh_options=MeshOptions(method=method, depth=depth))
+        if mode == "structured":
+            if self.rig.projector is None:
+                raise InputError("mode: structured needs a projector (this rig has none)")
+            settings: Any = StructuredSettings(steps=steps)
+        else:
+            lasers = body.get("lasers") or [s.name for s in self.lasers]
+            if not isinstance(lasers, list) or not all(isinstance(x, str) for x in lasers):
+                raise InputError("lasers: a list of laser names")
+            laser_ctl, texture = self.rig.camera_controls()
+            settings = ScanSettings(
+                steps=steps, lasers=laser_names(",".join(lasers),
+                                                [las.name for las in cal.lasers]),
+                line=self.live.settings.line,
+                laser_controls={**laser_ctl, **self.user_controls}, texture_controls=texture)
+        with self.device_lock:
+            hook = (lambda step, angle, off, ons: self.live.job_frame(ons[0][1].image)) \
+                if mode == "laser" else None
+            job = ScanJob(self.rig, cal, settings, session=folder, keep_frames=keep,
+                          models=models, outputs=outputs, frame_hook=hook)
+        model_steps = ModelSteps(models, outputs.cloud)
+        ui = self._new_job("scan", job, name)
+        ui.total = steps
+        self._launch(ui, lambda: self._scan_work(ui, job, cal, outputs, model_steps, folder))
+        return ui.to_dict()
+
+    def _scan_work(self, ui: UiJob, job: Any, cal: Calibration, outputs: Any,
+                   models: Any, folder: Path) -> dict[str, Any]:
+        from scanner.pipeline.scan_job import finish_scan
+
+        result: ScanResult = job.run()
+        self.table_deg = float("nan")  # where the scan left it; the next jog says
+        files = finish_scan(result, cal, outputs, models=models, session_dir=folder,
+                            say=lambda line: self._broadcast({"type": "warning",
+                                                              "message": line}),
+                            title=f"triscan scan {folder.name}")
+        return self._scan_result(result.complete, result.stopped_by, files)
+
+    def _scan_result(self, complete: bool, stopped_by: str | None,
+                     files: ScanFiles) -> dict[str, Any]:
+        mesh_path = None
+        if files.mesh is not None:
+            mesh_path = next(iter(sorted(files.cloud.parent.glob("*.mesh.*"))), None)
+        return {"complete": complete, "stopped_by": stopped_by, "points": len(files.points),
+                "files": {"cloud": self.file_url(files.cloud),
+                          "preview": self.file_url(files.preview),
+                          "report": self.file_url(files.report),
+                          "mesh": self.file_url(mesh_path)},
+                "problems": list(files.problems)}
+
+    def _session_dir(self, name: str) -> Path:
+        if not isinstance(name, str) or not NAME_RE.match(name):
+            raise InputError(f"session: {name!r} is not a session name")
+        folder = self.sessions_dir / name
+        if not (folder / "session.json").is_file():
+            raise InputError(f"session: no session {name!r} in {self.sessions_dir}")
+        return folder
+
+    def resume(self, name: str) -> dict[str, Any]:
+        """``POST /api/sessions/NAME/resume``: scan the steps the session lacks."""
+        from scanner.pipeline.models import ModelSteps
+        from scanner.pipeline.plan import Outputs
+        from scanner.pipeline.scan_job import finish_scan, resume_session
+
+        folder = self._session_dir(name)
+        self._idle("resume")
+        with self.device_lock:
+            job = resume_session(folder, rig=self.rig)
+        plan = job.plan
+        outputs = plan.outputs or Outputs(folder / "scan.ply")
+        models = ModelSteps(plan.models, outputs.cloud)
+        ui = self._new_job("resume", job, name)
+        ui.total = plan.settings.steps
+
+        def work() -> dict[str, Any]:
+            result = job.run()
+            files = finish_scan(result, job.calibration, outputs, models=models,
+                                session_dir=folder, title=f"triscan scan {name}",
+                                say=lambda line: self._broadcast({"type": "warning",
+                                                                  "message": line}))
+            return self._scan_result(result.complete, result.stopped_by, files)
+
+        self._launch(ui, work)
+        return ui.to_dict()
+
+    def reconstruct(self, name: str) -> dict[str, Any]:
+        """``POST /api/sessions/NAME/reconstruct``: the session's points again (no devices)."""
+        from scanner.io.calibration_file import Calibration
+        from scanner.io.session import read_session
+        from scanner.pipeline.models import ModelSettings, ModelSteps
+        from scanner.pipeline.plan import Outputs
+        from scanner.pipeline.reprocess import reconstruct
+        from scanner.pipeline.scan_job import finish_scan
+
+        folder = self._session_dir(name)
+        session = read_session(folder, steps=False)
+        ui = self._new_job("reconstruct", None, name)
+        ui.total = session.steps
+        out = Outputs(folder / "reconstructed.ply")
+
+        def work() -> dict[str, Any]:
+            cal = Calibration.load(session.calibration_path)
+
+            def progress(done: int, total: int) -> None:
+                ui.done, ui.total = done, total
+                self._broadcast({"type": "progress", "done": done, "total": total,
+                                 "elapsed_s": 0.0, "eta_s": None, "phase": "reconstruct"})
+
+            cloud = reconstruct(folder, calibration=cal, progress=progress)
+            files = finish_scan(cloud, cal, out, models=ModelSteps(ModelSettings(), out.cloud),
+                                session_dir=folder, title=f"triscan reconstruct {name}",
+                                report_path=out.cloud.with_suffix(".html"))
+            idx = np.arange(len(cloud))
+            if len(cloud) > PAGE_POINTS:
+                idx = np.sort(np.random.default_rng(0).choice(len(cloud), PAGE_POINTS,
+                                                              replace=False))
+            chunk = _points_chunk(0, cloud.points[idx], cloud.colors[idx])
+            ui.points = len(cloud)
+            with self._fanout:
+                ui.chunks.append(chunk)
+                self._broadcast(chunk)
+            return self._scan_result(True, None, files)
+
+        self.live.set_mode("busy", "reconstructing")
+        self._launch(ui, work)
+        return ui.to_dict()
+
+    def sessions(self) -> list[dict[str, Any]]:
+        """The sessions in the sessions folder, newest first."""
+        from scanner.io.session import read_session
+
+        out = []
+        running = self.job.session if self.job is not None and not self.job.finished else None
+        for folder in sorted(self.sessions_dir.iterdir(), key=lambda p: p.stat().st_mtime,
+                             reverse=True):
+            if not (folder / "session.json").is_file():
+                continue
+            try:
+                session = read_session(folder)
+            except TriscanError as exc:
+                out.append({"name": folder.name, "error": str(exc), "running": False,
+                            "files": {}})
+                continue
+            done = len(session.records)
+
+            def url(name: str, folder: Path = folder) -> str | None:
+                path = folder / name
+                return self.file_url(path) if path.is_file() else None
+
+            mesh = next(iter(sorted(folder.glob("scan.mesh.*"))), None)
+            out.append({"name": folder.name, "mode": session.mode, "steps_done": done,
+                        "steps_total": session.steps, "complete": done >= session.steps,
+                        "created": session.info.get("created"),
+                        "running": folder.name == running,
+                        "files": {"report": url("report.html"),
+                                  "cloud": url("scan.ply") or url("scan.partial.ply"),
+                                  "preview": url("scan.png"),
+                                  "mesh": self.file_url(mesh)}})
+        return out
+
+    # -- calibration ------------------------------------------------------------------
+
+    def start_calibration(self, body: dict[str, Any]) -> dict[str, Any]:
+        """``POST /api/calibrate``: the wizard's job, the board placed from the page."""
+        if self.wizard is None:
+            raise InputError("calibration: the calibration wizard (calibration package) is "
+                             "not installed")
+        self._idle("calibration")
+        auto = body.get("auto_capture", True)
+        if not isinstance(auto, bool):
+            raise InputError("auto_capture: true or false")
+        board = body.get("board") or self.live.settings.board
+        stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+        out_dir = self.sessions_dir / "calibrations" / f"{body.get('kind', 'laser')}-{stamp}"
+        detector = self.wizard.detector(str(board))
+        with self.device_lock:
+            run = self.wizard.start(self.rig, body, base=self.calibration,
+                                    wait_for_board=self._wait_for_board, out_dir=out_dir)
+        kind = "projector-calibration" if body.get("kind") == "projector" else "calibration"
+        ui = self._new_job(kind, run.job, None)
+        ui.wizard_run = run
+        self._auto_capture = auto
+        self.live.settings.board = str(board)
+        self.live.settings.overlay["board"] = True
+        self.live.detector = detector
+
+        def work() -> dict[str, Any] | None:
+            outcome = run.job.run()
+            if outcome is None:
+                return {"checks": [], "passed": False, "file": None, "report": None,
+                        "notes": [f"stopped: {run.job.stop_requested}"]}
+            res = run.finish(outcome)
+            if res.calibration is not None and res.file is not None:
+                self.calibration = res.calibration
+                self.calibration_path = res.file
+                self._update_volume()
+            return {"checks": res.checks, "passed": res.passed,
+                    "file": self.file_url(res.file), "report": self.file_url(res.report),
+                    "notes": list(res.notes)}
+
+        self._launch(ui, work)
+        return ui.to_dict()
+
+    def _wait_for_board(self, what: str, index: int, total: int, hint: str,
+                        text: str) -> None:
+        """The wizard's placement: wait for Capture (or a still board, with auto-capture)."""
+        ui = self.job
+        assert ui is not None and ui.job is not None
+        job = ui.job
+        answered = threading.Event()
+        self._placement = answered
+        ui.waiting = {"what": what, "index": index, "total": total, "hint": hint,
+                      "text": text}
+
+        def on_board(seen: BoardSeen, still: bool) -> None:
+            if self._auto_capture and still and seen.found:
+                answered.set()
+
+        self.live.on_board = on_board
+        self.live.set_mode("placement")
+        self._broadcast({"type": "place_board", **ui.waiting})
+        self._broadcast({"type": "job", **ui.to_dict()})
+        deadline = time.monotonic() + PLACEMENT_TIMEOUT_S
+        try:
+            while not answered.wait(0.05):
+                if job.stop_requested:
+                    break
+                if time.monotonic() > deadline:
+                    raise CalibrationError(f"nobody placed the board within "
+                                           f"{PLACEMENT_TIMEOUT_S:g} s")
+            if job.stop_requested:
+                raise JobStopped(job.stop_requested)
+        finally:
+            self.live.on_board = None
+            self._placement = None
+            ui.waiting = None
+            self.live.set_mode("busy", f"{ui.kind}: capturing")
+            self._broadcast({"type": "job", **ui.to_dict()})
+
+    def capture(self) -> dict[str, Any]:
+        """``POST /api/calibrate/capture``: the board is in place."""
+        ui = self.job
+        if ui is None or ui.finished or self._placement is None:
+            raise InputError("capture: no calibration view is waiting for the board")
+        self._placement.set()
+        return ui.to_dict()
