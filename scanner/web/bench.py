@@ -13,12 +13,10 @@ import asyncio
 import itertools
 import logging
 import re
-import struct
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -37,6 +35,7 @@ from scanner.pipeline.job import (
     Warned,
 )
 from scanner.pipeline.scan_job import StepDone
+from scanner.web.jobs import ControlError, UiJob, list_sessions, points_chunk
 from scanner.web.live import LaserSpec, LiveView
 from scanner.web.overlay import LASER_COLOURS, hex_colour, volume_outline
 
@@ -46,7 +45,7 @@ if TYPE_CHECKING:
     from scanner.models.cloud import PointCloud
     from scanner.pipeline.laser_scan import ScanResult
     from scanner.pipeline.scan_job import ScanFiles
-    from scanner.web.plugins import BoardSeen, Wizard, WizardRun
+    from scanner.web.plugins import BoardSeen, Wizard
 
 log = logging.getLogger(__name__)
 
@@ -58,58 +57,6 @@ PAGE_POINTS = 200_000
 #: Longest wait for a board placement, seconds.
 PLACEMENT_TIMEOUT_S = 1800.0
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,79}$")
-
-
-class ControlError(TriscanError):
-    """A page that does not hold the control lock asked for a change (HTTP 409)."""
-
-
-@dataclass
-class UiJob:
-    """A job as the pages see it (the ``Job`` JSON of API.md)."""
-
-    id: int
-    kind: str
-    job: Job[Any] | None
-    session: str | None = None
-    done: int = 0
-    total: int = 0
-    elapsed_s: float = 0.0
-    eta_s: float | None = None
-    points: int = 0
-    waiting: dict[str, Any] | None = None
-    result: dict[str, Any] | None = None
-    error: str | None = None
-    finished: bool = False
-    chunks: list[bytes] = field(default_factory=list)
-    clouds: list[PointCloud] = field(default_factory=list)
-    thread: threading.Thread | None = None
-    #: The lasers' agreement over the steps so far (the ``step`` message's figures).
-    agreement: dict[str, Any] | None = None
-    #: The calibration wizard's run, for a calibration job.
-    wizard_run: WizardRun | None = None
-
-    @property
-    def state(self) -> str:
-        if self.finished:
-            return "done"
-        return self.job.state if self.job is not None else "running"
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"id": self.id, "kind": self.kind, "state": self.state, "done": self.done,
-                "total": self.total, "elapsed_s": round(self.elapsed_s, 2),
-                "eta_s": None if self.eta_s is None else round(self.eta_s, 1),
-                "session": self.session, "points": self.points, "waiting": self.waiting,
-                "result": self.result, "error": self.error}
-
-
-def _points_chunk(step: int, points: np.ndarray, colors: np.ndarray) -> bytes:
-    """The binary point message of API.md."""
-    n = len(points)
-    body = (b"PTS1" + struct.pack("<II", step, n)
-            + np.ascontiguousarray(points, "<f4").tobytes()
-            + np.ascontiguousarray(colors, np.uint8).tobytes())
-    return body + b"\0" * (-len(body) % 4)
 
 
 class Bench:
@@ -503,7 +450,7 @@ class Bench:
         idx = np.arange(n)
         if n > keep:
             idx = np.sort(np.random.default_rng(event.step).choice(n, keep, replace=False))
-        chunk = _points_chunk(event.step, cloud.points[idx], cloud.colors[idx])
+        chunk = points_chunk(event.step, cloud.points[idx], cloud.colors[idx])
         with self._fanout:
             ui.chunks.append(chunk)
             self._broadcast(chunk)
@@ -736,7 +683,7 @@ class Bench:
             if len(cloud) > PAGE_POINTS:
                 idx = np.sort(np.random.default_rng(0).choice(len(cloud), PAGE_POINTS,
                                                               replace=False))
-            chunk = _points_chunk(0, cloud.points[idx], cloud.colors[idx])
+            chunk = points_chunk(0, cloud.points[idx], cloud.colors[idx])
             ui.points = len(cloud)
             with self._fanout:
                 ui.chunks.append(chunk)
@@ -748,37 +695,9 @@ class Bench:
         return ui.to_dict()
 
     def sessions(self) -> list[dict[str, Any]]:
-        """The sessions in the sessions folder, newest first."""
-        from scanner.io.session import read_session
-
-        out = []
+        """The sessions in the sessions folder, newest first (``Session`` JSON)."""
         running = self.job.session if self.job is not None and not self.job.finished else None
-        for folder in sorted(self.sessions_dir.iterdir(), key=lambda p: p.stat().st_mtime,
-                             reverse=True):
-            if not (folder / "session.json").is_file():
-                continue
-            try:
-                session = read_session(folder)
-            except TriscanError as exc:
-                out.append({"name": folder.name, "error": str(exc), "running": False,
-                            "files": {}})
-                continue
-            done = len(session.records)
-
-            def url(name: str, folder: Path = folder) -> str | None:
-                path = folder / name
-                return self.file_url(path) if path.is_file() else None
-
-            mesh = next(iter(sorted(folder.glob("scan.mesh.*"))), None)
-            out.append({"name": folder.name, "mode": session.mode, "steps_done": done,
-                        "steps_total": session.steps, "complete": done >= session.steps,
-                        "created": session.info.get("created"),
-                        "running": folder.name == running,
-                        "files": {"report": url("report.html"),
-                                  "cloud": url("scan.ply") or url("scan.partial.ply"),
-                                  "preview": url("scan.png"),
-                                  "mesh": self.file_url(mesh)}})
-        return out
+        return list_sessions(self.sessions_dir, running, self.file_url)
 
     # -- calibration ------------------------------------------------------------------
 
