@@ -231,11 +231,38 @@ class Bench:
                             "lasers": [las.name for las in cal.lasers] if cal else [],
                             "has_projector": bool(cal and cal.projector is not None)},
             "live": self.live_state(),
+            "lasers_lit": self._lasers_lit(),
             "job": None if self.job is None else self.job.to_dict(),
             "control": {"holder": self.holder},
             "sessions_dir": str(self.sessions_dir),
             "version": __version__,
         }
+
+    def _lasers_lit(self) -> list[str] | None:
+        """The lasers the board itself says are on (its STATUS), while no job runs; None
+        during a job or for a board that cannot say."""
+        ui = self.job
+        status = getattr(self.rig.controller, "status", None) if self.rig.has_board else None
+        if status is None or (ui is not None and not ui.finished):
+            return None
+        with self.device_lock:
+            lit = status().get("lasers", ())
+        return [spec.name for spec in self.lasers
+                if spec.output < len(lit) and lit[spec.output]]
+
+    def _read_table(self) -> None:
+        """The table angle from the board's STATUS, where it says."""
+        status = getattr(self.rig.controller, "status", None) if self.rig.has_board else None
+        if status is None:
+            return
+        try:
+            with self.device_lock:
+                pos = status().get("pos")
+        except TriscanError as exc:
+            log.warning("table angle unknown: %s", exc)
+            return
+        if isinstance(pos, float) and np.isfinite(pos):
+            self.table_deg = pos
 
     def live_state(self) -> dict[str, Any]:
         """The ``Live`` JSON of API.md."""
@@ -407,6 +434,7 @@ class Bench:
                 ui.error = f"{ui.kind} failed: {type(exc).__name__}: {exc}"
             finally:
                 try:
+                    self._read_table()  # where the job left it
                     self.live.set_mode("free")
                 finally:
                     ui.finished = True
@@ -543,7 +571,9 @@ class Bench:
         mode = body.get("mode", "laser")
         if mode not in ("laser", "structured"):
             raise InputError(f"mode: laser or structured, got {mode!r}")
-        steps = body.get("steps") or (200 if mode == "laser" else 12)
+        steps = body.get("steps")
+        if steps is None:
+            steps = 200 if mode == "laser" else 12
         if isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= 10000:
             raise InputError(f"steps: a whole number 1 to 10000, got {steps!r}")
         keep = body.get("keep_frames", False)
@@ -598,7 +628,6 @@ class Bench:
         from scanner.pipeline.scan_job import finish_scan
 
         result: ScanResult = job.run()
-        self.table_deg = float("nan")  # where the scan left it; the next jog says
         files = finish_scan(result, cal, outputs, models=models, session_dir=folder,
                             say=lambda line: self._broadcast({"type": "warning",
                                                               "message": line}),

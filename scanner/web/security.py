@@ -131,7 +131,7 @@ class TokenGuard:
             return
         length = headers.get("content-length")
         if length is not None and (not length.isdigit() or int(length) > MAX_BODY):
-            await _json_reply(send, 413, f"request body over {MAX_BODY} bytes")
+            await _json_reply(send, 413, f"request body over {MAX_BODY // 1024} KiB")
             return
         received = 0
 
@@ -147,7 +147,7 @@ class TokenGuard:
         try:
             await self.app(scope, bounded, send)
         except BodyTooLarge:
-            await _json_reply(send, 413, f"request body over {MAX_BODY} bytes")
+            await _json_reply(send, 413, f"request body over {MAX_BODY // 1024} KiB")
 
 
     def _with_headers(self, send: Send) -> Send:

@@ -131,17 +131,17 @@ def missing() -> str | None:
     if platform.machine() != "x86_64":
         return f"the vivid guest needs an x86_64 host, not {platform.machine()}"
     if _which("qemu-system-x86_64") is None:
-        return "qemu-system-x86_64 is not installed (./install.sh installs qemu-system-x86)"
+        return "qemu-system-x86_64 is not installed (./install.sh --test installs qemu-system-x86)"
     busybox = Path(os.environ.get("TRISCAN_VIVID_BUSYBOX", "/bin/busybox"))
     if not busybox.is_file():
-        return f"{busybox} is missing (./install.sh installs busybox-static)"
+        return f"{busybox} is missing (./install.sh --test installs busybox-static)"
     if not _is_static_elf(busybox):
         return (f"{busybox} is not a static busybox (the busybox package?); "
-                "./install.sh installs busybox-static")
+                "./install.sh --test installs busybox-static")
     for tool, package in (("cpio", "cpio"), ("depmod", "kmod"), ("modprobe", "kmod"),
                           ("apt-get", "apt"), ("dpkg-deb", "dpkg")):
         if _which(tool) is None:
-            return f"{tool} is not installed (./install.sh installs {package})"
+            return f"{tool} is not installed (./install.sh --test installs {package})"
     return None
 
 
