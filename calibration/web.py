@@ -59,7 +59,8 @@ if TYPE_CHECKING:
     from scanner.io.calibration_file import Calibration
     from scanner.pipeline.job import Event, Job
 
-__all__ = ["CalibrationRun", "Wizard"]
+__all__ = ["CalibrationRun", "LiveDetector", "Wizard", "WizardPlacer", "laser_checks",
+           "projector_checks", "render_projector_report"]
 
 #: The fields of a ``POST /api/calibrate`` body.
 FIELDS = ("kind", "views", "board", "origin_height_mm", "auto_capture")
@@ -162,13 +163,15 @@ class Wizard:
         for key in request:
             if key not in FIELDS:
                 raise InputError(f"{key}: unknown field (known: {', '.join(FIELDS)})")
-        kind = request.get("kind", "laser")
+        kind = request.get("kind")
+        kind = "laser" if kind is None else kind  # null or missing: the default, as for all
         if kind not in KINDS:
             raise InputError(f"kind: {kind!r} is not 'laser' or 'projector'")
-        views = _views(request.get("views", DEFAULT_VIEWS))
-        board = request.get("board", DEFAULT_BOARD)
-        board = DEFAULT_BOARD if board is None else board
-        spec = BoardSpec.parse(board)  # its InputError names the board
+        views = request.get("views")
+        views = _views(DEFAULT_VIEWS if views is None else views)
+        board = request.get("board")
+        # BoardSpec.parse's InputError names the board ("board 'x': ...").
+        spec = BoardSpec.parse(DEFAULT_BOARD if board is None else board)
         height = _height(request.get("origin_height_mm"))
         if kind == "laser" and not rig.has_board:
             raise InputError("kind: the laser calibration needs a rig with a turntable board, "
@@ -181,22 +184,24 @@ class Wizard:
             raise InputError(f"kind: the calibration in use is for a {base.camera.width}x"
                              f"{base.camera.height} camera but the camera gives {size[0]}x"
                              f"{size[1]}: calibrate the laser kind first")
+        # The simulator's person, who moves its board; None on hardware.
+        inner = rig.board_placer(spec, views=views, for_projector=kind == "projector")
+        if kind == "laser" and height is None:
+            if inner is None:
+                raise InputError("origin_height_mm: measure the height of the board's lowest "
+                                 "corner row above the table when it stands there (mm)")
+            height = float(inner.origin_height_mm)  # type: ignore[attr-defined]
         try:
             out_dir = Path(out_dir)
             out_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise InputError(f"cannot create {out_dir}: {exc.strerror or exc}") from None
-        inner = rig.board_placer(spec, views=views, for_projector=kind == "projector")
         if kind == "projector":
             placer = WizardPlacer(inner, wait_for_board, 0.0)
             job: Job[Any] = ProjectorCalibrationJob(rig, spec, views=views, base=base,
                                                     placer=placer)
             return CalibrationRun(kind, job, spec, size, out_dir)
-        if height is None:
-            if inner is None:
-                raise InputError("origin_height_mm: measure the height of the board's lowest "
-                                 "corner row above the table when it stands there (mm)")
-            height = float(inner.origin_height_mm)  # type: ignore[attr-defined]
+        assert height is not None
         if base is not None and base.lasers:
             lasers = parse_lasers(",".join(f"{las.name}:{las.output}" for las in base.lasers))
         else:
@@ -251,13 +256,21 @@ class WizardPlacer:
         self.origin_height_mm = origin_height_mm
 
     def hold_view(self, index: int, total: int, hint: str = "") -> None:
-        """Hand-held view ``index`` of ``total`` (``hint``: where corners are missing)."""
+        """Have the board held up for one view and wait until it is in place.
+
+        Parameters
+        ----------
+        index, total : int
+            The view (0-based) and how many there are.
+        hint : str
+            Which part of the image still lacks corners; empty for none.
+        """
         if self.inner is not None:
             self.inner.hold_view(index, total, hint)
         self.wait_for_board(HAND_HELD, index, total, hint, hold_view_text(index, total, hint))
 
     def stand_on_table(self) -> None:
-        """The board standing on the turntable, facing the camera."""
+        """Have the board stood on the turntable, facing the camera, and wait for it."""
         if self.inner is not None:
             self.inner.stand_on_table()
         self.wait_for_board(TABLE, 0, 1, "", stand_on_table_text(self.origin_height_mm))
@@ -281,7 +294,18 @@ class LiveDetector:
         self.spec = spec
 
     def __call__(self, frame: np.ndarray) -> BoardSeen:
-        """Find the board in one frame ((H, W, 3) BGR or (H, W) grey uint8)."""
+        """Find the board in one live frame.
+
+        Parameters
+        ----------
+        frame : (H, W, 3) BGR or (H, W) grey uint8 array
+
+        Returns
+        -------
+        BoardSeen
+            Found or not, why not in the detection's words, the corners in the frame's
+            pixels (partial ChArUco corners too).
+        """
         arr = np.asarray(frame)
         if arr.dtype != np.uint8 or arr.ndim not in (2, 3) or min(arr.shape[:2], default=0) < 8:
             return BoardSeen(False, f"not an image: shape {arr.shape}, dtype {arr.dtype}")

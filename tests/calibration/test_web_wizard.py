@@ -4,6 +4,7 @@ named; the live board detector; a stop while waiting for the board."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import Any
@@ -161,6 +162,25 @@ def test_what_the_rig_lacks_is_named(tmp_path: Path) -> None:
         with pytest.raises(scanner.InputError, match="origin_height_mm: measure"):
             Wizard().start(Hardware(), {"kind": "laser"}, base=None,  # type: ignore[arg-type]
                            wait_for_board=Waiter(), out_dir=tmp_path)
+
+
+def test_defaults_and_what_the_calibration_in_use_gives(rig, tmp_path: Path) -> None:
+    run = Wizard().start(rig, {"kind": None, "views": None, "board": None,
+                               "origin_height_mm": 21.5}, base=None, wait_for_board=Waiter(),
+                         out_dir=tmp_path / "new")
+    assert (tmp_path / "new").is_dir() and run.job.total == 8 + 25
+    assert str(run.settings.board) == BOARD and run.settings.origin_height_mm == 21.5
+    assert run.settings.lasers == (("left", 0), ("right", 1))
+    exact = rig.exact_calibration()
+    named = dataclasses.replace(exact, lasers=tuple(
+        dataclasses.replace(las, name=f"laser{k}") for k, las in enumerate(exact.lasers)))
+    run = Wizard().start(rig, {}, base=named, wait_for_board=Waiter(), out_dir=tmp_path)
+    assert run.settings.lasers == tuple((las.name, las.output) for las in named.lasers)
+    with scanner.open_rig(scanner.SimulatorOptions(width=320, height=240)) as small:
+        other = small.exact_calibration()
+    with pytest.raises(scanner.InputError, match="320x240"):
+        Wizard().start(rig, {"kind": "projector"}, base=other, wait_for_board=Waiter(),
+                       out_dir=tmp_path)
 
 
 def test_detector_finds_the_placed_board_and_says_why_not(rig) -> None:
