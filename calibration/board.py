@@ -382,6 +382,12 @@ class BoardSpec:
             grey, (self.cols, self.rows), flags=cv2.CALIB_CB_EXHAUSTIVE
         )
         if not found or corners is None or len(corners) != n:
+            # SB misses some sharp, clean views that the classic detector finds (seen on
+            # the simulator at 640x480); FAST_CHECK keeps images without a board cheap.
+            found, corners = cv2.findChessboardCorners(
+                grey, (self.cols, self.rows),
+                flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_FAST_CHECK)
+        if not found or corners is None or len(corners) != n:
             return _empty(
                 f"no {self.cols}x{self.rows} chessboard found ({_exposure_hint(grey)})", n
             )

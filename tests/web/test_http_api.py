@@ -127,8 +127,8 @@ def test_websocket_needs_token_and_own_origin(ui) -> None:
 
 
 def test_bad_requests_are_json_errors(ui) -> None:
-    client, _, root = ui
-    ctx, ws, cid = events(client)
+    client, _, _root = ui
+    ctx, _ws, cid = events(client)
     try:
         h = {"x-triscan-client": cid}
         r = client.post("/api/lasers", content=b"x" * (100 * 1024), headers=h)
@@ -172,8 +172,8 @@ def test_files_only_from_the_sessions_folder(ui) -> None:
 
 def test_one_tab_controls_the_others_watch(ui) -> None:
     client, bench, _ = ui
-    a_ctx, a, first = events(client)
-    b_ctx, b, second = events(client)
+    a_ctx, _a, first = events(client)
+    b_ctx, _b, second = events(client)
     try:
         assert bench.holder == first
         r = client.post("/api/live", json={"overlay": {"volume": True}},
@@ -195,8 +195,8 @@ def test_one_tab_controls_the_others_watch(ui) -> None:
 
 
 def test_live_view_overlays_follow_lasers_and_threshold(ui) -> None:
-    client, bench, _ = ui
-    ctx, ws, cid = events(client)
+    client, _bench, _ = ui
+    ctx, _ws, cid = events(client)
     h = {"x-triscan-client": cid}
     try:
         assert client.post("/api/table", json={"to_deg": 0}, headers=h).json() == {
@@ -223,8 +223,8 @@ def test_live_view_overlays_follow_lasers_and_threshold(ui) -> None:
 
 
 def test_camera_controls_have_ranges_and_read_back(ui) -> None:
-    client, bench, root = ui
-    ctx, ws, cid = events(client)
+    client, bench, _root = ui
+    ctx, _ws, cid = events(client)
     h = {"x-triscan-client": cid}
     try:
         controls = {c["name"]: c for c in client.get("/api/camera/controls").json()["controls"]}
