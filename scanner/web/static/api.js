@@ -229,21 +229,23 @@ export function connectEvents() {
 const textDecoder = new TextDecoder();
 
 /**
- * Connect /ws/camera.  onFrame(header, jpegBytes) returns a promise; "next" is sent when
- * it settles, so the server never queues frames for a slow page.
+ * Connect /ws/camera.  onFrame(header, jpegBytes, first) returns a promise; "next" is sent
+ * when it settles, so the server never queues frames for a slow page.  `first` is true for
+ * the first frame of each connection.
  */
 export function connectCamera(onFrame) {
   let pending = null; // a frame waiting while another one is being drawn
   let drawing = false;
   let sock = null;
+  let first = true;
 
   async function drawLoop() {
     drawing = true;
     while (pending) {
-      const { header, jpeg } = pending;
+      const { header, jpeg, isFirst } = pending;
       pending = null;
       try {
-        await onFrame(header, jpeg);
+        await onFrame(header, jpeg, isFirst);
       } catch (err) {
         console.warn('camera frame not drawn:', err);
       }
@@ -253,7 +255,10 @@ export function connectCamera(onFrame) {
   }
 
   sock = new Reconnecting('/ws/camera', {
-    onOpen: () => emit('connection', { camera: true }),
+    onOpen: () => {
+      first = true;
+      emit('connection', { camera: true });
+    },
     onClose: () => {
       pending = null;
       emit('connection', { camera: false });
@@ -273,7 +278,8 @@ export function connectCamera(onFrame) {
       // Only the newest frame matters: a frame still waiting is dropped (and acknowledged,
       // so the server sends the next one).
       if (pending) sock.send('next');
-      pending = { header, jpeg };
+      pending = { header, jpeg, isFirst: first };
+      first = false;
       if (!drawing) drawLoop();
     },
   });

@@ -64,7 +64,7 @@ function showControl() {
   if (store.holder === null || store.holder === undefined) {
     // Nobody controls the scanner: this tab takes the lock, so the control line is true
     // and a second tab opened later watches.
-    setText(status, 'Taking control…');
+    setText(status, 'Connecting…');
     take.hidden = true;
     setWatching(false);
     if (!taking) takeControl();
@@ -80,7 +80,7 @@ function showControl() {
 
 function jobLine(job) {
   if (!isActive(job)) return 'idle';
-  const parts = [job.kind, job.state];
+  const parts = [`${job.kind} ${job.state}`];
   if (job.total) parts.push(`${job.done || 0}/${job.total}`);
   if (job.waiting) parts.push('waiting for the board');
   else if (job.state === 'running' && typeof job.eta_s === 'number') parts.push(`${formatSeconds(job.eta_s)} left`);
@@ -132,7 +132,13 @@ function init() {
   on('job', (msg) => applyJob(msg, 'ws'));
   on('finished', (msg) => applyJob(msg.job, 'ws'));
   on('progress', applyProgress);
-  on('step', (msg) => applyProgress({ done: msg.done, total: msg.total }));
+  on('step', (msg) => {
+    // A step message with step null only brings the lasers' agreement: its done/total
+    // may be older than the progress already shown.
+    const counted = msg.step !== null && msg.step !== undefined;
+    applyProgress(counted ? { done: msg.done, total: msg.total, points: msg.total_points }
+      : { points: msg.total_points });
+  });
   on('jobchange', (job) => setText(byId('job-status'), jobLine(job)));
   on('warning', (msg) => addNote(msg.message));
   on('failed', (msg) => showError(msg.error));

@@ -1,6 +1,6 @@
-// The calibration wizard: start a calibration, place the board when asked (or let the
-// page capture when the board is held still), watch each view's result and the image
-// coverage, and read the checks at the end.
+// The calibration wizard: start a calibration, place the board when asked (Capture, or
+// the server captures by itself when the board is held still: auto_capture), watch each
+// view's result and the image coverage, and read the checks at the end.
 
 import { emit, on, post } from './api.js';
 import { applyJob } from './jobs.js';
@@ -12,8 +12,6 @@ import {
 let boardEdited = false; // the person typed a board spec: stop copying the server's
 let calJobId = null; // the calibration whose views are listed
 let pending = null; // the place_board (or job.waiting) being answered, or null
-let lastBoard = null; // header.board of the latest camera frame
-let autoTimer = null;
 let coverage = null; // the last view_result's coverage and corners, to draw
 let corners = [];
 let cornersFound = false;
@@ -86,7 +84,8 @@ function drawCoverage() {
 function boardWords(board) {
   if (!board) return 'detection off (the calibration turns it on)';
   if (board.found) {
-    const n = Array.isArray(board.corners) ? board.corners.length : 0;
+    // corners: a count (or, per API.md's looser wording, the corner list).
+    const n = Array.isArray(board.corners) ? board.corners.length : Number(board.corners) || 0;
     return `found (${n} corners)${board.still ? ', held still' : ', moving'}`;
   }
   return `not found: ${board.reason || 'no board in view'}`;
@@ -136,32 +135,12 @@ function onViewResult(v) {
 
 function setPending(place) {
   pending = place;
-  clearTimeout(autoTimer);
-  autoTimer = null;
   if (place?.text) setText(byId('cal-instruction'), place.text);
   updateButtons();
 }
 
 function placementKey(place) {
   return place ? `${place.what}:${place.index}` : '';
-}
-
-/** Auto capture: the board is found and still on the live view while a placement waits. */
-function maybeAutoCapture() {
-  if (!pending || autoTimer || !byId('cal-auto').checked) return;
-  if (!lastBoard?.found || !lastBoard?.still) return;
-  const key = placementKey(pending);
-  // A short wait: if the server captures by itself, the placement ends first.
-  autoTimer = setTimeout(async () => {
-    autoTimer = null;
-    if (!pending || placementKey(pending) !== key || !lastBoard?.found || !lastBoard?.still) return;
-    if (!store.job || !isActive(store.job)) return;
-    try {
-      applyJob(await post('/api/calibrate/capture', {}, { quiet: true }), 'http');
-    } catch (err) {
-      if (pending && placementKey(pending) === key) showError(err.message);
-    }
-  }, 800);
 }
 
 // --------------------------------------------------------------------------- results
@@ -236,9 +215,13 @@ function onJob(job) {
   }
   if (!isActive(job)) {
     setPending(null);
-    if (job.result && Array.isArray(job.result.checks)) renderResult(job.result);
+    if (job.result && Array.isArray(job.result.checks) && job.result.checks.length) renderResult(job.result);
     else if (job.error) setText(byId('cal-instruction'), `Calibration failed: ${job.error}`);
-    else setText(byId('cal-instruction'), 'Calibration stopped.');
+    else {
+      // Stopped: the result has no checks, its notes say why ("stopped: ...").
+      const why = (job.result?.notes || []).join(' ');
+      setText(byId('cal-instruction'), /^stopped/i.test(why) ? `Calibration ${why}` : `Calibration stopped${why ? `: ${why}` : '.'}`);
+    }
   } else if (job.waiting) {
     if (placementKey(job.waiting) !== placementKey(pending)) setPending(job.waiting);
   } else if (job.waiting === null && pending) {
@@ -305,8 +288,9 @@ export function init() {
     if (!boardEdited && state.live?.board) byId('cal-board').value = state.live.board;
     const projector = byId('cal-kind').querySelector('option[value=projector]');
     projector.textContent = state.rig?.has_projector ? 'Projector' : 'Projector (this rig has none)';
-    byId('cal-origin-height').placeholder = state.rig?.kind === 'simulator'
-      ? 'optional: the simulator knows it' : 'optional';
+    byId('cal-origin-height').placeholder = 'optional';
+    byId('cal-origin-height').title = state.rig?.kind === 'simulator'
+      ? 'Leave empty: the simulator knows its own board height' : 'Height of the board origin above the table, mm';
     drawCoverage();
   });
   on('live', (live) => {
@@ -319,11 +303,10 @@ export function init() {
     if (isCalibrationJob(store.job)) setText(byId('cal-instruction'), `Calibration failed: ${msg.error}`);
   });
   on('frame', (header) => {
-    lastBoard = header.board || null;
+    const board = header.board || null;
     const status = byId('cal-board-status');
-    setText(status, boardWords(lastBoard));
-    status.className = lastBoard ? (lastBoard.found ? 'found' : 'not-found') : '';
-    maybeAutoCapture();
+    setText(status, boardWords(board));
+    status.className = board ? (board.found ? 'found' : 'not-found') : '';
   });
   drawCoverage();
   updateButtons();

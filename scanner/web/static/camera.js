@@ -16,7 +16,7 @@ window.triscanStats = stats;
 const drawTimes = []; // performance.now() of each drawn frame, the last ~2 s
 let lastLabel = 0;
 
-function measure(header) {
+function measure(header, first) {
   const now = performance.now();
   drawTimes.push(now);
   while (drawTimes.length > 2 && now - drawTimes[0] > 2000) drawTimes.shift();
@@ -24,7 +24,9 @@ function measure(header) {
   stats.lastSeq = header.seq ?? null;
   const span = (drawTimes[drawTimes.length - 1] - drawTimes[0]) / 1000;
   stats.fps = drawTimes.length > 1 && span > 0 ? (drawTimes.length - 1) / span : 0;
-  if (typeof header.t_ms === 'number') {
+  // The first frame of a connection can be one the server kept from before anyone
+  // watched (seconds old): it says nothing about the latency of the stream.
+  if (typeof header.t_ms === 'number' && !first) {
     stats.latency_ms.push(Date.now() - header.t_ms);
     if (stats.latency_ms.length > 200) stats.latency_ms.shift();
   }
@@ -36,17 +38,18 @@ function measure(header) {
   }
 }
 
-function showBusy(busy) {
-  const text = busy ? String(busy) : '';
-  setText(byId('camera-busy'), text);
+function showBusy(busy, error) {
+  // A camera error (no picture) says more than "busy"; the job's reason otherwise.
+  const text = error ? `camera: ${error}` : busy ? String(busy) : '';
+  setText(byId('camera-busy'), busy ? String(busy) : '');
   for (const overlay of document.querySelectorAll('.camera-busy')) {
     setText(overlay, text);
-    overlay.hidden = !busy;
+    overlay.hidden = !text;
   }
 }
 
-async function onFrame(header, jpeg) {
-  showBusy(header.busy);
+async function onFrame(header, jpeg, first) {
+  showBusy(header.busy, header.error);
   emit('frame', header); // the calibration tab words header.board
   const canvas = byId(CANVAS_FOR_PAGE[store.page]);
   if (!canvas || document.hidden || jpeg.byteLength === 0) {
@@ -65,7 +68,7 @@ async function onFrame(header, jpeg) {
   } finally {
     bitmap.close();
   }
-  measure(header);
+  measure(header, first);
 }
 
 export function init() {

@@ -16,7 +16,11 @@ export function applyJob(job, source) {
   if (job && prev && source === 'http' && job.id <= prev.id) return;
   const isNew = !!job && (!prev || prev.id !== job.id);
   store.job = job ? { ...job } : null;
-  if (store.job) delete store.job.type;
+  if (store.job) {
+    delete store.job.type;
+    // "ready" is the instant between starting a job and its first step: it runs.
+    if (store.job.state === 'ready') store.job.state = 'running';
+  }
   if (isNew && source === 'ws') emit('newjob', store.job);
   emit('jobchange', store.job);
 }
@@ -24,7 +28,7 @@ export function applyJob(job, source) {
 /** Merge a progress (or step) message into the current job. */
 export function applyProgress(msg) {
   if (!store.job) return;
-  for (const key of ['done', 'total', 'elapsed_s', 'eta_s', 'phase']) {
+  for (const key of ['done', 'total', 'elapsed_s', 'eta_s', 'phase', 'points']) {
     if (msg[key] !== undefined) store.job[key] = msg[key];
   }
   emit('jobchange', store.job);

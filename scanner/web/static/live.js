@@ -114,7 +114,8 @@ function makeControlRow(c) {
     });
   } else if (c.kind === 'boolean') {
     input = el('input', { type: 'checkbox', id });
-    input.addEventListener('change', () => queueValue(c.name, input.checked));
+    // Sent as 0/1: the server takes numbers (or menu labels), not JSON booleans.
+    input.addEventListener('change', () => queueValue(c.name, input.checked ? 1 : 0));
   } else if (c.kind === 'menu') {
     input = el('select', { id });
     for (const [key, words] of Object.entries(c.menu || {})) {
@@ -283,7 +284,18 @@ export function init() {
     }
   });
 
+  // A job starts with the lasers off (the server switches them off for it).
+  let lasersOffFor = null;
+  on('jobchange', (job) => {
+    if (job && job.state !== 'done' && job.id !== lasersOffFor && store.live) {
+      lasersOffFor = job.id;
+      store.live.lasers_on = [];
+      applyLive(store.live);
+    }
+  });
+
   on('state', (state) => {
+    lasersOffFor = state.job?.id ?? null; // the state says which lasers are on now
     buildLasers(state.rig?.lasers || []);
     applyLive(state.live);
     loadControls(); // also after a reconnect: the server may have restarted with another camera

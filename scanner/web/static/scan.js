@@ -96,21 +96,37 @@ function resetPoints() {
   viewer?.clear();
 }
 
+function hasWebGL2() {
+  try {
+    return !!document.createElement('canvas').getContext('webgl2');
+  } catch {
+    return false;
+  }
+}
+
+/** The three.js view (loaded on demand: the live tab need not wait for it), or the flat
+ * 2D stand-in where WebGL 2 is missing or three.js fails. */
 async function loadViewer() {
   const box = byId('scan-viewer');
-  try {
-    const { PointViewer } = await import('./viewer.js');
-    box.replaceChildren();
-    viewer = new PointViewer(box);
-    for (const chunk of queued) viewer.append(chunk.positions, chunk.colors, chunk.n);
-    queued = [];
-  } catch (err) {
-    console.error(err);
-    box.replaceChildren(el('p', {
-      className: 'viewer-msg meta',
-      textContent: `No 3D view in this browser (${err.message}); the points are still counted and saved.`,
-    }));
+  let why = 'this browser has no WebGL 2';
+  if (hasWebGL2()) {
+    try {
+      const { PointViewer } = await import('./viewer.js');
+      box.replaceChildren();
+      viewer = new PointViewer(box);
+    } catch (err) {
+      console.warn('3D view:', err);
+      why = err.message;
+      viewer = null;
+    }
   }
+  if (!viewer) {
+    const { FlatViewer } = await import('./flatviewer.js');
+    box.replaceChildren(el('p', { className: 'viewer-msg viewer-note meta', textContent: `Simple view (${why}).` }));
+    viewer = new FlatViewer(box);
+  }
+  for (const chunk of queued) viewer.append(chunk.positions, chunk.colors, chunk.n);
+  queued = [];
 }
 
 // ----------------------------------------------------------------------------- chart
@@ -206,18 +222,21 @@ function drawChart() {
 
 function onStep(msg) {
   if (store.job && store.job.id !== chartJobId) resetChart(store.job.id);
-  if (typeof msg.total === 'number') chartTotal = msg.total;
-  const index = typeof msg.step === 'number' ? msg.step : perStep.length;
-  perStep[index] = { points: msg.points || 0, per_laser: msg.per_laser || {} };
-  drawChartSoon();
   if (typeof msg.total_points === 'number') setText(byId('scan-total-points'), String(msg.total_points));
-  setText(byId('scan-agreement'), msg.agreement?.summary || '—');
+  // Most steps carry no agreement figures: keep the last ones shown.
+  if (msg.agreement) setText(byId('scan-agreement'), msg.agreement.summary || '—');
+  // step null: a message with only the agreement over the steps so far.
+  if (typeof msg.step !== 'number') return;
+  if (typeof msg.total === 'number') chartTotal = msg.total;
+  perStep[msg.step] = { points: msg.points || 0, per_laser: msg.per_laser || {} };
+  drawChartSoon();
 }
 
 // ------------------------------------------------------------------------------ jobs
 
 function resultWords(job) {
   const r = job.result;
+  if (job.error && /^stopped\b/i.test(job.error)) return `Stopped: ${job.error.replace(/^stopped:?\s*/i, '')}; resume it from Sessions.`;
   if (job.error) return `Failed: ${job.error}`;
   if (!r) return 'Stopped; resume it from Sessions.';
   if (r.complete) return `Complete with ${r.points} points.`;
@@ -254,6 +273,8 @@ function onJob(job) {
   if (!isScanJob(job)) return;
 
   if (job.id !== chartJobId) resetChart(job.id);
+  // The job's count of points found (undecimated); step messages update it in between.
+  if (typeof job.points === 'number') setText(byId('scan-total-points'), String(job.points));
   const progress = byId('scan-progress');
   progress.max = Math.max(1, job.total || 1);
   progress.value = job.done || 0;
