@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import socket
-import sys
 from pathlib import Path
 
 from scanner.cli.common import positive_int, resolution, say
@@ -157,13 +156,15 @@ def cmd_ui(args: argparse.Namespace) -> int:
     print(f"http://{shown}:{port}/?token={token}", flush=True)
     logging.getLogger("uvicorn.error").setLevel(logging.WARNING)
     config = uvicorn.Config(guarded(bench, token), log_level="warning", access_log=False,
-                            ws="websockets", timeout_graceful_shutdown=5,
+                            ws="auto", timeout_graceful_shutdown=5,
                             ws_max_size=64 * 1024)
     server = uvicorn.Server(config)
     try:
+        # uvicorn shuts down gracefully on Ctrl-C (the app's shutdown stops the job at its
+        # next step and closes the rig), then raises KeyboardInterrupt again: exit 130.
         server.run(sockets=[sock])
     finally:
-        bench.close()  # idempotent: the app's shutdown closes it first
+        bench.close()  # idempotent: the app's shutdown closed it already
         sock.close()
-    say("triscan ui: stopped; lasers off")
-    return 0 if not sys.exc_info()[0] else 1
+        say("triscan ui: stopped; lasers off, devices closed")
+    return 0
