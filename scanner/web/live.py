@@ -150,6 +150,13 @@ class LiveView:
             watching = self.viewers > 0 or (self.mode == "placement"
                                             and self.on_board is not None)
             if not watching:
+                if self.mode == "free" and self._physical:
+                    # Nobody sees the lasers: they go off until a page watches again.
+                    try:
+                        with self.device_lock:
+                            self._switch(frozenset())
+                    except TriscanError as exc:
+                        log.warning("live view: lasers off: %s", exc)
                 time.sleep(0.05)
                 continue
             try:

@@ -334,3 +334,34 @@ def test_a_reloaded_page_gets_the_job_and_its_points_again(ui) -> None:
         assert steps == set(range(16))  # replayed and new ones, none twice
         assert len(chunks) == 16
     assert done["job"]["result"]["complete"]
+
+
+def test_pause_holds_the_scan_and_structured_light_scans_too(ui) -> None:
+    client, bench, _ = ui
+    ctx, ws, cid = events(client)
+    h = {"x-triscan-client": cid}
+    try:
+        client.post("/api/scan", json={"steps": 30, "session": "paused"}, headers=h)
+        wait_for(ws, "step")
+        assert client.post("/api/job/pause", headers=h).status_code == 200
+        deadline = time.monotonic() + 20
+        while client.get("/api/state").json()["job"]["state"] != "paused":
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        held = client.get("/api/state").json()["job"]["done"]
+        time.sleep(1.0)
+        assert client.get("/api/state").json()["job"]["done"] == held  # nothing scanned
+        assert bench.rig.controller.status()["lasers"] == (False, False)  # idle: lasers off
+        client.post("/api/job/resume", headers=h)
+        done, _, _ = wait_for(ws, "finished")
+        assert done["job"]["result"]["complete"]
+        r = client.post("/api/scan", json={"mode": "structured", "steps": 2,
+                                           "session": "structured"}, headers=h)
+        assert r.status_code == 200, r.text
+        done, chunks, _ = wait_for(ws, "finished")
+        assert done["job"]["result"]["complete"] and done["job"]["points"] > 1000
+        assert sum(len(decode_chunk(c)[1]) for c in chunks) == done["job"]["points"]
+        r = client.post("/api/job/stop", headers=h)
+        assert r.status_code == 400 and "no job" in r.json()["error"]
+    finally:
+        ctx.__exit__(None, None, None)
