@@ -156,6 +156,13 @@ def test_the_wheel_holds_every_package_and_its_data(installed: Installed) -> Non
     sources = {p.name for p in (ROOT / "firmware" / "src").iterdir() if p.suffix in (".c", ".h")}
     shipped = {Path(n).name for n in names if n.startswith("scanner/firmware/src/")}
     assert sources == shipped
+    # The web UI's page and every asset it loads (the page loads nothing from the network).
+    static = ROOT / "scanner" / "web" / "static"
+    assets = {p.relative_to(ROOT).as_posix() for p in static.rglob("*") if p.is_file()}
+    assert "scanner/web/static/index.html" in assets
+    missing = sorted(assets - names)
+    assert not missing, f"web assets missing from the wheel: {missing[:5]}"
+    assert "scanner/web/API.md" in names
     assert not any("/build/" in n for n in names), "build outputs in the wheel"
 
 
