@@ -309,6 +309,7 @@ class Bench(ScanStarts):
         clean = {k: (int(v) if isinstance(v, float) else v) for k, v in values.items()}
         with self.device_lock:
             got = self.rig.camera.set_controls(clean)
+            self.live.scene_changed()
         self.user_controls.update(got)
         controls = self.controls()
         self._broadcast({"type": "camera_controls", "controls": controls})
@@ -342,6 +343,7 @@ class Bench(ScanStarts):
         self._idle("table")
         with self.device_lock:
             self.table_deg = float(self.rig.controller.move_to(float(target)))
+            self.live.scene_changed()
         self._broadcast({"type": "live", **self.live_state()})
         return {"table_deg": self.table_deg}
 

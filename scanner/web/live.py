@@ -41,6 +41,11 @@ __all__ = ["LaserSpec", "LiveSettings", "LiveView"]
 #: Seconds a board must stay put (corners within STILL_PX) before it counts as still.
 STILL_S = 0.7
 STILL_PX = 1.0
+#: Highest rate of the live view, frames/s (a camera's; the simulator could go faster).
+MAX_FPS = 30.0
+#: Seconds a laser-off frame of the stripe overlay is reused (the background of the
+#: laser frames); a table move or a control change takes a new one.
+OFF_REFRESH_S = 1.0
 #: Largest rate at which a job's frames are shown while it scans (frames/s): encoding
 #: costs the scan's CPU.
 BUSY_FPS = 4.0
@@ -98,6 +103,7 @@ class LiveView:
         self.frame: bytes | None = None  # the latest message for /ws/camera
         self.seq = 0
         self._physical: frozenset[str] | None = None  # lasers on as last commanded
+        self._off: tuple[np.ndarray, float] | None = None  # laser-off frame, monotonic time
         self._job_frame: tuple[np.ndarray, float] | None = None
         self._job_seq = 0
         self._shown_job_seq = 0
@@ -129,9 +135,14 @@ class LiveView:
             self.mode = mode
             self.busy_reason = reason
             self._physical = None  # a job switched the lasers: command them again
+            self._off = None
             self._stripes = {}
             self._still_since = None
             self._last_corners = None
+
+    def scene_changed(self) -> None:
+        """The table moved or a camera control changed: the kept laser-off frame is old."""
+        self._off = None
 
     def job_frame(self, image: np.ndarray) -> None:
         """A frame a job captured (shown while busy; the job's thread only stores it)."""
@@ -164,12 +175,15 @@ class LiveView:
                     self._show_job_frame()
                     time.sleep(0.02)
                     continue
+                t0 = time.monotonic()
                 with self.device_lock:
                     if self.mode == "placement":
                         self._placement_frame()
                     elif self.mode == "free":
                         self._free_frames()
                 self.error = None
+                # A camera gives ~30 frames/s; the simulator would give more, for nobody.
+                time.sleep(max(0.0, 1.0 / MAX_FPS - (time.monotonic() - t0)))
             except TriscanError as exc:
                 # A camera that stalls or a board that is gone: say so on the picture's
                 # header and try again shortly (the page shows it; a job reports its own).
@@ -202,9 +216,13 @@ class LiveView:
             self._stripes = {}
             self._publish(image, {})
             return
-        # A scan step in small: the lasers off, then each on alone.
-        t = self._switch(frozenset())
-        off = self._capture(t)
+        # A scan step in small: the lasers off, then each on alone.  The laser-off frame
+        # is kept a while (the scene is still), so that one laser costs one fresh frame.
+        now = time.monotonic()
+        if self._off is None or now - self._off[1] > OFF_REFRESH_S:
+            t = self._switch(frozenset())
+            self._off = (self._capture(t), now)
+        off = self._off[0]
         for spec in wanted:
             if self._stop.is_set() or self.mode != "free":
                 return

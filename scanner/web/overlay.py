@@ -44,7 +44,8 @@ def saturated_mask(image: np.ndarray, level: int = 255) -> np.ndarray:
     (H, W) bool array
     """
     if image.ndim == 3:
-        return image.max(axis=2) >= level
+        b, g, r = cv2.split(image)  # cv2's max is ~8x numpy's max over the channel axis
+        return cv2.max(cv2.max(b, g), r) >= level
     return image >= level
 
 
