@@ -5,6 +5,11 @@ import { emit, getJSON, on, post } from './api.js';
 import { store } from './store.js';
 import { adoptControl, byId, debounce, el, formatNumber, setEnabled, setText, showError } from './ui.js';
 
+// While a job runs it owns the lasers, the table and the camera: the server refuses
+// changes to them, so their inputs are disabled until it is done.
+let jobActive = false;
+let lastControls = [];
+
 // ------------------------------------------------------------------------------ lasers
 
 function buildLasers(lasers) {
@@ -18,7 +23,7 @@ function buildLasers(lasers) {
     return;
   }
   for (const laser of lasers) {
-    const input = adoptControl(el('input', { type: 'checkbox', id: `laser-${laser.name}` }));
+    const input = adoptControl(el('input', { type: 'checkbox', id: `laser-${laser.name}` }), !jobActive);
     input.dataset.laser = laser.name;
     input.addEventListener('change', () => toggleLaser(laser.name, input.checked));
     const label = el('label', { className: 'check laser' }, [
@@ -150,7 +155,7 @@ function updateControlRow(parts, c) {
   ].filter(Boolean).join('; ');
   const editing = c.name in pendingValues; // changed again since that POST: keep the person's value
   if (input) {
-    adoptControl(input, c.writable !== false);
+    adoptControl(input, c.writable !== false && !jobActive);
     if (c.kind === 'integer') {
       if (c.minimum !== undefined && c.minimum !== null) input.min = String(c.minimum);
       if (c.maximum !== undefined && c.maximum !== null) input.max = String(c.maximum);
@@ -174,6 +179,7 @@ function updateControlRow(parts, c) {
 function renderControls(list) {
   const box = byId('camera-controls');
   list = Array.isArray(list) ? list : [];
+  lastControls = list;
   const key = controlKey(list);
   if (key !== controlKeys) {
     controlKeys = key;
@@ -236,7 +242,7 @@ async function moveTable(body) {
   } catch {
     // shown in the banner
   } finally {
-    buttons.forEach((b) => setEnabled(b, true));
+    buttons.forEach((b) => setEnabled(b, !jobActive));
   }
 }
 
@@ -287,6 +293,13 @@ export function init() {
   // A job starts with the lasers off (the server switches them off for it).
   let lasersOffFor = null;
   on('jobchange', (job) => {
+    const active = !!job && job.state !== 'done';
+    if (active !== jobActive) {
+      jobActive = active;
+      for (const input of byId('laser-toggles').querySelectorAll('input[data-laser]')) setEnabled(input, !active);
+      for (const id of ['table-jog-minus', 'table-jog-plus', 'table-home', 'save-profile']) setEnabled(byId(id), !active);
+      renderControls(lastControls);
+    }
     if (job && job.state !== 'done' && job.id !== lasersOffFor && store.live) {
       lasersOffFor = job.id;
       store.live.lasers_on = [];

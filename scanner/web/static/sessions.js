@@ -98,14 +98,21 @@ export async function refresh() {
   }
 }
 
+// The list is read when it can be seen: on showing the tab, and while it is shown when a
+// job starts or finishes.  (Reading it on every event would also leave requests in flight
+// for nothing when the page reloads.)
+function refreshSoon() {
+  if (store.page === 'sessions') refresh();
+}
+
 export function init() {
   byId('sessions-refresh').addEventListener('click', refresh);
   on('state', (state) => {
     byId('sessions-dir').textContent = state.sessions_dir ? ` in ${state.sessions_dir}` : '';
-    refresh();
+    refreshSoon();
   });
-  on('finished', refresh);
-  on('newjob', refresh); // a new scan is a new session
+  on('finished', refreshSoon);
+  on('newjob', refreshSoon); // a new scan is a new session
   on('jobchange', updateButtons);
   on('page', (page) => { if (page === 'sessions') refresh(); });
 }
