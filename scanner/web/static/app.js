@@ -2,7 +2,7 @@
 // server's messages, draws the header (rig, control lock, job line), switches tabs by the
 // URL hash and starts each tab's module.
 
-import { connectEvents, emit, getClientId, on, post } from './api.js';
+import { connectEvents, emit, getClientId, getJSON, on, post } from './api.js';
 import * as calibrate from './calibrate.js';
 import * as camera from './camera.js';
 import { applyJob, applyProgress } from './jobs.js';
@@ -11,7 +11,7 @@ import * as scan from './scan.js';
 import * as sessions from './sessions.js';
 import { inControl, store } from './store.js';
 import {
-  addNote, byId, el, formatSeconds, hideError, isActive, setText, setWatching, showError,
+  addNote, byId, el, formatSeconds, hideError, isActive, isCalibrationJob, setText, setWatching, showError,
 } from './ui.js';
 
 const PAGES = ['live', 'calibrate', 'scan', 'sessions'];
@@ -89,6 +89,10 @@ function jobLine(job) {
 
 // ------------------------------------------------------------------------------ state
 
+function showCalibration(cal) {
+  setText(byId('calibration-info'), cal ? `· calibration: ${cal.source || cal.path || 'none'}` : '');
+}
+
 function applyState(state) {
   store.state = state;
   store.rig = state.rig || null;
@@ -97,8 +101,7 @@ function applyState(state) {
   holderKnown = true;
   setText(byId('rig-describe'), state.rig?.describe || '');
   setText(byId('version'), state.version ? `triscan ${state.version}` : '');
-  const cal = state.calibration;
-  setText(byId('calibration-info'), cal ? `· calibration: ${cal.source || cal.path || 'none'}` : '');
+  showCalibration(state.calibration);
   const notes = byId('rig-notes');
   notes.replaceChildren(...(state.rig?.notes || []).map((n) => el('li', { textContent: n })));
   notes.hidden = !notes.children.length;
@@ -142,8 +145,18 @@ function init() {
   on('jobchange', (job) => setText(byId('job-status'), jobLine(job)));
   on('warning', (msg) => addNote(msg.message));
   on('failed', (msg) => showError(msg.error));
-  on('finished', (msg) => {
+  on('finished', async (msg) => {
     if (msg.job?.error) showError(msg.job.error);
+    // A calibration replaces the one in use; no state message says so.
+    if (isCalibrationJob(msg.job) && msg.job.result?.passed !== undefined) {
+      try {
+        const state = await getJSON('/api/state', { quiet: true });
+        if (store.state) store.state.calibration = state.calibration;
+        showCalibration(state.calibration);
+      } catch {
+        // only the footer's line is stale
+      }
+    }
   });
   on('connection', (c) => {
     if (c.events === false) {
