@@ -1,28 +1,27 @@
 """Fixtures of the real-browser tests of ``triscan ui``: the server, the browser, the pages.
 
 ``UiServer`` runs ``python -m scanner ui --sim`` in a subprocess as a user does, reads the
-URL it prints and stops it with SIGINT (the Ctrl-C path, which must exit 0).  The browser
-is Debian's Chromium driven by Playwright (its own browser download cannot work offline).
+URL it prints and stops it with SIGINT (the Ctrl-C path: lasers off, devices closed, exit
+130).  The browser is Debian's Chromium driven by Playwright (its own browser download
+cannot work offline).
 Without Playwright or Chromium the tests are skipped, except under ``CI=true``, where they
 fail: nothing may be skipped there.
 
 Every page is opened through ``pages``, which records what it does: every request (page and
 context, websockets included), failed requests, error responses, console errors and page
 errors; ``Traffic.assert_clean`` then says that everything stayed on the server's own
-origin and nothing went wrong.
+origin and nothing went wrong.  (The tests' own helpers, for waiting on the page, are in
+``test_browser.py``: a conftest is not a module to import from.)
 """
 
 from __future__ import annotations
 
 import contextlib
-import fcntl
-import ipaddress
+import importlib.util
 import os
 import queue
 import shutil
 import signal
-import socket
-import struct
 import subprocess
 import sys
 import threading
@@ -36,6 +35,8 @@ from urllib.parse import urlsplit
 import httpx
 import pytest
 
+from scanner.cli.common import EXIT_INTERRUPTED
+
 if TYPE_CHECKING:
     from playwright.sync_api import Browser, BrowserContext, Page
 
@@ -47,7 +48,6 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--no-first-run",
 TOKEN = "browser-tests-token-0123456789"
 VIEWPORT = {"width": 1400, "height": 900}
 RESOLUTION = "640x480"
-SCREENSHOTS = Path(__file__).with_name("screenshots")
 #: Seconds the server may take to print its URL (it opens and renders the simulator first).
 START_S = 60.0
 #: Seconds it may take to stop after SIGINT (it stops a running job at its next step).
@@ -78,6 +78,7 @@ class UiServer:
 
     def __init__(self, root: Path, *, host: str = "127.0.0.1", token: str = TOKEN) -> None:
         self.root = root
+        self.resolution = RESOLUTION
         self.host = host
         self.token = token
         self.sessions = root / "sessions"
@@ -151,7 +152,8 @@ class UiServer:
             time.sleep(0.1)
 
     def stop(self) -> None:
-        """SIGINT (Ctrl-C): it must stop within STOP_S and exit 0."""
+        """SIGINT (Ctrl-C): it must stop within STOP_S, lasers off and devices closed,
+        exiting 130 as every triscan command stopped by Ctrl-C does."""
         self.http.close()
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
@@ -164,10 +166,10 @@ class UiServer:
         self._reader.join(timeout=5)
         self._stderr.close()
         err = self.stderr_path.read_text(errors="replace")
-        assert self.proc.returncode == 0, \
+        assert self.proc.returncode == EXIT_INTERRUPTED, \
             f"triscan ui exited {self.proc.returncode} after SIGINT; stderr:\n{err}"
         assert "Traceback" not in err, err
-        assert "triscan ui: stopped; lasers off" in err, err
+        assert "triscan ui: stopped; lasers off, devices closed" in err, err
 
     def _kill(self) -> None:
         if self.proc.poll() is None:
@@ -179,16 +181,10 @@ class UiServer:
 
 @pytest.fixture(scope="session")
 def _chromium_present() -> None:
-    if importlib_spec("playwright") is None:
+    if importlib.util.find_spec("playwright") is None:
         unavailable("playwright is not installed (pip install -e '.[test]')")
-    if not CHROMIUM.is_file() or shutil.which(str(CHROMIUM)) is None:
+    if shutil.which(str(CHROMIUM)) is None:
         unavailable(f"no Chromium at {CHROMIUM} (apt install chromium; ./install.sh does)")
-
-
-def importlib_spec(name: str) -> object | None:
-    import importlib.util
-
-    return importlib.util.find_spec(name)
 
 
 @pytest.fixture(scope="module")
@@ -318,12 +314,11 @@ class Pages:
         return ctx, traffic
 
     def open(self, server: UiServer, hash_: str = "") -> tuple[Page, Traffic]:
-        """A page of ``server`` opened with its printed URL (token), in a fresh context,
-        ready: connected, told its client id, first camera frame drawn."""
+        """A page of ``server`` opened with the URL it printed (with the token), in a fresh
+        context."""
         ctx, traffic = self.context(f"127.0.0.1:{server.port}")
         page = ctx.new_page()
         page.goto(server.url + hash_)
-        wait_ready(page)
         return page, traffic
 
     def close(self) -> None:
@@ -341,80 +336,3 @@ def pages(browser: Browser) -> Iterator[Pages]:
         yield made
     finally:
         made.close()
-
-
-# ------------------------------------------------------------------------------ waiting
-
-
-def wait_js(page: Page, expression: str, timeout_s: float, what: str) -> Any:
-    """Evaluate ``expression`` (a JS function source, ``() => ...``) until it is truthy.
-
-    Playwright's ``wait_for_function`` compiles its predicate with ``eval``, which the
-    page's Content-Security-Policy forbids (rightly); ``page.evaluate`` is not subject to
-    it, so this polls that, every 50 ms, until the deadline.
-    """
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = page.evaluate(expression)
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what}: not within {timeout_s:g} s (last value {value!r})")
-        page.wait_for_timeout(50)
-
-
-def frames(page: Page) -> int:
-    """Camera frames the page has drawn."""
-    return int(page.evaluate("() => window.triscanStats ? window.triscanStats.frames : 0"))
-
-
-def wait_frames(page: Page, more: int, timeout_s: float = 30.0) -> int:
-    """Wait until the page has drawn ``more`` new camera frames; the new count."""
-    target = frames(page) + more
-    return int(wait_js(page, f"() => window.triscanStats.frames >= {target} && "
-                             "window.triscanStats.frames", timeout_s,
-                       f"{more} new camera frames"))
-
-
-def wait_ready(page: Page, timeout_s: float = 30.0) -> None:
-    """The page knows its client id and the rig, and has drawn a camera frame."""
-    wait_js(page, "() => { const s = document.getElementById('control-status'); "
-                  "return s && !/Connecting/.test(s.textContent) && "
-                  "document.getElementById('rig-describe').textContent.includes('simulated') "
-                  "&& window.triscanStats && window.triscanStats.frames > 0; }",
-            timeout_s, "the page connected and showed a camera frame")
-
-
-def screenshot(page: Page, name: str) -> Path:
-    """Write ``screenshots/NAME.png`` of the page scrolled to its top (the README shows
-    them)."""
-    SCREENSHOTS.mkdir(exist_ok=True)
-    path = SCREENSHOTS / f"{name}.png"
-    page.evaluate("() => window.scrollTo(0, 0)")
-    page.screenshot(path=str(path))
-    return path
-
-
-# ----------------------------------------------------------------------------- network
-
-
-def non_loopback_ipv4() -> str | None:
-    """An IPv4 address of this machine that is not loopback (from the interfaces), or None."""
-    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        for _, name in socket.if_nameindex():
-            try:  # SIOCGIFADDR
-                packed = fcntl.ioctl(probe.fileno(), 0x8915,
-                                     struct.pack("256s", name.encode()[:15]))
-            except OSError:
-                continue
-            address = socket.inet_ntoa(packed[20:24])
-            if not ipaddress.ip_address(address).is_loopback:
-                return address
-    finally:
-        probe.close()
-    with contextlib.suppress(OSError):
-        address = socket.gethostbyname(socket.gethostname())
-        if not ipaddress.ip_address(address).is_loopback:
-            return address
-    return None

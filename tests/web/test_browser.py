@@ -1,57 +1,158 @@
 """``triscan ui`` in a real browser: the page, its live view, scans, calibration, access.
 
 Each test drives the page as a person does (clicks, form fields) in headless Chromium
-against ``triscan ui --sim --resolution 640x480`` in a subprocess, and checks what the
-page shows against what the server and the files on disk say.  Every page's traffic is
-recorded: nothing may leave the server's origin, fail, or log a console error.
+against ``triscan ui --sim --resolution 640x480`` in a subprocess (``conftest.py``), and
+checks what the page shows against what the server and the files on disk say.  Every
+page's traffic is recorded: nothing may leave the server's origin, fail, or log a console
+error.  The tests write the README's screenshots to ``screenshots/``.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import ipaddress
 import itertools
 import os
 import re
+import socket
+import struct
 import subprocess
 import sys
+import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pytest
-from conftest import (
-    ON_CI,
-    RESOLUTION,
-    Pages,
-    UiServer,
-    frames,
-    non_loopback_ipv4,
-    screenshot,
-    wait_frames,
-    wait_js,
-)
 
 import scanner
 
 if TYPE_CHECKING:
+    from conftest import Pages, Traffic, UiServer
     from playwright.sync_api import Page
 
-#: Pixels of the camera view that are strongly red (R above both G and B by 60): the
-#: simulator's red laser lines and the stripe overlay; none on the laser-off view.
-RED_PIXELS_JS = """() => {
-  const c = document.getElementById(%r);
+ON_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
+SCREENSHOTS = Path(__file__).with_name("screenshots")
+
+#: Keep the camera view's picture now (``window.triscanTestDark``): the view to compare to.
+KEEP_VIEW_JS = """() => {
+  const c = document.getElementById('camera-view');
+  window.triscanTestDark = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+  return window.triscanTestDark.length;
+}"""
+#: Pixels of the camera view that differ from the kept picture by more than 60 grey levels
+#: in a channel: the simulator's laser lines and the stripe overlay drawn over them.
+CHANGED_PIXELS_JS = """() => {
+  const c = document.getElementById('camera-view');
   const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+  const k = window.triscanTestDark;
+  if (!k || k.length !== d.length) return -1;
   let n = 0;
-  for (let i = 0; i < d.length; i += 4) if (d[i] - Math.max(d[i + 1], d[i + 2]) > 60) n++;
+  for (let i = 0; i < d.length; i += 4) {
+    if (Math.abs(d[i] - k[i]) > 60 || Math.abs(d[i + 1] - k[i + 1]) > 60
+        || Math.abs(d[i + 2] - k[i + 2]) > 60) n++;
+  }
   return n;
 }"""
-#: A lit laser shows at least this many red pixels more than the dark view (about 900
-#: with the stripe overlay, 65 without, at 640x480; 0 with the lasers off).
+#: A lit laser changes at least this many pixels of the 640x480 view (several hundred with
+#: the stripe overlay); camera noise and JPEG changes none by 60 grey levels.
 LASER_PIXELS = 40
 SCAN_TIMEOUT_S = 120.0
 
 
-def red_pixels(page: Page, canvas: str = "camera-view") -> int:
-    return int(page.evaluate(RED_PIXELS_JS % canvas))
+# --------------------------------------------------------------------------- helpers
+
+
+def wait_js(page: Page, expression: str, timeout_s: float, what: str) -> Any:
+    """Evaluate ``expression`` (a JS function source, ``() => ...``) until it is truthy.
+
+    Playwright's ``wait_for_function`` compiles its predicate with ``eval``, which the
+    page's Content-Security-Policy forbids (rightly); ``page.evaluate`` is not subject to
+    it, so this polls that, every 50 ms, until the deadline.
+    """
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = page.evaluate(expression)
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what}: not within {timeout_s:g} s (last value {value!r})")
+        page.wait_for_timeout(50)
+
+
+def frames(page: Page) -> int:
+    """Camera frames the page has drawn."""
+    return int(page.evaluate("() => window.triscanStats ? window.triscanStats.frames : 0"))
+
+
+def wait_frames(page: Page, more: int, timeout_s: float = 30.0) -> int:
+    """Wait until the page has drawn ``more`` new camera frames; the new count."""
+    target = frames(page) + more
+    return int(wait_js(page, f"() => window.triscanStats.frames >= {target} && "
+                             "window.triscanStats.frames", timeout_s,
+                       f"{more} new camera frames"))
+
+
+def wait_ready(page: Page, timeout_s: float = 30.0) -> None:
+    """The page knows its client id and the rig, and has drawn a camera frame."""
+    wait_js(page, "() => { const s = document.getElementById('control-status'); "
+                  "return s && !/Connecting/.test(s.textContent) && "
+                  "document.getElementById('rig-describe').textContent.includes('simulated') "
+                  "&& window.triscanStats && window.triscanStats.frames > 0; }",
+            timeout_s, "the page connected and showed a camera frame")
+
+
+def screenshot(page: Page, name: str) -> Path:
+    """Write ``screenshots/NAME.png`` of the page scrolled to its top (the README shows
+    them)."""
+    SCREENSHOTS.mkdir(exist_ok=True)
+    path = SCREENSHOTS / f"{name}.png"
+    page.evaluate("() => window.scrollTo(0, 0)")
+    page.screenshot(path=str(path))
+    return path
+
+
+def open_page(pages: Pages, server: UiServer, hash_: str = "") -> tuple[Page, Traffic]:
+    """A fresh context's page opened with the server's printed URL, ready."""
+    page, traffic = pages.open(server, hash_)
+    wait_ready(page)
+    return page, traffic
+
+
+def non_loopback_ipv4() -> str | None:
+    """An IPv4 address of this machine that is not loopback (from the interfaces), or None."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for _, name in socket.if_nameindex():
+            try:  # SIOCGIFADDR
+                packed = fcntl.ioctl(probe.fileno(), 0x8915,
+                                     struct.pack("256s", name.encode()[:15]))
+            except OSError:
+                continue
+            address = socket.inet_ntoa(packed[20:24])
+            if not ipaddress.ip_address(address).is_loopback:
+                return address
+    finally:
+        probe.close()
+    with contextlib.suppress(OSError):
+        address = socket.gethostbyname(socket.gethostname())
+        if not ipaddress.ip_address(address).is_loopback:
+            return address
+    return None
+
+
+def keep_dark_view(page: Page) -> int:
+    """Keep the camera view now, after fresh frames, as the laser-off picture; the number
+    of its pixels that change when kept again at once (camera noise: must be few)."""
+    wait_frames(page, 3)
+    page.evaluate(KEEP_VIEW_JS)
+    wait_frames(page, 3)
+    return changed_pixels(page)
+
+
+def changed_pixels(page: Page) -> int:
+    return int(page.evaluate(CHANGED_PIXELS_JS))
 
 
 def text(page: Page, selector: str) -> str:
@@ -69,14 +170,14 @@ def point_count(page: Page) -> int:
     return int(text(page, "#point-count"))
 
 
-def wait_laser_view(page: Page, lit: bool, baseline: int, timeout_s: float = 20.0) -> int:
-    """Wait for camera frames showing a laser lit (or dark again); the red pixel count."""
+def wait_laser_view(page: Page, lit: bool, timeout_s: float = 20.0) -> int:
+    """Wait for camera frames that show a laser lit (or none, as the kept dark view); the
+    number of pixels changed from the dark view."""
     wait_frames(page, 2, timeout_s)
-    cmp = f"> {baseline + LASER_PIXELS}" if lit else f"< {baseline + LASER_PIXELS}"
-    count = RED_PIXELS_JS % "camera-view"
-    js = f"() => {{ const n = ({count})(); return n {cmp} ? [n] : null; }}"
-    seen = wait_js(page, js, timeout_s,
-                   f"a camera frame with the laser {'on' if lit else 'off'} (red pixels {cmp})")
+    cmp = f"> {LASER_PIXELS}" if lit else f"< {LASER_PIXELS}"
+    js = f"() => {{ const n = ({CHANGED_PIXELS_JS})(); return n >= 0 && n {cmp} ? [n] : null; }}"
+    seen = wait_js(page, js, timeout_s, f"a camera frame with {'a' if lit else 'no'} laser "
+                                        f"lit (pixels changed from the dark view {cmp})")
     return int(seen[0])
 
 
@@ -98,7 +199,7 @@ def frame_settled(page: Page) -> None:
 
 
 def test_page_loads_everything_from_the_server_itself(server: UiServer, pages: Pages) -> None:
-    page, traffic = pages.open(server)
+    page, traffic = open_page(pages, server)
     # The token went into a cookie and out of the address bar.
     assert page.url == f"{server.base}/", page.url
     assert text(page, "#control-status") == "You control the scanner"
@@ -125,21 +226,21 @@ def test_page_loads_everything_from_the_server_itself(server: UiServer, pages: P
 
 
 def test_camera_image_changes_when_a_laser_is_toggled(server: UiServer, pages: Pages) -> None:
-    page, traffic = pages.open(server)
-    wait_frames(page, 3)
-    dark = red_pixels(page)
+    page, traffic = open_page(pages, server)
     assert server.state()["live"]["lasers_on"] == []
+    noise = keep_dark_view(page)
+    assert noise < LASER_PIXELS, f"{noise} pixels changed between laser-off frames"
 
     page.check("#laser-left")
-    lit = wait_laser_view(page, True, dark)
+    lit = wait_laser_view(page, True)
     assert server.state()["live"]["lasers_on"] == ["left"]
     assert page.is_checked("#laser-left") and not page.is_checked("#laser-right")
     screenshot(page, "live")
 
     page.uncheck("#laser-left")
-    back = wait_laser_view(page, False, dark)
+    back = wait_laser_view(page, False)
     assert server.state()["live"]["lasers_on"] == []
-    assert lit > dark + LASER_PIXELS > back
+    assert lit > LASER_PIXELS > back
     traffic.assert_clean()
 
 
@@ -151,12 +252,12 @@ def test_scan_from_the_page_grows_and_equals_the_cli(server: UiServer, pages: Pa
     steps = 12
     cli_ply = tmp_path / "cli.ply"
     cli = subprocess.Popen(
-        [sys.executable, "-m", "scanner", "scan", "--sim", "--resolution", RESOLUTION,
+        [sys.executable, "-m", "scanner", "scan", "--sim", "--resolution", server.resolution,
          "--steps", str(steps), "--out", str(cli_ply), "--no-progress"],
         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env={**os.environ, "XDG_CONFIG_HOME": str(tmp_path / "config")})
     try:
-        page, traffic = pages.open(server)
+        page, traffic = open_page(pages, server)
         start_scan(page, steps, "ui-scan")
         wait_text(page, "#job-status", r"^scan running", 30)
         seen = [point_count(page)]
@@ -199,7 +300,7 @@ def test_scan_from_the_page_grows_and_equals_the_cli(server: UiServer, pages: Pa
 def test_stop_mid_scan_leaves_lasers_off_and_a_resumable_session(
         server: UiServer, pages: Pages) -> None:
     steps, name = 40, "ui-stop"
-    page, traffic = pages.open(server)
+    page, traffic = open_page(pages, server)
     start_scan(page, steps, name)
     wait_text(page, "#job-status", r"^scan running", 30)
     server.wait_state(lambda s: s["job"]["done"] >= 3, 60, "three steps done")
@@ -211,19 +312,20 @@ def test_stop_mid_scan_leaves_lasers_off_and_a_resumable_session(
     assert job["result"]["complete"] is False, job
     assert 3 <= job["done"] < steps, job
     assert state["live"]["lasers_on"] == [], state["live"]
+    assert state["lasers_lit"] == [], "the board's STATUS says a laser is on"
     assert text(page, "#job-status") == "idle"
 
     # The lasers are really off: the live view is back, dark; each laser lights it.
     page.click("a[data-page=live]")
     wait_text(page, "#camera-busy", r"^$", 30)
-    wait_frames(page, 4)
-    dark = red_pixels(page)
+    noise = keep_dark_view(page)
+    assert noise < LASER_PIXELS, f"{noise} pixels changed between frames with no laser on"
     for laser in ("left", "right"):
         assert not page.is_checked(f"#laser-{laser}")
         page.check(f"#laser-{laser}")
-        wait_laser_view(page, True, dark)
+        wait_laser_view(page, True)
         page.uncheck(f"#laser-{laser}")
-        wait_laser_view(page, False, dark)
+        wait_laser_view(page, False)
 
     # The session on disk, read without the server: fewer steps than asked, resumable.
     folder = server.sessions / name
@@ -260,7 +362,7 @@ def test_stop_mid_scan_leaves_lasers_off_and_a_resumable_session(
 
 def test_reload_during_a_scan_picks_up_the_job(server: UiServer, pages: Pages) -> None:
     steps, name = 40, "ui-reload"
-    page, traffic = pages.open(server)
+    page, traffic = open_page(pages, server)
     watcher = page.context.new_page()
     watcher.goto(f"{server.base}/#scan")
     wait_text(watcher, "#control-status", r"^Watching", 30)
@@ -295,7 +397,7 @@ def test_reload_during_a_scan_picks_up_the_job(server: UiServer, pages: Pages) -
 
 
 def test_second_tab_watches_until_it_takes_control(server: UiServer, pages: Pages) -> None:
-    first, traffic = pages.open(server)
+    first, traffic = open_page(pages, server)
     wait_text(first, "#control-status", r"^You control the scanner$", 30)
     second = first.context.new_page()
     second.goto(f"{server.base}/")
@@ -333,7 +435,7 @@ def test_second_tab_watches_until_it_takes_control(server: UiServer, pages: Page
 def test_calibration_wizard_makes_a_calibration_file(make_server, pages: Pages,
                                                       tmp_path: Path) -> None:
     server = make_server()  # its own: the wizard's calibration replaces the simulator's
-    page, traffic = pages.open(server, "#calibrate")
+    page, traffic = open_page(pages, server, "#calibrate")
     page.fill("#cal-views", "4")
     page.check("#cal-auto")
     page.click("#cal-start")
