@@ -15,6 +15,7 @@ import hashlib
 import json
 import logging
 import re
+import time
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
@@ -257,7 +258,9 @@ async def _camera(bench: Bench, ws: WebSocket) -> None:
     live.viewers += 1
     reader = asyncio.create_task(_drain(ws, on_text))
     try:
-        sent = -1
+        # The frame in store is sent at once only if it is recent (a live view paused for
+        # want of watchers keeps an old one); else the next one captured goes first.
+        sent = -1 if time.time() - live.frame_time < 2.0 else live.seq
         wake.set()
         while not reader.done():
             waiter = asyncio.create_task(wake.wait())

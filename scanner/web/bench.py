@@ -435,9 +435,15 @@ class Bench(ScanStarts):
                 finally:
                     ui.finished = True
                     ui.waiting = None
+                    if ui.result and isinstance(ui.result.get("points"), int):
+                        ui.points = ui.result["points"]  # a resume's whole cloud, too
                     self._broadcast({"type": "finished", "job": ui.to_dict()})
                     if ui.error:
                         self._broadcast({"type": "failed", "error": ui.error})
+                    try:  # a new calibration, the table where the job left it
+                        self._broadcast({"type": "state", **self.state()})
+                    except TriscanError as exc:
+                        log.warning("state after %s: %s", ui.kind, exc)
 
         self.live.set_mode("busy", f"{ui.kind} running")
         ui.thread = threading.Thread(target=target, name=f"triscan ui {ui.kind}", daemon=True)

@@ -101,6 +101,7 @@ class LiveView:
         self.on_board: Callable[[BoardSeen, bool], None] | None = None
         self.viewers = 0
         self.frame: bytes | None = None  # the latest message for /ws/camera
+        self.frame_time = 0.0  # its time.time()
         self.seq = 0
         self._physical: frozenset[str] | None = None  # lasers on as last commanded
         self._off: tuple[np.ndarray, float] | None = None  # laser-off frame, monotonic time
@@ -299,5 +300,6 @@ class LiveView:
                                    time.monotonic() - self._still_since >= STILL_S}
         head = json.dumps(header).encode()
         self.frame = struct.pack("<I", len(head)) + head + jpeg
+        self.frame_time = now
         self.seq += 1
         self._notify()
