@@ -3,9 +3,9 @@
 ``UiServer`` runs ``python -m scanner ui --sim`` in a subprocess as a user does, reads the
 URL it prints and stops it with SIGINT (the Ctrl-C path: lasers off, devices closed, exit
 130).  The browser is Debian's Chromium driven by Playwright (its own browser download
-cannot work offline).
-Without Playwright or Chromium the tests are skipped, except under ``CI=true``, where they
-fail: nothing may be skipped there.
+cannot work offline; ``TRISCAN_CHROMIUM`` names another binary).  Without Playwright or
+Chromium the tests are skipped, except under ``CI=true``, where they fail: nothing may be
+skipped there.
 
 Every page is opened through ``pages``, which records what it does: every request (page and
 context, websockets included), failed requests, error responses, console errors and page

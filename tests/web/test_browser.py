@@ -403,7 +403,9 @@ def test_second_tab_watches_until_it_takes_control(server: UiServer, pages: Page
     second.goto(f"{server.base}/")
     wait_text(second, "#control-status", r"^Watching", 30)
     assert second.is_visible("#take-control") and not first.is_visible("#take-control")
-    # The watcher's controls are disabled; a POST it makes anyway is refused.
+    # The watcher's controls are disabled (so clicking its laser toggle sends nothing); a
+    # POST it makes anyway, through the page's own api.js as the toggle does, is refused
+    # and the banner says why.
     assert second.is_disabled("#laser-left") and first.is_enabled("#laser-left")
     status = second.evaluate("""async () => {
         const api = await import('/static/api.js');
@@ -425,8 +427,9 @@ def test_second_tab_watches_until_it_takes_control(server: UiServer, pages: Page
             "the watcher shows the laser on")
     second.uncheck("#laser-left")
     server.wait_state(lambda s: s["live"]["lasers_on"] == [], 10, "left laser off")
-    traffic.assert_clean(allow=lambda p: "409" in p)
-    assert sum("409" in p for p in traffic.problems) >= 1
+    refused = [url for status, url in traffic.responses if status == 409]
+    assert refused == [f"{server.base}/api/lasers"], traffic.responses
+    traffic.assert_clean(allow=lambda p: "409" in p and "/api/lasers" in p)
 
 
 # ----------------------------------------------------------------------- calibration
