@@ -221,7 +221,12 @@ async def _drain(ws: WebSocket, on_text: Callable[[str], None] | None = None) ->
 
 async def _events(bench: Bench, ws: WebSocket) -> None:
     await ws.accept()
-    cid, queue, first = bench.connect()
+    try:
+        cid, queue, first = bench.connect()
+    except TriscanError as exc:
+        await ws.send_text(json.dumps({"type": "failed", "error": str(exc)}))
+        await ws.close(1011)
+        return
     try:
         for message in first:
             if isinstance(message, bytes):

@@ -101,6 +101,8 @@ class Bench(ScanStarts):
             else [("left", 0), ("right", 1)]
         self.lasers = [LaserSpec(n, o, LASER_COLOURS[i % len(LASER_COLOURS)])
                        for i, (n, o) in enumerate(names)]
+        if rig.has_board:
+            rig.controller.identify()  # opened now, not by two threads at once later
         self.live = LiveView(rig, self.lasers, self.device_lock, self._frame_ready)
         self._update_volume()
         self._closed = False
@@ -137,10 +139,14 @@ class Bench(ScanStarts):
         queue: asyncio.Queue[str | bytes] = asyncio.Queue()
         with self._fanout:  # a step's points go either into `first` or into the queue
             self.clients[cid] = queue
+            try:
+                first = self.welcome(cid)
+            except BaseException:
+                del self.clients[cid]
+                raise
             if self.holder is None:
                 self.holder = cid
                 self._broadcast({"type": "control", "holder": cid})
-            first = self.welcome(cid)
         return cid, queue, first
 
     def disconnect(self, cid: str) -> None:
@@ -236,21 +242,29 @@ class Bench(ScanStarts):
         """The lasers the board itself says are on (its STATUS), while no job runs; None
         during a job or for a board that cannot say."""
         ui = self.job
-        status = getattr(self.rig.controller, "status", None) if self.rig.has_board else None
-        if status is None or (ui is not None and not ui.finished):
+        if not self.rig.has_board or (ui is not None and not ui.finished):
             return None
-        with self.device_lock:
-            lit = status().get("lasers", ())
+        try:
+            with self.device_lock:
+                status = getattr(self.rig.controller, "status", None)
+                if status is None:
+                    return None
+                lit = status().get("lasers", ())
+        except TriscanError as exc:  # a board gone: the page still gets its state
+            log.warning("laser state unknown: %s", exc)
+            return None
         return [spec.name for spec in self.lasers
                 if spec.output < len(lit) and lit[spec.output]]
 
     def _read_table(self) -> None:
         """The table angle from the board's STATUS, where it says."""
-        status = getattr(self.rig.controller, "status", None) if self.rig.has_board else None
-        if status is None:
+        if not self.rig.has_board:
             return
         try:
             with self.device_lock:
+                status = getattr(self.rig.controller, "status", None)
+                if status is None:
+                    return
                 pos = status().get("pos")
         except TriscanError as exc:
             log.warning("table angle unknown: %s", exc)
