@@ -379,16 +379,16 @@ class Bench(ScanStarts):
                 raise InputError(f"line.{key}: min_contrast or max_width, a number in (0, 255]")
             changes[key] = float(value)
         detector = None
-        if "board" in body:
+        if "board" in body or (overlay.get("board") and self.live.detector is None):
             if self.wizard is None:
                 raise InputError("board: the calibration wizard is not installed")
-            detector = self.wizard.detector(str(body["board"]))
+            detector = self.wizard.detector(str(body.get("board", s.board)))
         with self.device_lock:
             s.overlay.update(overlay)
             if changes:
                 self.live.set_line(**changes)
             if detector is not None:
-                s.board = str(body["board"])
+                s.board = str(body.get("board", s.board))
                 self.live.detector = detector
         state = self.live_state()
         self._broadcast({"type": "live", **state})

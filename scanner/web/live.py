@@ -211,6 +211,15 @@ class LiveView:
     def _free_frames(self) -> None:
         s = self.settings
         wanted = [spec for spec in self.lasers if spec.name in s.lasers_on]
+        if s.overlay.get("board") and self.detector is not None:
+            # Before (and between) calibrations: the board as the routine would see it.
+            t = self._switch(frozenset(spec.name for spec in wanted))
+            image = self._capture(t)
+            seen = self.detector(image)
+            self._still(seen)
+            self._stripes = {}
+            self._publish(image, {}, board=seen)
+            return
         if not (s.overlay.get("stripes") and wanted):
             t = self._switch(frozenset(spec.name for spec in wanted))
             image = self._capture(t)
