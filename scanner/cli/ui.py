@@ -53,6 +53,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     help="simulator: room light as a fraction of normal")
     ui.add_argument("--sim-laser-turn", type=float, default=0.0, metavar="DEG",
                     help="simulator: misalign the lasers by DEG")
+    ui.add_argument("--projector", action="store_true",
+                    help="simulator: add the 1024x768 projector beside the camera (structured "
+                         "light, projector calibration); blank, it still lights the scene "
+                         "with its black level, as a real one does, so laser scans differ "
+                         "slightly from `triscan scan --sim`'s")
     ui.add_argument("--timeout", type=float, default=2.0,
                     help="seconds to wait for each reply from the board (default 2)")
     ui.add_argument("--serial", metavar="PORT",
@@ -72,13 +77,16 @@ def _rig_options(args: argparse.Namespace):  # -> RigOptions
     from scanner.devices.profile import DeviceProfile, default_profile_path
     from scanner.devices.rig import HardwareOptions, SimulatorOptions, parse_sim_faults
 
+    if args.projector and not args.sim:
+        raise InputError("--projector adds the simulator's projector; on hardware the device "
+                         "profile (or --display N) names the projector")
     if args.sim:
         if args.serial or args.video:
             raise InputError("--serial and --video cannot be combined with --sim")
         return SimulatorOptions(object=args.object, pose=args.sim_pose, seed=args.seed,
                                 width=args.resolution[0], height=args.resolution[1],
                                 noise=not args.no_noise, firmware=args.firmware,
-                                projector=True, light=args.sim_light,
+                                projector=args.projector, light=args.sim_light,
                                 laser_turn_deg=args.sim_laser_turn,
                                 faults=parse_sim_faults(args.sim_faults),
                                 timeout_s=args.timeout)

@@ -47,13 +47,16 @@ def read_url(proc: subprocess.Popen, deadline_s: float = 60) -> str:
 
 def test_ctrl_c_mid_scan_keeps_the_session(tmp_path: Path) -> None:
     sessions = tmp_path / "sessions"
-    proc = triscan("ui", "--sim", "--resolution", "320x240", "--port", "0", "--sessions",
-                   str(sessions), "--token", TOKEN, config=tmp_path)
+    proc = triscan("ui", "--sim", "--projector", "--resolution", "320x240", "--port", "0",
+                   "--sessions", str(sessions), "--token", TOKEN, config=tmp_path)
     try:
         url = read_url(proc)
         parts = urlsplit(url)
         assert parts.hostname == "127.0.0.1" and parts.query == f"token={TOKEN}"
         base = f"http://{parts.netloc}"
+        state = httpx.get(f"{base}/api/state", headers={"authorization": f"Bearer {TOKEN}"},
+                          timeout=30).json()
+        assert state["rig"]["has_projector"] and state["calibration"]["has_projector"]
         with connect(f"ws://{parts.netloc}/ws/events?token={TOKEN}",
                      origin=base, open_timeout=10) as ws:
             cid = json.loads(ws.recv(timeout=10))["client"]
@@ -88,6 +91,7 @@ def test_ctrl_c_mid_scan_keeps_the_session(tmp_path: Path) -> None:
     (["--token", "short"], "--token"),
     (["--calibration", "/nonexistent.json"], "/nonexistent.json"),
     (["--sim-faults", "drop=x"], "--sim-faults"),
+    (["--serial", "/dev/ttyUSB9"], "--serial"),
 ])
 def test_bad_options_are_one_line_errors(tmp_path: Path, args: list[str], words: str) -> None:
     proc = triscan("ui", "--sim", "--resolution", "320x240", "--port", "0", *args,
@@ -96,6 +100,12 @@ def test_bad_options_are_one_line_errors(tmp_path: Path, args: list[str], words:
     assert proc.returncode != 0
     assert words in err and "Traceback" not in err
     assert not out
+
+
+def test_projector_belongs_to_the_simulator(tmp_path: Path) -> None:
+    proc = triscan("ui", "--projector", "--port", "0", config=tmp_path)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode != 0 and "--projector" in err and "Traceback" not in err
 
 
 def test_port_in_use_is_named(tmp_path: Path) -> None:

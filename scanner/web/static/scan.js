@@ -329,7 +329,14 @@ export function init() {
   byId('scan-stop').addEventListener('click', () => jobAction('/api/job/stop'));
   byId('scan-fit').addEventListener('click', () => viewer?.fit());
 
-  on('state', (state) => buildLasers(state.rig?.lasers || []));
+  on('state', (state) => {
+    buildLasers(state.rig?.lasers || []);
+    // Structured light needs a projector (the simulator has one with `triscan ui --sim --projector`).
+    const structured = byId('scan-mode').querySelector('option[value=structured]');
+    structured.disabled = !state.rig?.has_projector;
+    structured.textContent = state.rig?.has_projector
+      ? 'Structured light (projector)' : 'Structured light (this rig has no projector)';
+  });
   on('jobchange', (job) => onJob(job));
   on('newjob', (job) => {
     // A new scan starts from nothing (the server also says points_reset).
