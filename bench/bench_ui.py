@@ -5,7 +5,8 @@ The server is the one ``triscan ui --sim`` runs (``scanner.web.app.guarded`` on 
 :class:`~scanner.web.bench.Bench`), served by uvicorn in a thread of this process on a
 socket bound to 127.0.0.1:0; the browser is Debian's Chromium, headless, driven by
 Playwright (the page's own code measures what it receives).  Simulator: noise on, the
-'virtual' (Python) firmware, the projector present, as ``triscan ui --sim``.
+'virtual' (Python) firmware, the projector present (``triscan ui --sim --projector``;
+``--no-projector``: as plain ``triscan ui --sim``).
 
 1. **Camera view.**  A page on the "Camera & devices" tab for ``--seconds`` (10) at
    ``--resolution`` (640x480) with the stripe overlay on, first with both lasers switched
@@ -19,9 +20,10 @@ Playwright (the page's own code measures what it receives).  Simulator: noise on
 2. **A scan with the UI watching.**  Baseline: ``scanner.ScanJob(rig,
    rig.exact_calibration(), scanner.ScanSettings(steps=S), session=DIR).run()`` in this
    process on a fresh simulator rig.  UI: the same scan started from the page (the Scan tab:
-   steps, session name, Start) on a fresh server (its own fresh rig: a simulator rig that
-   has scanned once renders every later frame slower, its projector's closing blank()
-   being still lit as a black pattern), the page showing the 3D view and the point count,
+   steps, session name, Start) on a fresh server (its own fresh rig: once a scan has
+   blanked the projector, its black level lights the scene and the simulator renders that
+   light into every later frame, which makes them dearer), the page showing the 3D view
+   and the point count,
    and a second page watching the camera tab (``--no-watcher``: without).  The runs
    alternate, baseline first (``--runs`` of each, after a short warm-up scan); no page
    is open during a baseline run.  Both are timed by the job's own clock (the
@@ -137,7 +139,7 @@ def sim_options(args: argparse.Namespace, size: tuple[int, int]) -> scanner.Simu
     """The simulator as ``triscan ui --sim`` opens it (noise on, virtual firmware)."""
     return scanner.SimulatorOptions(object=args.object, seed=args.seed, width=size[0],
                                     height=size[1], noise=True, firmware="virtual",
-                                    projector=True)
+                                    projector=args.projector)
 
 
 def wait_until(check: Callable[[], Any], timeout_s: float, what: str,
@@ -530,10 +532,10 @@ def bench_scans(args: argparse.Namespace, browser: Any, root: Path) -> dict[str,
         print(f"run {k}: baseline  job {b['elapsed']:6.2f} s "
               f"({1000 * b['elapsed'] / args.steps:.0f} ms/step; run() wall "
               f"{b['wall']:.2f} s), {b['points']} points; CPU {b['cpu']:.1f} s", flush=True)
-        # A fresh server (and rig) for each UI run, as the baseline's fresh rig: the
-        # simulator renders every frame after a scan slower than before it (the scan's
-        # closing projector blank() leaves a black pattern that it still lights), so a
-        # rig that has scanned once is not comparable.
+        # A fresh server (and rig) for each UI run, as the baseline's fresh rig: after a
+        # scan's closing blank() the simulator renders the projector's black level into
+        # every frame (about 1.7x the CPU a frame), so a rig that has scanned once is not
+        # comparable with a fresh one.
         with ui_server(args, args.scan_resolution, root / f"ui-{k}") as server:
             try:
                 u, _ = ui_scan(server, pages, args.steps, f"bench-ui-{k}", args.watcher,
@@ -740,7 +742,8 @@ def summary(args: argparse.Namespace, results: dict[str, Any], load0: tuple[floa
           f"{load1[0]:.2f} at the end (1 min)")
     print(f"browser: {browser_version} headless, software rendering (--disable-gpu)")
     print(f"simulator: object {args.object}, seed {args.seed}, noise on, 'virtual' firmware, "
-          f"projector present; server in this process (uvicorn in a thread)")
+          f"projector {'present' if args.projector else 'absent'}; server in this process "
+          f"(uvicorn in a thread)")
     problems = [p for part in results.values() if isinstance(part, dict)
                 for p in part.get("problems", [])]
     if problems:
@@ -765,6 +768,8 @@ def main() -> int:
                         help="steps of the long scan of the memory part (default 400)")
     parser.add_argument("--no-watcher", dest="watcher", action="store_false",
                         help="no second page on the camera tab during the UI scans")
+    parser.add_argument("--no-projector", dest="projector", action="store_false",
+                        help="simulator without the projector (plain `triscan ui --sim`)")
     parser.add_argument("--object", default="vase", help="simulator object (default vase)")
     parser.add_argument("--seed", type=int, default=0, help="simulator seed")
     parser.add_argument("--json", type=Path, metavar="FILE",
