@@ -10,8 +10,10 @@ points so far.  One page holds the control lock; the others watch.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import itertools
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -507,8 +509,10 @@ class Bench(ScanStarts):
         self._broadcast({"type": "step", "step": event.step, "done": event.done,
                          "total": event.total, "points": n, "total_points": ui.points,
                          "per_laser": per_laser, "agreement": None})
-        every = max(1, event.total // 10)
-        if (event.done % every == 0 or event.done == event.total) and len(self.lasers) > 1 \
+        # Halfway and at the end: the figure costs ~1 s of CPU per 60 000 points, which a
+        # CPU-bound scan (the simulator's) would otherwise lose.
+        half = max(1, event.total // 2)
+        if (event.done == half or event.done == event.total) and len(self.lasers) > 1 \
                 and not self._agreement_busy:
             self._agreement_busy = True
             clouds = list(ui.clouds)
@@ -520,6 +524,8 @@ class Bench(ScanStarts):
         from scanner.models.lasers import merge_lasers
 
         try:
+            with contextlib.suppress(OSError):  # the scan's threads go first (Linux: per thread)
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
             whole = PointCloud.concatenate(clouds)
             _, agreement = merge_lasers(whole)
             figures = {"rms_mm": None if np.isnan(agreement.rms_mm) else agreement.rms_mm,

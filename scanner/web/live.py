@@ -24,6 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
+import cv2
 import numpy as np
 
 from scanner.errors import TriscanError
@@ -48,7 +49,9 @@ MAX_FPS = 30.0
 OFF_REFRESH_S = 1.0
 #: Largest rate at which a job's frames are shown while it scans (frames/s): encoding
 #: costs the scan's CPU.
-BUSY_FPS = 4.0
+BUSY_FPS = 2.0
+#: Width the job's frames are shrunk to before they are encoded, pixels.
+BUSY_WIDTH = 640
 
 
 @dataclass(frozen=True)
@@ -274,7 +277,11 @@ class LiveView:
         if self._stamps and time.time() - self._stamps[-1] < 1.0 / BUSY_FPS:
             return
         self._shown_job_seq = self._job_seq
-        self._publish(got[0], {}, plain=True)
+        image = got[0]
+        if image.shape[1] > BUSY_WIDTH:  # a glimpse of the scan, not its full frames
+            f = BUSY_WIDTH / image.shape[1]
+            image = cv2.resize(image, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+        self._publish(image, {}, plain=True)
 
     # -- publishing -----------------------------------------------------------------
 
@@ -286,7 +293,9 @@ class LiveView:
             if len(self._stamps) > 2 else 0.0
         header: dict[str, Any] = {
             "seq": self.seq + 1, "t_ms": now * 1000.0, "fps": round(fps, 2),
-            "size": list(self.rig.camera.size), "busy": self.busy_reason,
+            "size": list(self.rig.camera.size) if image is None else [image.shape[1],
+                                                                      image.shape[0]],
+            "busy": self.busy_reason,
             "stripes": {k: len(v) for k, v in self._stripes.items()},
             "saturated": 0, "board": None, "error": None, **extra}
         jpeg = b""

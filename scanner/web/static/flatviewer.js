@@ -58,7 +58,7 @@ export class FlatViewer {
     this.positions.set(positions.subarray(0, 3 * n), 3 * this.count);
     this.colors.set(colors.subarray(0, 3 * n), 3 * this.count);
     this.count += n;
-    this.requestRender();
+    this.requestDataRender();
   }
 
   clear() {
@@ -91,6 +91,17 @@ export class FlatViewer {
     this.radius = Math.max(10, Math.hypot(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) / 2);
     this.scale = 1;
     this.requestRender();
+  }
+
+  /** Render for new points at most every 500 ms (cheap for the scanner's CPU during a scan). */
+  requestDataRender() {
+    if (this.dataTimer) return;
+    const wait = Math.max(0, (this.lastDataRender || 0) + 500 - performance.now());
+    this.dataTimer = setTimeout(() => {
+      this.dataTimer = null;
+      this.lastDataRender = performance.now();
+      this.requestRender();
+    }, wait);
   }
 
   requestRender() {

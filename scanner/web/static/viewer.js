@@ -8,6 +8,9 @@
 import * as THREE from 'three';
 import { OrbitControls } from './vendor/three/OrbitControls.js';
 
+/** Least milliseconds between renders caused by arriving points. */
+const DATA_RENDER_MS = 500;
+
 const INITIAL_CAPACITY = 250000;
 const TABLE_RADIUS_MM = 100;
 const HEIGHT_MM = 200;
@@ -129,7 +132,22 @@ export class PointViewer {
     this.positionAttr.needsUpdate = true;
     this.colorAttr.needsUpdate = true;
     this.points.geometry.setDrawRange(0, this.count);
-    this.requestRender();
+    this.requestDataRender();
+  }
+
+  /**
+   * Render for new points, at most every DATA_RENDER_MS: while a scan runs the page then
+   * costs the scanner's CPU little (a software-rendered WebGL frame of 200 000 points is
+   * tens of milliseconds); turning the view renders at once.
+   */
+  requestDataRender() {
+    if (this.dataTimer) return;
+    const wait = Math.max(0, (this.lastDataRender || 0) + DATA_RENDER_MS - performance.now());
+    this.dataTimer = setTimeout(() => {
+      this.dataTimer = null;
+      this.lastDataRender = performance.now();
+      this.requestRender();
+    }, wait);
   }
 
   /** Forget every point (points_reset). */
