@@ -93,10 +93,10 @@ export class FlatViewer {
     this.requestRender();
   }
 
-  /** Render for new points at most every 500 ms (cheap for the scanner's CPU during a scan). */
+  /** Render for new points at most once a second (cheap for the scanner's CPU during a scan). */
   requestDataRender() {
     if (this.dataTimer) return;
-    const wait = Math.max(0, (this.lastDataRender || 0) + 500 - performance.now());
+    const wait = Math.max(0, (this.lastDataRender || 0) + 1000 - performance.now());
     this.dataTimer = setTimeout(() => {
       this.dataTimer = null;
       this.lastDataRender = performance.now();

@@ -9,7 +9,7 @@ import * as THREE from 'three';
 import { OrbitControls } from './vendor/three/OrbitControls.js';
 
 /** Least milliseconds between renders caused by arriving points. */
-const DATA_RENDER_MS = 500;
+const DATA_RENDER_MS = 1000;
 
 const INITIAL_CAPACITY = 250000;
 const TABLE_RADIUS_MM = 100;
@@ -34,7 +34,8 @@ export class PointViewer {
     this.userMoved = false;
     this.frameQueued = false;
 
-    this.renderer = new THREE.WebGLRenderer({ antialias: true });
+    // No antialiasing: points gain little from it, and software WebGL pays dearly for it.
+    this.renderer = new THREE.WebGLRenderer({ antialias: false });
     this.renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
     this.renderer.setClearColor(0xf4f5f7, 1);
     container.append(this.renderer.domElement);
