@@ -35,7 +35,7 @@ from matplotlib.patches import Patch, Rectangle
 
 from scanner.errors import InputError
 
-__all__ = ["ReportData", "render_report", "write_report"]
+__all__ = ["ReportData", "render_report", "write_png", "write_report"]
 
 FIGURE_SIZE_IN = (16.0, 11.0)
 DPI = 100
@@ -133,8 +133,18 @@ def write_report(data: ReportData, path: str | Path) -> None:
     InputError
         If ``path`` cannot be written; the message names the file.
     """
+    write_png(render_report(data), path)
+
+
+def write_png(png: bytes, path: str | Path, what: str = "calibration report") -> None:
+    """Write a picture atomically: to a temporary file beside ``path``, renamed over it.
+
+    Raises
+    ------
+    InputError
+        If ``path`` cannot be written; the message names ``what`` and the file.
+    """
     path = Path(path)
-    png = render_report(data)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     try:
         try:
@@ -146,7 +156,7 @@ def write_report(data: ReportData, path: str | Path) -> None:
             raise
     except OSError as exc:
         reason = exc.strerror or str(exc)
-        raise InputError(f"cannot write calibration report {path}: {reason}") from exc
+        raise InputError(f"cannot write {what} {path}: {reason}") from exc
 
 
 def render_report(data: ReportData) -> bytes:

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import io
 import math
-import os
-import secrets
 import textwrap
 import threading
 from collections.abc import Callable, Mapping
@@ -42,7 +40,7 @@ from calibration.jobs import (
     TableViewResult,
     ViewResult,
 )
-from calibration.report import write_report
+from calibration.report import write_png, write_report
 from calibration.routine import (
     CalibrationOutcome,
     CalibrationSettings,
@@ -448,7 +446,8 @@ class CalibrationRun:
             report = self.out_dir / "projector.png"
             outcome.calibration.save(file)
             checks = projector_checks(outcome)
-            _write_png(render_projector_report(outcome, self.image_size, checks), report)
+            write_png(render_projector_report(outcome, self.image_size, checks), report,
+                      "projector report")
         else:
             raise CalibrationError(f"{self.job.name}: unexpected result {type(outcome).__name__}")
         return WizardResult(calibration=outcome.calibration, checks=checks,
@@ -666,19 +665,3 @@ def render_projector_report(outcome: ProjectorOutcome, image_size: tuple[int, in
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
     return buf.getvalue()
-
-
-def _write_png(png: bytes, path: Path) -> None:
-    """Write ``png`` to ``path`` atomically (a temporary file renamed over it)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
-        try:
-            with open(tmp, "xb") as fh:
-                fh.write(png)
-            os.replace(tmp, path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-    except OSError as exc:
-        raise InputError(f"cannot write projector report {path}: "
-                         f"{exc.strerror or exc}") from exc
