@@ -121,9 +121,6 @@ def create_app(bench: Bench) -> Starlette:
             raise InputError(f"{key}: a number of degrees, got {value!r}")
         return float(value)
 
-    def take(request: Request, body: dict[str, Any]) -> dict[str, Any]:
-        return bench.take_control(request.headers.get(CLIENT_HEADER, ""))
-
     async def take_control(request: Request) -> Response:
         await _body(request)
         return JSONResponse(bench.take_control(request.headers.get(CLIENT_HEADER, "")))
@@ -161,7 +158,6 @@ def create_app(bench: Bench) -> Starlette:
         WebSocketRoute("/ws/camera", lambda ws: _camera(bench, ws)),
         Mount("/static", StaticFiles(directory=STATIC, check_dir=False), name="static"),
     ]
-    del take
 
     async def triscan_error(request: Request, exc: Exception) -> Response:
         status = 409 if isinstance(exc, ControlError) else 400

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import itertools
+import json
 import logging
 import os
 import threading
@@ -183,8 +184,6 @@ class Bench(ScanStarts):
 
     def _broadcast(self, message: dict[str, Any] | bytes) -> None:
         """Send to every page (from any thread)."""
-        import json
-
         data = message if isinstance(message, bytes) else json.dumps(message)
         loop = self.loop
         if loop is None:
@@ -194,8 +193,6 @@ class Bench(ScanStarts):
 
     def welcome(self, cid: str) -> list[str | bytes]:
         """What a new page is sent first: hello, state, the job's points so far."""
-        import json
-
         out: list[str | bytes] = [json.dumps({"type": "hello", "client": cid}),
                                   json.dumps({"type": "state", **self.state()})]
         ui = self.job
@@ -240,37 +237,34 @@ class Bench(ScanStarts):
             "version": __version__,
         }
 
-    def _lasers_lit(self) -> list[str] | None:
-        """The lasers the board itself says are on (its STATUS), while no job runs; None
-        during a job or for a board that cannot say."""
-        ui = self.job
-        if not self.rig.has_board or (ui is not None and not ui.finished):
+    def _board_status(self, what: str) -> dict[str, Any] | None:
+        """The board's STATUS (``pos``, ``lasers``), or None for a rig without a board, a
+        board that cannot say, or one that is gone (logged, naming ``what`` is unknown)."""
+        if not self.rig.has_board:
             return None
         try:
             with self.device_lock:
                 status = getattr(self.rig.controller, "status", None)
-                if status is None:
-                    return None
-                lit = status().get("lasers", ())
+                return None if status is None else status()
         except TriscanError as exc:  # a board gone: the page still gets its state
-            log.warning("laser state unknown: %s", exc)
+            log.warning("%s unknown: %s", what, exc)
             return None
+
+    def _lasers_lit(self) -> list[str] | None:
+        """The lasers the board itself says are on, while no job runs; None during a job or
+        for a board that cannot say."""
+        ui = self.job
+        status = None if ui is not None and not ui.finished else self._board_status(
+            "laser state")
+        if status is None:
+            return None
+        lit = status.get("lasers", ())
         return [spec.name for spec in self.lasers
                 if spec.output < len(lit) and lit[spec.output]]
 
     def _read_table(self) -> None:
         """The table angle from the board's STATUS, where it says."""
-        if not self.rig.has_board:
-            return
-        try:
-            with self.device_lock:
-                status = getattr(self.rig.controller, "status", None)
-                if status is None:
-                    return
-                pos = status().get("pos")
-        except TriscanError as exc:
-            log.warning("table angle unknown: %s", exc)
-            return
+        pos = (self._board_status("table angle") or {}).get("pos")
         if isinstance(pos, float) and np.isfinite(pos):
             self.table_deg = pos
 
