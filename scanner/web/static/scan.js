@@ -252,6 +252,11 @@ const DOWNLOADS = [
 
 function showDownloads(files) {
   const box = byId('scan-downloads');
+  // The same files again (the job is announced by `finished` and again by `state`): keep
+  // the links, so that one being clicked is not replaced under the pointer.
+  const key = JSON.stringify(files || {});
+  if (box.dataset.files === key) return;
+  box.dataset.files = key;
   box.replaceChildren();
   for (const [kind, words] of DOWNLOADS) {
     const url = files?.[kind];
@@ -295,6 +300,7 @@ function onJob(job) {
     setText(byId('scan-result'), job.session ? `Scanning into session ${job.session}…` : '');
     byId('scan-result').className = 'verdict';
     byId('scan-downloads').replaceChildren();
+    delete byId('scan-downloads').dataset.files;
   }
 }
 
