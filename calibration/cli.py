@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, TypeVar
 
 from scanner.cli.common import (
     add_device_options,
+    add_realism_options,
     angles,
     check_output,
     pair,
@@ -98,6 +99,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     cal.add_argument("--no-noise", action="store_true", help="simulator: noise-free camera")
     cal.add_argument("--firmware", choices=("virtual", "simavr"), default="virtual",
                      help="simulator: virtual firmware or the real one in simavr")
+    add_realism_options(cal, material=False)
     cal.add_argument("--sim-light", type=float, default=1.0, metavar="F",
                      help="simulator: room light as a fraction of normal (0.02: dark room)")
     cal.add_argument("--sim-board-at", type=pair, metavar="Y,X",
@@ -296,7 +298,8 @@ def _calibrate_sim(args: argparse.Namespace, board, lasers, camera):
     rig = open_rig(SimulatorOptions(seed=args.seed, width=args.resolution[0],
                                     height=args.resolution[1], noise=not args.no_noise,
                                     firmware=args.firmware, light=args.sim_light,
-                                    laser_turn_deg=args.sim_laser_turn, timeout_s=args.timeout))
+                                    laser_turn_deg=args.sim_laser_turn, timeout_s=args.timeout,
+                                    realism=args.sim_realism))
     try:
         printed = BoardSpec.parse(args.sim_board) if args.sim_board else None
         placer = rig.board_placer(board, views=args.views, board_at=args.sim_board_at,

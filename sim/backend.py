@@ -20,8 +20,10 @@ from scanner.processing.geometry import Plane, rotation_z
 from sim.board import SimBoardPlacer
 from sim.camera import SimCamera
 from sim.firmware import VirtualFirmware
+from sim.materials import material as material_preset
 from sim.objects import SimObject, load_object, parse_pose, turn_object
 from sim.projector import SimProjector, default_projector
+from sim.realism import apply_realism
 from sim.render import Renderer
 from sim.rig import Rig as SimGeometry
 from sim.rig import default_rig
@@ -176,6 +178,7 @@ def open_simulator(options: SimulatorOptions) -> SimRig:
                      width=options.width, height=options.height, noise=options.noise,
                      firmware=options.firmware, light=options.light,
                      laser_turn_deg=options.laser_turn_deg, projector=options.projector,
+                     realism=options.realism, material=options.material,
                      **camera_faults, **faults)
     rig.options = options
     if options.camera_lag_s is not None:
@@ -199,6 +202,8 @@ def create_rig(
     laser_turn_deg: float = 0.0,
     projector: bool = False,
     projector_latency_s: float = 0.0,
+    realism: str = "ideal",
+    material: str = "matte",
     **firmware_faults: float,
 ) -> SimRig:
     """Build a simulated scanner.
@@ -237,6 +242,12 @@ def create_rig(
         beside the camera) for structured light.
     projector_latency_s : float
         Projector latency, seconds (from ``show`` until the pattern is on screen).
+    realism : str
+        Image formation preset (:data:`sim.realism.REALISMS`): ``"ideal"`` or
+        ``"webcam"`` (speckle, MJPG, vignetting, depth of field, glossy table).
+    material : str
+        The object's material (:data:`sim.materials.MATERIALS`): ``"matte"``,
+        ``"dark"``, ``"glossy"`` or ``"translucent"``.
     **firmware_faults
         Passed to :class:`VirtualFirmware` (``drop_reply``, ``garbage``, ``stall_after``).
 
@@ -246,11 +257,14 @@ def create_rig(
         For an unknown object or unreadable mesh file, or a bad setting.
     """
     obj = load_object(object)
+    if material != "matte":
+        obj = replace(obj, materials=(material_preset(material),), part=None)
     if pose:
         turned, _ = turn_object(obj, parse_pose(pose))
         obj = replace(turned, name=f"{obj.name} in pose {pose}")
     if rig is None:
         rig = default_rig(width=width, height=height, noise=noise)
+    rig = apply_realism(rig, realism)
     if laser_turn_deg:
         turned = []
         for las in rig.lasers:
@@ -290,5 +304,6 @@ def create_rig(
             faults[key] = value
     options = SimulatorOptions(object=object, pose=pose, seed=seed, width=width, height=height,
                                noise=noise, firmware=firmware, projector=projector, light=light,
-                               laser_turn_deg=laser_turn_deg, faults=faults)
+                               laser_turn_deg=laser_turn_deg, faults=faults, realism=realism,
+                               material=material)
     return SimRig(port, camera, board, rig, obj, renderer, sim_projector, options)

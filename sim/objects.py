@@ -15,6 +15,7 @@ import numpy as np
 import open3d as o3d
 
 from scanner.errors import InputError
+from sim.materials import Material
 
 __all__ = ["BUILTIN_OBJECTS", "SimObject", "albedo", "load_object", "parse_pose", "turn_object"]
 
@@ -36,12 +37,31 @@ class SimObject:
         points (N, 3) in this frame and the size (N,) in mm of the patch of
         surface one pixel sees there (so a texture can be filtered, not aliased);
         ``None`` for the procedural :func:`albedo`.
+    materials : tuple of Material
+        The object's materials (:mod:`sim.materials`); one for the whole object
+        unless ``part`` says which surface point has which.
+    part : callable or None
+        ``part(points) -> (N,) int``: index into ``materials`` of each surface
+        point (N, 3) in this frame; ``None``: ``materials[0]`` everywhere.
     """
 
     name: str
     vertices: np.ndarray
     triangles: np.ndarray
     texture: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+    materials: tuple[Material, ...] = (Material(),)
+    part: Callable[[np.ndarray], np.ndarray] | None = None
+
+    def material_index(self, points: np.ndarray) -> np.ndarray:
+        """Index (N,) int8 into :attr:`materials` of surface points (N, 3) in this frame."""
+        if self.part is None or len(self.materials) == 1:
+            return np.zeros(len(points), np.int8)
+        idx = np.asarray(self.part(points))
+        if idx.shape != (len(points),) or idx.min(initial=0) < 0 \
+                or idx.max(initial=0) >= len(self.materials):
+            raise ValueError(f"object {self.name!r}: part() must give one index in "
+                             f"0..{len(self.materials) - 1} per point")
+        return idx.astype(np.int8)
 
     def colour(self, points: np.ndarray, footprint_mm: np.ndarray) -> np.ndarray:
         """Linear RGB albedo (N, 3) at surface points (N, 3) seen with pixel footprints (N,) mm."""
@@ -292,7 +312,11 @@ def turn_object(obj: SimObject, rotation: np.ndarray) -> tuple[SimObject, np.nda
         # The paint stays on the body: look the colour up where the point was before the turn.
         return obj.colour((points - shift) @ rotation, footprint_mm)
 
-    return SimObject(obj.name, placed, obj.triangles, texture), transform
+    def part(points: np.ndarray) -> np.ndarray:
+        return obj.material_index((points - shift) @ rotation)
+
+    return SimObject(obj.name, placed, obj.triangles, texture, obj.materials,
+                     None if obj.part is None else part), transform
 
 
 def load_object(name_or_path: str) -> SimObject:

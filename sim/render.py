@@ -18,48 +18,26 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import open3d as o3d
 
 from scanner.processing.geometry import rotation_z
+from sim import webcam
+from sim.laser_light import LaserLight
+from sim.materials import Material, blinn_phong
 from sim.objects import SimObject
 from sim.projector import ProjectorSpec
 from sim.rig import Rig
+from sim.view import ProjectorLight, ViewGeometry
 
 __all__ = ["Renderer"]
 
 _REMAP_COLS = 1024  # cv2.remap maps must be < 32767 on each side: K points as rows of this
 
 
-@dataclass
-class _ProjectorLight:
-    """The part of a projector's light that depends only on geometry, at one angle."""
-
-    spec: ProjectorSpec  # the projector it was computed for
-    sel: np.ndarray  # (K,) flat pixel indices of the hit points the projector reaches
-    uv: np.ndarray  # (K, 2) float64 their projector pixels (u, v), distortion included
-    maps: np.ndarray  # (ceil(K / 1024), 1024, 2) float32 the same as cv2.remap maps, padded
-    weight: np.ndarray  # (K, 3) BGR albedo * irradiance of a white pattern, linear
-
-
-@dataclass
-class _Geometry:
-    """The view at one angle, one row per pixel (flat index ``v * width + u``)."""
-
-    angle: float
-    points: np.ndarray  # (H*W, 3) hit points, turntable (world) frame at this angle, mm
-    normals: np.ndarray  # (H*W, 3) unit normals facing the camera, world frame
-    albedo: np.ndarray  # (H*W, 3) linear RGB
-    base: np.ndarray  # (H*W, 3) linear radiance under ambient and room light
-    electrons: np.ndarray | None = None  # (H, W, 3) BGR blurred signal of ``base``, electrons
-    noise_sd: np.ndarray | None = None  # (H, W, 3) its shot + read noise sigma, electrons
-    projector: _ProjectorLight | None = None  # filled on the first pattern at this angle
-
-
-class Renderer:
+class Renderer(LaserLight):
     """Renders the camera's view of the rig at a table angle, lasers on or off, a pattern shown.
 
     Parameters
@@ -89,6 +67,10 @@ class Renderer:
         self._shape = (h, w)
         u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
         rays_cam = rig.camera.pixel_to_ray(np.stack([u.ravel(), v.ravel()], axis=1))
+        # Distance along the optical axis per unit ray length (defocus needs depth).
+        self._axial = (rays_cam[:, 2] / np.linalg.norm(rays_cam, axis=1)).astype(np.float32)
+        self._vignette = (webcam.vignetting(rays_cam, (h, w)) if rig.optics.vignetting
+                          else None)
         cam_to_table = rig.table_to_camera.inverse()
         self._dirs = cam_to_table.apply_vectors(rays_cam).astype(np.float32)
         self._eye = cam_to_table.translation.astype(np.float32)
@@ -101,10 +83,12 @@ class Renderer:
         self.shadow_rays_cast = 0  # the projector's (counted to check its per-angle cache)
         self._init_table(self._table_mesh)
         self._table_shown = self._table
-        self._table_hidden = _Geometry(float("nan"), np.full(self._dirs.shape, 1e6, np.float32),
+        self._table_hidden = ViewGeometry(float("nan"), np.full(self._dirs.shape, 1e6, np.float32),
                                        np.zeros(self._dirs.shape, np.float32),
                                        np.zeros(self._dirs.shape, np.float32),
-                                       np.full(self._dirs.shape, 0.01, np.float32))
+                                       np.full(self._dirs.shape, 0.01, np.float32),
+                                       np.zeros(len(self._dirs), np.int8),
+                                       np.full(len(self._dirs), np.inf, np.float32))
         self._table_t_shown = self._table_t
         self.set_object(obj)
         # A bank of standard normals read at random offsets: as good as fresh noise for a
@@ -124,6 +108,8 @@ class Renderer:
             Whether the turntable is in view (hidden: a dim backdrop instead).
         """
         self.obj = obj
+        #: Index 0 is the table (and the backdrop), 1.. the object's materials.
+        self.materials: tuple[Material, ...] = (self.rig.table_material, *obj.materials)
         self._table = self._table_shown if table else self._table_hidden
         self._table_t = (self._table_t_shown if table
                          else np.full_like(self._table_t_shown, np.inf))
@@ -135,7 +121,7 @@ class Renderer:
         self._object_scene = o3d.t.geometry.RaycastingScene()
         self._object_scene.add_triangles(obj.tensor_mesh())
         self._init_object_region()
-        self._geom: _Geometry | None = None
+        self._geom: ViewGeometry | None = None
         self._scene_version = getattr(self, "_scene_version", 0) + 1
 
     def _cast(self, scene: o3d.t.geometry.RaycastingScene, eye: np.ndarray, dirs: np.ndarray):
@@ -164,17 +150,53 @@ class Renderer:
         ring = 0.22 + 0.04 * np.cos(np.hypot(points[:, 0], points[:, 1]) * (2 * np.pi / 12.0))
         # The table: dark grey with faint rings, so it reads as a turntable in a picture.
         alb = np.where(hit, ring, 0.0).astype(np.float32)[:, None].repeat(3, axis=1)
-        base = self._shade(alb, normals)
+        table_mat = self.rig.table_material
+        alb *= np.float32(table_mat.albedo_scale)
+        base = self._shade(alb, normals, dirs=self._dirs if table_mat.glossy else None,
+                           material=table_mat)
         base[~hit] = 0.01  # a dim backdrop
-        self._table = _Geometry(float("nan"), points, normals, alb, base)
+        depth = np.where(hit, t * self._axial, np.inf).astype(np.float32)
+        self._table = ViewGeometry(float("nan"), points, normals, alb, base,
+                                np.zeros(len(points), np.int8), depth)
 
-    def _shade(self, alb: np.ndarray, normals: np.ndarray) -> np.ndarray:
-        """Radiance (N, 3) of albedo (N, 3) under ambient and room light, world normals (N, 3)."""
+    def _shade(self, alb: np.ndarray, normals: np.ndarray, *, dirs: np.ndarray | None = None,
+               material: Material | None = None, index: np.ndarray | None = None) -> np.ndarray:
+        """Radiance (N, 3) of albedo (N, 3) under ambient and room light, world normals (N, 3).
+
+        With ``dirs`` (N, 3) (the camera rays) and a glossy ``material`` -- or
+        per-point ``index`` into :attr:`materials` -- the lamp's highlight is added.
+        """
         optics = self.rig.optics
         light = np.array([0.35, -0.45, 0.82], np.float32)
         light /= np.linalg.norm(light)
         shade = optics.ambient + optics.room_light * np.clip(normals @ light, 0.0, None)
-        return (alb * shade[:, None]).astype(np.float32)
+        out = (alb * shade[:, None]).astype(np.float32)
+        if dirs is None:
+            return out
+        ks, shin = self._gloss(len(alb), material, index)
+        glossy = np.flatnonzero(ks > 0)
+        if glossy.size:
+            to_eye = -dirs[glossy] / np.linalg.norm(dirs[glossy], axis=1, keepdims=True)
+            lobe = np.zeros(glossy.size, np.float32)
+            for sh in np.unique(shin[glossy]):
+                k = shin[glossy] == sh
+                lobe[k] = blinn_phong(normals[glossy][k], np.broadcast_to(light, (k.sum(), 3)),
+                                      to_eye[k], float(sh))
+            # Diffuse radiance here is albedo * irradiance (1/pi folded in): lobe * pi likewise.
+            spec = ks[glossy] * np.pi * lobe * optics.room_light \
+                * np.clip(normals[glossy] @ light, 0.0, None)
+            out[glossy] += spec[:, None].astype(np.float32)
+        return out
+
+    def _gloss(self, n: int, material: Material | None,
+               index: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Specular reflectance and shininess (n,) of one material or per-point indices."""
+        if index is None:
+            mat = material if material is not None else Material()
+            return np.full(n, mat.specular, np.float32), np.full(n, mat.shininess, np.float32)
+        ks = np.array([m.specular for m in self.materials], np.float32)[index]
+        sh = np.array([m.shininess for m in self.materials], np.float32)[index]
+        return ks, sh
 
     def _init_object_region(self) -> None:
         # Pixels whose rays can meet the object at some angle: those that cross the
@@ -198,7 +220,7 @@ class Renderer:
 
     # -- geometry -----------------------------------------------------------------------------
 
-    def geometry(self, angle_deg: float) -> _Geometry:
+    def geometry(self, angle_deg: float) -> ViewGeometry:
         """Ray-cast the view at ``angle_deg`` (cached for the last angle)."""
         if self._geom is not None and self._geom.angle == angle_deg:
             return self._geom
@@ -221,11 +243,21 @@ class Renderer:
         cos_view = np.abs(np.einsum("ij,ij->i", n_obj, self._dirs[pix]))
         footprint = t_obj[in_front] / (self.rig.camera.matrix[0, 0] * np.maximum(cos_view, 0.05))
         a_obj = self.obj.colour(p_obj @ rot, footprint)  # the texture is fixed to the object
+        mat = self._table.material.copy()
+        depth = self._table.depth.copy()
+        m_obj = (self.obj.material_index(p_obj @ rot) + 1).astype(np.int8)
+        if any(m.albedo_scale != 1.0 for m in self.obj.materials):
+            scale = np.array([m.albedo_scale for m in self.materials], np.float32)[m_obj]
+            a_obj = a_obj * scale[:, None]
+        glossy = any(m.glossy for m in self.obj.materials)
         points[pix] = p_obj
         normals[pix] = n_obj
         alb[pix] = a_obj
-        base[pix] = self._shade(a_obj, n_obj)
-        self._geom = _Geometry(angle_deg, points, normals, alb, base)
+        base[pix] = self._shade(a_obj, n_obj, dirs=self._dirs[pix] if glossy else None,
+                                index=m_obj)
+        mat[pix] = m_obj
+        depth[pix] = t_obj[in_front] * self._axial[pix]
+        self._geom = ViewGeometry(angle_deg, points, normals, alb, base, mat, depth)
         return self._geom
 
     # -- images -------------------------------------------------------------------------------
@@ -253,42 +285,7 @@ class Renderer:
             hidden[hidden_idx[still]] = True
         return hidden
 
-    def laser_irradiance(self, geom: _Geometry, laser_index: int) -> tuple[np.ndarray, np.ndarray]:
-        """Irradiance of one laser on the hit points, with the shadow test.
-
-        Returns
-        -------
-        sel : (K,) int array
-            Flat pixel indices of the points the laser reaches.
-        irradiance : (K,) float32 array
-            Linear irradiance at those points.
-        """
-        las = self.rig.lasers[laser_index]
-        normal = las.plane.normal.astype(np.float32)
-        origin = las.origin.astype(np.float32)
-        dist = geom.points @ normal - np.float32(las.plane.distance)
-        sigma = las.sigma_mm
-        sel = np.flatnonzero(np.abs(dist) < 5.0 * sigma)
-        if sel.size == 0:
-            return sel, np.zeros(0, np.float32)
-        p = geom.points[sel]
-        n = geom.normals[sel]
-        to_laser = origin - p
-        r = np.linalg.norm(to_laser, axis=1)
-        to_laser /= r[:, None]
-        cos_i = np.einsum("ij,ij->i", n, to_laser)
-        front = cos_i > 0
-        sel, p, n, to_laser, r, cos_i = sel[front], p[front], n[front], to_laser[front], r[front], \
-            cos_i[front]
-        if sel.size == 0:
-            return sel, np.zeros(0, np.float32)
-        lit = ~self._shadowed(geom.angle, p, n, to_laser, r)
-        d = dist[sel[lit]]
-        irr = (las.power * (300.0 / r[lit]) ** 2 * cos_i[lit]
-               * np.exp(-0.5 * (d / sigma) ** 2)).astype(np.float32)
-        return sel[lit], irr
-
-    def projector_light(self, geom: _Geometry) -> _ProjectorLight:
+    def projector_light(self, geom: ViewGeometry) -> ProjectorLight:
         """Where the projector's light falls at one angle and how strong white is there.
 
         Computed once per angle (cached on ``geom``): projection of every hit point
@@ -340,7 +337,7 @@ class Renderer:
         rows = -(-idx.size // _REMAP_COLS)
         maps = np.full((rows * _REMAP_COLS, 2), -1.0, np.float32)
         maps[:idx.size] = uv
-        geom.projector = _ProjectorLight(spec, idx, uv, maps.reshape(rows, _REMAP_COLS, 2),
+        geom.projector = ProjectorLight(spec, idx, uv, maps.reshape(rows, _REMAP_COLS, 2),
                                          weight)
         return geom.projector
 
@@ -448,6 +445,7 @@ class Renderer:
             img = cv2.cvtColor(geom.base.reshape(h, w, 3), cv2.COLOR_RGB2BGR)
             if optics.blur_sigma_px > 0:
                 img = cv2.GaussianBlur(img, (0, 0), optics.blur_sigma_px)
+            img = self._finish_optics(img, geom, (0, h, 0, w))
             geom.electrons = cv2.multiply(img, gain)
             geom.noise_sd = cv2.sqrt(cv2.add(cv2.max(geom.electrons, 0.0),
                                              optics.read_noise ** 2))
@@ -456,36 +454,17 @@ class Renderer:
         if pattern is not None:
             electrons = self._add_pattern(geom, pattern, electrons)
             noise_sd = cv2.sqrt(cv2.add(cv2.max(electrons, 0.0), optics.read_noise ** 2))
-        sels, lights = [], []
-        for i, las in enumerate(self.rig.lasers):
-            if las.output < len(lasers_on) and lasers_on[las.output]:
-                sel, irr = self.laser_irradiance(geom, i)
-                sels.append(sel)
-                lights.append(geom.albedo[sel] * irr[:, None] * las.color.astype(np.float32))
-        if sels and sum(len(x) for x in sels):
-            sel = np.concatenate(sels)
-            light = np.concatenate(lights)
-            pad = int(np.ceil(4 * optics.blur_sigma_px)) + 1
-            v, u = np.divmod(sel, w)
-            v0, v1 = max(v.min() - pad, 0), min(v.max() + pad + 1, h)
-            u0, u1 = max(u.min() - pad, 0), min(u.max() + pad + 1, w)
-            patch = np.zeros((v1 - v0, u1 - u0, 3), np.float32)
-            np.add.at(patch, (v - v0, u - u0), light[:, ::-1])  # RGB -> BGR
-            if optics.blur_sigma_px > 0:
-                patch = cv2.GaussianBlur(patch, (0, 0), optics.blur_sigma_px)
-            if pattern is None:  # else they are this frame's own arrays already
-                electrons = electrons.copy()
-                noise_sd = noise_sd.copy()
-            roi = electrons[v0:v1, u0:u1]
-            roi += patch * np.float32(gain)
-            noise_sd[v0:v1, u0:u1] = cv2.sqrt(cv2.add(cv2.max(roi, 0.0),
-                                                      optics.read_noise ** 2))
+        lit = [i for i, las in enumerate(self.rig.lasers)
+               if las.output < len(lasers_on) and lasers_on[las.output]]
+        if lit:
+            electrons, noise_sd = self._add_lasers(geom, lit, electrons, noise_sd,
+                                                   fresh=pattern is not None)
         key = zlib.crc32(np.array([angle_deg], np.float64).tobytes()
                          + bytes(bool(x) for x in lasers_on)
                          + (b"" if pattern is None else np.ascontiguousarray(pattern).tobytes()))
         return self._encode(electrons, noise_sd, key=(self._scene_version, key))
 
-    def _add_pattern(self, geom: _Geometry, pattern: np.ndarray,
+    def _add_pattern(self, geom: ViewGeometry, pattern: np.ndarray,
                      electrons: np.ndarray) -> np.ndarray:
         """``electrons`` (H, W, 3) plus the projector's light for ``pattern``, as a new array."""
         emitted = self.pattern_emission(pattern)
@@ -503,6 +482,7 @@ class Renderer:
         img = radiance.reshape(h, w, 3)
         if optics.blur_sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), optics.blur_sigma_px)
+        img = self._finish_optics(img, geom, (0, h, 0, w))
         return cv2.scaleAdd(img, optics.exposure * optics.full_well, electrons)
 
     def expose(self, radiance: np.ndarray) -> np.ndarray:
@@ -533,4 +513,7 @@ class Renderer:
         level = cv2.max(cv2.multiply(electrons, 1.0 / optics.full_well), 0.0)
         encoded = cv2.pow(level, 1.0 / optics.gamma)
         # Saturates at 255 like a sensor at full well; rounds to the nearest level.
-        return cv2.convertScaleAbs(encoded, alpha=255.0)
+        frame = cv2.convertScaleAbs(encoded, alpha=255.0)
+        if optics.encoding != "raw":
+            frame = webcam.encode(frame, optics.encoding, optics.jpeg_quality)
+        return frame

@@ -15,6 +15,7 @@ import numpy as np
 
 from scanner.io.calibration_file import Calibration, LaserCalibration
 from scanner.processing.geometry import CameraModel, Plane, RigidTransform
+from sim.materials import Material
 from sim.projector import ProjectorSpec, default_projector
 
 __all__ = ["CameraOptics", "LaserSpec", "Rig", "default_rig"]
@@ -42,6 +43,29 @@ class CameraOptics:
         Directional light from above, times the cosine factor.
     noise : bool
         Shot and read noise on or off.
+    focal_length_mm, f_number : float
+        The lens (a webcam's: about 3.7 mm at f/2).  They set the speckle grain
+        and the depth of field.
+    pixel_pitch_um : float
+        Sensor pixel pitch, micrometres (``focal_length_mm / fx`` for a
+        consistent rig: :func:`sim.realism.apply_realism` sets it so).
+    focus_mm : float
+        Distance along the optical axis at which the fixed-focus lens is sharp, mm.
+    speckle : bool
+        Laser light forms speckle (:mod:`sim.speckle`); off: an ideal stripe.
+    defocus : bool
+        Blur grows away from ``focus_mm`` (thin-lens depth of field).
+    vignetting : bool
+        Natural ``cos^4`` fall-off toward the corners.
+    encoding : str
+        Pixel format delivered to the host: ``"raw"`` (exact), ``"yuyv"`` (4:2:2)
+        or ``"mjpg"`` (JPEG 4:2:2 at ``jpeg_quality``), see :mod:`sim.webcam`.
+    jpeg_quality : int
+        MJPG quality, 1-100.
+
+    ``blur_sigma_px`` is the rest of the lens's blur (aberrations, pixel
+    crosstalk); with ``speckle`` the laser light's diffraction comes from the
+    pupil itself.
     """
 
     exposure: float = 1.0
@@ -52,6 +76,15 @@ class CameraOptics:
     ambient: float = 0.18
     room_light: float = 0.22
     noise: bool = True
+    focal_length_mm: float = 3.7
+    f_number: float = 2.0
+    pixel_pitch_um: float = 2.74
+    focus_mm: float = 300.0
+    speckle: bool = False
+    defocus: bool = False
+    vignetting: bool = False
+    encoding: str = "raw"
+    jpeg_quality: int = 85
 
 
 @dataclass(frozen=True)
@@ -74,6 +107,11 @@ class LaserSpec:
         Irradiance scale at 300 mm.
     color : (3,) array
         Linear RGB of the laser light.
+    wavelength_nm : float
+        Wavelength (650 nm: a red diode), sets the speckle grain.
+    speckle_contrast : float
+        Contrast of the speckle the source can form, ``[0, 1]``: 1 for a single-mode
+        diode, less for a multimode or wavelength-scrambled one.
     """
 
     name: str
@@ -83,6 +121,8 @@ class LaserSpec:
     sigma_mm: float = 0.3
     power: float = 2.2
     color: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.03, 0.02]))
+    wavelength_nm: float = 650.0
+    speckle_contrast: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -103,6 +143,8 @@ class Rig:
         The turntable disc (top at z = 0).
     projector : ProjectorSpec or None
         A projector lighting the scene (structured light), or none.
+    table_material : Material
+        The turntable's surface (glossy: the lasers' mirror images light the object).
     """
 
     camera: CameraModel
@@ -112,6 +154,7 @@ class Rig:
     table_radius_mm: float = 100.0
     table_thickness_mm: float = 8.0
     projector: ProjectorSpec | None = None
+    table_material: Material = field(default_factory=lambda: Material("table"))
 
     @property
     def camera_center(self) -> np.ndarray:

@@ -89,6 +89,19 @@ def pair(text: str) -> tuple[float, float]:
     return a, b
 
 
+def add_realism_options(parser: argparse.ArgumentParser, *, material: bool = True) -> None:
+    """``--sim-realism`` (and ``--sim-material``): the simulator's image formation."""
+    parser.add_argument("--sim-realism", choices=("ideal", "webcam"), default="ideal",
+                        help="simulator image formation: ideal (the method's floor: no "
+                             "speckle, exact frames; default) or webcam (what a webcam and a "
+                             "diode laser give: speckle, MJPG, vignetting, depth of field, a "
+                             "semi-glossy table)")
+    if material:
+        parser.add_argument("--sim-material", choices=("matte", "dark", "glossy", "translucent"),
+                            default="matte", help="simulator: the object's material "
+                                                  "(default: matte)")
+
+
 def add_device_options(parser: argparse.ArgumentParser) -> None:
     """``--port``, ``--video``, ``--profile``: the real devices, defaulting to the profile's."""
     parser.add_argument("--port", metavar="PORT",

@@ -18,6 +18,7 @@ from scanner.cli.common import (
     EXIT_ERROR,
     EXIT_INTERRUPTED,
     add_device_options,
+    add_realism_options,
     check_output,
     positive_int,
     progress_bar,
@@ -86,6 +87,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     scan.add_argument("--sim-pose", default="", metavar="TURNS",
                       help="simulator: turn the object before it is placed, e.g. x90 (on its "
                            "side) or x90,z30: a second pose for --merge-with")
+    add_realism_options(scan)
     add_model_options(scan)
     scan.add_argument("--no-progress", action="store_true", help="no progress bar")
     scan.set_defaults(func=cmd_scan)
@@ -120,7 +122,8 @@ def _rig_options(args: argparse.Namespace) -> RigOptions:
                             width=args.resolution[0], height=args.resolution[1],
                             noise=not args.no_noise, firmware=args.firmware,
                             projector=structured, faults=parse_sim_faults(args.sim_faults),
-                            camera_lag_s=lag, timeout_s=args.timeout)
+                            camera_lag_s=lag, timeout_s=args.timeout,
+                            realism=args.sim_realism, material=args.sim_material)
 
 
 def cmd_scan(args: argparse.Namespace) -> int:

@@ -13,7 +13,7 @@ import argparse
 import socket
 from pathlib import Path
 
-from scanner.cli.common import positive_int, resolution, say
+from scanner.cli.common import add_realism_options, positive_int, resolution, say
 from scanner.errors import InputError
 
 __all__ = ["add_parser", "cmd_ui"]
@@ -49,6 +49,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     help="simulator: the Python virtual firmware or the C firmware in simavr")
     ui.add_argument("--sim-faults", default="", metavar="K=V,...",
                     help="simulator fault injection (as `triscan scan --sim-faults`)")
+    add_realism_options(ui)
     ui.add_argument("--sim-light", type=float, default=1.0, metavar="F",
                     help="simulator: room light as a fraction of normal")
     ui.add_argument("--sim-laser-turn", type=float, default=0.0, metavar="DEG",
@@ -89,7 +90,8 @@ def _rig_options(args: argparse.Namespace):  # -> RigOptions
                                 projector=args.projector, light=args.sim_light,
                                 laser_turn_deg=args.sim_laser_turn,
                                 faults=parse_sim_faults(args.sim_faults),
-                                timeout_s=args.timeout)
+                                timeout_s=args.timeout, realism=args.sim_realism,
+                                material=args.sim_material)
     path = args.profile or default_profile_path()
     projector = args.display is not None or (
         path.is_file() and DeviceProfile.load(path).projector is not None)

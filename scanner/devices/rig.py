@@ -88,6 +88,12 @@ class SimulatorOptions:
         Frame-time lag to correct (measured by ``triscan devices latency --sim``).
     timeout_s : float
         Deadline of each reply from the board, seconds.
+    realism : str
+        Image formation: ``"ideal"`` (the method's floor: no speckle, exact
+        frames) or ``"webcam"`` (what a webcam and a diode laser give: speckle,
+        MJPG, vignetting, depth of field, a semi-glossy table).
+    material : str
+        The object's material: ``"matte"``, ``"dark"``, ``"glossy"`` or ``"translucent"``.
     """
 
     object: str = "vase"
@@ -103,6 +109,8 @@ class SimulatorOptions:
     faults: Mapping[str, float] = field(default_factory=dict)
     camera_lag_s: float | None = None
     timeout_s: float = 2.0
+    realism: str = "ideal"
+    material: str = "matte"
 
     kind = "simulator"
 
@@ -114,6 +122,11 @@ class SimulatorOptions:
         if self.firmware not in ("virtual", "simavr"):
             raise InputError(f"simulator: unknown firmware {self.firmware!r} (virtual or "
                              "simavr)")
+        if self.realism not in ("ideal", "webcam"):
+            raise InputError(f"simulator: unknown realism {self.realism!r} (ideal or webcam)")
+        if self.material not in ("matte", "dark", "glossy", "translucent"):
+            raise InputError(f"simulator: unknown material {self.material!r} (matte, dark, "
+                             "glossy or translucent)")
         if not (16 <= self.width <= 8192 and 16 <= self.height <= 8192):
             raise InputError(f"simulator: resolution {self.width}x{self.height} out of range")
 
