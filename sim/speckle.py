@@ -36,7 +36,7 @@ import scipy.fft
 __all__ = ["coherent_image", "grain_px", "oversampling", "pupil_cutoff"]
 
 _TILE = 128  # fine samples per tile side (FFT size)
-_HALO = 16  # fine samples of overlap each side: the amplitude PSF's ring tails
+_HALO = 24  # fine samples of overlap each side: the amplitude PSF's ring tails
 _BANK = 1024  # side of the phase bank, fine samples
 
 
@@ -70,9 +70,12 @@ def grain_px(wavelength_nm: float, f_number: float, pixel_pitch_um: float) -> fl
 def _filters(cutoff: float) -> tuple[np.ndarray, np.ndarray, float]:
     """Pupil mask, normalised optical transfer function (OTF) and pupil fill, for one tile."""
     f = scipy.fft.fftfreq(_TILE)
-    rho2 = f[:, None] ** 2 + f[None, :] ** 2
-    pupil = (rho2 <= cutoff ** 2).astype(np.complex64)
-    fill = float(pupil.real.mean())
+    rho = np.sqrt(f[:, None] ** 2 + f[None, :] ** 2) / cutoff
+    # A disc whose edge rolls off over the outer 15 % of its radius (a lens's pupil is
+    # never a perfect knife edge): the PSF's rings then die within the tiles' halo.
+    edge = np.clip((1.0 - rho) / 0.15 + 0.5, 0.0, 1.0)
+    pupil = (0.5 - 0.5 * np.cos(np.pi * edge)).astype(np.complex64)
+    fill = float((np.abs(pupil) ** 2).mean())
     # The incoherent image's transfer function: the pupil's autocorrelation.
     psf_intensity = np.abs(scipy.fft.ifft2(pupil)) ** 2
     otf = scipy.fft.fft2(psf_intensity / psf_intensity.sum()).astype(np.complex64)
@@ -94,7 +97,12 @@ def _phases(row0: int, col0: int, key: int) -> np.ndarray:
     reads it at its own offset and orientation.
     """
     bank = _phase_bank()
-    oy, ox, flip = key & 0x3FF, (key >> 10) & 0x3FF, (key >> 20) & 3
+    # Mix the key (SplitMix64 finaliser) so that nearby keys read far-apart offsets.
+    z = (key + 0x9E3779B97F4A7C15) & 0xFFFFFFFFFFFFFFFF
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & 0xFFFFFFFFFFFFFFFF
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & 0xFFFFFFFFFFFFFFFF
+    z ^= z >> 31
+    oy, ox, flip = z & 0x3FF, (z >> 10) & 0x3FF, (z >> 20) & 3
     rows = (row0 + oy + np.arange(_TILE)) % _BANK
     cols = (col0 + ox + np.arange(_TILE)) % _BANK
     if flip & 1:
