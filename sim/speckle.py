@@ -172,22 +172,26 @@ def coherent_image(intensity: np.ndarray, *, oversample: int, cutoff: float, con
     out = np.zeros((hf, wf), np.float32)
     # Tile origins: cores of ``step`` samples, each with a halo read from its neighbours.
     padded = np.pad(img, ((_HALO, _TILE), (_HALO, _TILE)))
-    amp = np.sqrt(np.maximum(padded, 0.0))
-    tiles: list[tuple[int, int]] = []
-    for r in range(0, hf, step):
-        for c in range(0, wf, step):
-            if padded[r:r + _TILE, c:c + _TILE].max() > 0.0:
-                tiles.append((r, c))
-    if not tiles:
-        return out.reshape(hf // oversample, oversample, wf // oversample,
-                           oversample).mean(axis=(1, 3))
+    # Which cores have light within a halo of them: block maxima, then their neighbours
+    # (the halo is shorter than a core), instead of scanning every tile.
+    nr, nc = -(-hf // step), -(-wf // step)
+    blocks = np.zeros((nr * step, nc * step), np.float32)
+    blocks[:hf, :wf] = img
+    lit = blocks.reshape(nr, step, nc, step).max(axis=(1, 3)) > 0.0
+    near = lit.copy()
+    near[1:] |= lit[:-1]
+    near[:-1] |= lit[1:]
+    near[:, 1:] |= near[:, :-1].copy()
+    near[:, :-1] |= near[:, 1:].copy()
+    tiles = [(int(r) * step, int(c) * step) for r, c in zip(*np.nonzero(near), strict=True)]
     # Batches bound the memory (a few tiles of 128 x 128 complex at a time).
     batch = 64
     for b0 in range(0, len(tiles), batch):
         group = tiles[b0:b0 + batch]
         field = np.empty((len(group), _TILE, _TILE), np.complex64)
         for k, (r, c) in enumerate(group):
-            field[k] = amp[r:r + _TILE, c:c + _TILE] * _phases(origin[0] + r - _HALO,
+            amp = np.sqrt(np.maximum(padded[r:r + _TILE, c:c + _TILE], 0.0))
+            field[k] = amp * _phases(origin[0] + r - _HALO,
                                                               origin[1] + c - _HALO, key)
         spectrum = scipy.fft.fft2(field, axes=(1, 2), workers=-1)
         speckled = np.abs(scipy.fft.ifft2(spectrum * pupil, axes=(1, 2), workers=-1)) ** 2
