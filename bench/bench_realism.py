@@ -28,13 +28,15 @@ printed:
   lasers merged, cleaned, screened Poisson at depth 9, 2 % density trim), its
   distance to the true surface (mesh vertices plus area samples of the mesh,
   RMS and median) and its RMS over the limit (goal < 1: averaging over the
-  surface beats the per-point limit).
+  surface beats the per-point limit); also the RMS over the part of the mesh
+  within 1 mm of a scan point, which leaves out what Poisson filled in where
+  no laser looked (the vase's mouth, the star's inner corners).
 
 The last lines are a markdown table for the README and the medians over the
 cases of the three ratios.  Every figure comes from one process and one set
 of frames per case.
 
-Run: ``python bench/bench_realism.py [--cases vase:matte,star:dark] [--steps 200]
+Run: ``python bench/bench_realism.py [--cases vase:matte,star:dark] [--steps 240]
 [--realism webcam|ideal]``.
 """
 
@@ -47,6 +49,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 import scanner
 from scanner.models.mesh import Mesh
@@ -59,6 +62,8 @@ from sim.realism import REALISMS, dorsch_limit_mm
 from sim.truth import evaluate, surface_distances
 
 DEFAULT_CASES = "vase:matte,vase:glossy,vase:translucent,star:dark,cube:matte"
+#: A mesh sample this close to a scan point (mm) is on surface the lasers saw.
+SEEN_MM = 1.0
 
 
 @dataclass(frozen=True)
@@ -77,6 +82,8 @@ class CaseResult:
     horus_undist_rms_mm: float
     mesh_rms_mm: float
     mesh_median_mm: float
+    mesh_seen_rms_mm: float
+    mesh_seen: float
     seconds: float
 
     @property
@@ -135,12 +142,23 @@ def speckle_limit_mm(rig, cloud, angles: dict[int, float], outputs: dict[int, st
     return float(np.sqrt(np.mean(limits ** 2)))
 
 
-def mesh_errors(mesh: Mesh, obj: SimObject, samples: int, seed: int) -> np.ndarray:
-    """Distances (mm) from the mesh (vertices and area samples) to the true surface."""
+def mesh_errors(mesh: Mesh, obj: SimObject, scan: np.ndarray, samples: int, seed: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Distances (mm) from the mesh (vertices and area samples) to the true surface.
+
+    Returns
+    -------
+    errors : (M,) array
+        Every sample's distance, mm.
+    seen : (M,) bool array
+        Samples within :data:`SEEN_MM` of a scan point (``scan``, (N, 3) mm): the
+        surface the lasers saw, as opposed to what Poisson filled in.
+    """
     as_object = SimObject("mesh", mesh.vertices, mesh.triangles)
     pts = np.concatenate([mesh.vertices,
                           as_object.sample_surface(samples, np.random.default_rng(seed))[0]])
-    return surface_distances(obj, pts)
+    dist, _ = cKDTree(scan).query(pts, k=1, distance_upper_bound=SEEN_MM)
+    return surface_distances(obj, pts), np.isfinite(dist)
 
 
 def _rms_p95(obj: SimObject, parts: list[np.ndarray]) -> tuple[int, float, float]:
@@ -197,12 +215,14 @@ def bench_case(case: str, steps: int, realism: str, seed: int, size: tuple[int, 
     t1 = time.perf_counter()
     mesh, _ = mesh_cloud(result.cloud)
     mesh_s = time.perf_counter() - t1
-    merr = mesh_errors(mesh, obj, mesh_samples, seed)
+    merr, seen = mesh_errors(mesh, obj, result.cloud.points, mesh_samples, seed)
     res = CaseResult(case=case, points=len(result.cloud), rms_mm=acc.rms_mm, p95_mm=acc.p95_mm,
                      coverage=acc.coverage, limit_mm=limit, horus_points=h_n,
                      horus_rms_mm=h_rms, horus_p95_mm=h_p95, horus_undist_rms_mm=hu_rms,
                      mesh_rms_mm=float(np.sqrt(np.mean(merr ** 2))),
                      mesh_median_mm=float(np.median(merr)),
+                     mesh_seen_rms_mm=float(np.sqrt(np.mean(merr[seen] ** 2))) if seen.any()
+                     else float("nan"), mesh_seen=float(seen.mean()),
                      seconds=time.perf_counter() - t0)
 
     print(f"\n== {case}: {realism} realism, {steps} steps, 2 lasers, {size[0]}x{size[1]} ==")
@@ -216,7 +236,9 @@ def bench_case(case: str, steps: int, realism: str, seed: int, size: tuple[int, 
           f"({hu_rms / acc.rms_mm:.2f}x triscan)")
     print(f"mesh (Poisson, as `scan --mesh`): {len(mesh)} triangles in {mesh_s:.1f} s; "
           f"mesh -> true RMS {res.mesh_rms_mm:.4f} mm, median {res.mesh_median_mm:.4f} mm; "
-          f"mesh / limit {res.mesh_over_limit:.2f} [goal < 1]")
+          f"mesh / limit {res.mesh_over_limit:.2f} [goal < 1]; where scanned ("
+          f"{100 * res.mesh_seen:.0f} % of the mesh within {SEEN_MM:g} mm of a point) RMS "
+          f"{res.mesh_seen_rms_mm:.4f} mm, / limit {res.mesh_seen_rms_mm / limit:.2f}")
     print(f"{res.seconds:.0f} s (scan {scan_s:.0f} s)", flush=True)
     return res
 
@@ -238,7 +260,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", default=DEFAULT_CASES,
                         help="object:material pairs, comma separated")
-    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--steps", type=int, default=240)
     parser.add_argument("--realism", choices=REALISMS, default="webcam")
     parser.add_argument("--size", default="1280x960", help="camera WIDTHxHEIGHT")
     parser.add_argument("--mesh-samples", type=int, default=100_000)
@@ -256,13 +278,15 @@ def main() -> int:
           f"per case: RMS over the points' own distance and triangulation angle (nominal "
           f"300 mm / 30 deg: {nominal:.3f} mm)\n")
     print("| object:material | points | RMS | p95 | coverage | speckle limit | RMS / limit "
-          "| Horus RMS | Horus / triscan | Horus + undist. RMS | mesh RMS | mesh / limit |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| Horus RMS | Horus / triscan | Horus + undist. RMS | mesh RMS | mesh / limit "
+          "| mesh RMS where scanned (share) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         print(f"| {r.case} | {r.points / 1e3:.0f}k | {r.rms_mm:.3f} mm | {r.p95_mm:.3f} mm | "
               f"{100 * r.coverage:.1f} % | {r.limit_mm:.3f} mm | {r.over_limit:.2f} | "
               f"{r.horus_rms_mm:.3f} mm | {r.horus_ratio:.1f}x | {r.horus_undist_rms_mm:.3f} mm "
-              f"| {r.mesh_rms_mm:.3f} mm | {r.mesh_over_limit:.2f} |")
+              f"| {r.mesh_rms_mm:.3f} mm | {r.mesh_over_limit:.2f} | {r.mesh_seen_rms_mm:.3f} mm "
+              f"({100 * r.mesh_seen:.0f} %) |")
     med = {label: statistics.median(getattr(r, attr) for r in results) for label, attr in (
         ("points / limit", "over_limit"), ("Horus / triscan", "horus_ratio"),
         ("mesh / limit", "mesh_over_limit"))}
