@@ -54,7 +54,10 @@ def oversampling(wavelength_nm: float, f_number: float, pixel_pitch_um: float) -
     samples per pixel that must stay near or below Nyquist (0.5 cycles per sample).
     """
     fc_px = pupil_cutoff(wavelength_nm, f_number, pixel_pitch_um, 1)  # cycles per pixel
-    return int(min(8, max(2, math.ceil(4.0 * fc_px - 0.3))))
+    # At least the amplitude's Nyquist rate (a cut-off below 0.45 cycles per sample);
+    # large pixels (a low resolution) need many samples each, which costs as much as a
+    # high resolution's stripe.
+    return int(max(2, math.ceil(4.0 * fc_px - 0.3), math.ceil(fc_px / 0.45)))
 
 
 def grain_px(wavelength_nm: float, f_number: float, pixel_pitch_um: float) -> float:

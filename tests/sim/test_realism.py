@@ -283,3 +283,25 @@ def test_a_glossy_table_mirrors_the_laser_onto_the_object() -> None:
     # vertical mirrors into itself, so the secondary stripe lies on or beside the direct one.
     assert irr.max() < 0.1 * direct.max()
     assert np.intersect1d(sel, direct_sel).size > 0.5 * sel.size
+
+
+def test_scan_and_resume_under_webcam_realism(tmp_path) -> None:
+    """``--sim-realism`` and ``--sim-material`` reach the simulator; the session keeps them."""
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from cliutil import triscan
+
+    small = ("--resolution", "320x240", "--steps", "8", "--lasers", "left", "--no-progress")
+    proc = triscan("scan", "--sim", *small, "--sim-realism", "webcam", "--sim-material",
+                   "translucent", "--session", "s", "--out", "w.ply", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    rig = json.loads((tmp_path / "s" / "session.json").read_text())["rig"]
+    assert rig["realism"] == "webcam" and rig["material"] == "translucent"
+    assert (tmp_path / "w.ply").stat().st_size > 1000
+    bad = triscan("scan", "--sim", *small, "--sim-realism", "film", cwd=tmp_path)
+    assert bad.returncode == 2 and "invalid choice: 'film'" in bad.stderr
+    proc = triscan("calibrate", "--help", cwd=tmp_path)
+    assert "--sim-realism" in proc.stdout
