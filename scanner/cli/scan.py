@@ -88,6 +88,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                       help="simulator: turn the object before it is placed, e.g. x90 (on its "
                            "side) or x90,z30: a second pose for --merge-with")
     add_realism_options(scan)
+    scan.add_argument("--sim-light", type=float, default=1.0, metavar="F",
+                      help="simulator: room light (ambient and the lamp, which also lights the "
+                           "laser-off frames) as a fraction of normal (0.05: a dark room)")
     add_model_options(scan)
     scan.add_argument("--no-progress", action="store_true", help="no progress bar")
     scan.set_defaults(func=cmd_scan)
@@ -123,7 +126,8 @@ def _rig_options(args: argparse.Namespace) -> RigOptions:
                             noise=not args.no_noise, firmware=args.firmware,
                             projector=structured, faults=parse_sim_faults(args.sim_faults),
                             camera_lag_s=lag, timeout_s=args.timeout,
-                            realism=args.sim_realism, material=args.sim_material)
+                            realism=args.sim_realism, material=args.sim_material,
+                            light=args.sim_light)
 
 
 def cmd_scan(args: argparse.Namespace) -> int:
