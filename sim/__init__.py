@@ -9,6 +9,10 @@ never imports it.
 * :mod:`sim.rig`: geometry and optics of the scanner; :mod:`sim.objects`: the objects;
   :mod:`sim.render`: ray-cast camera frames; :mod:`sim.camera`, :mod:`sim.projector`:
   the devices; :mod:`sim.board`: the person who holds the calibration board.
+* Image formation from physics (``realism="webcam"``, :mod:`sim.realism`): :mod:`sim.laser_light`
+  (stripes, mirrored and subsurface light), :mod:`sim.speckle` (the coherent field through
+  the pupil), :mod:`sim.materials`, :mod:`sim.webcam` (MJPG/YUYV, vignetting, depth of
+  field); :mod:`sim.view` holds the per-angle geometry they share.
 * :mod:`sim.firmware` (with :mod:`sim.protocol` and :mod:`sim.motion`): the virtual board,
   reached through :mod:`sim.transport` and :mod:`sim.urlhandler`; :mod:`sim.simavr` runs
   the real C firmware instead.
