@@ -17,10 +17,23 @@ the simulator's ground truth:
   and Horus', and the scan's wall time split into rendering and triscan's own
   processing (the baselines' work during the scan is timed and left out).
 
-Simulator realism: shot and read noise, 0.6 px optical blur, gamma 2.2, lens
-distortion (k1 = -0.09), textured objects; no laser speckle.
+Simulator realism (``--realism``; each run prints which one produced its figures):
 
-Run: ``python bench/bench_scan.py [--objects vase,star,cube] [--steps 720]``.
+``webcam`` (the default)
+    :func:`sim.realism.apply_realism`: a 3.7 mm f/2 webcam lens focused at
+    300 mm (depth of field, vignetting), 6000 e- full well and 5 e- read noise,
+    MJPG 4:2:2 at quality 85, a 650 nm single-mode diode line laser forming
+    fully developed speckle through the lens pupil, a semi-glossy table whose
+    mirror image of the laser lights the object from below; lens distortion
+    (k1 = -0.09), textured matte objects.  Speckle bounds the point error
+    here (see ``bench/bench_realism.py`` for the Dorsch-Haeusler limit).
+``ideal``
+    The method's floor: shot and read noise, 0.6 px optical blur, gamma 2.2,
+    lens distortion, textured objects; no laser speckle, no JPEG.  The README's
+    figures up to 2026-12-16 were measured with it.
+
+Run: ``python bench/bench_scan.py [--objects vase,star,cube] [--steps 720]
+[--realism webcam|ideal]``.
 """
 
 from __future__ import annotations
@@ -37,11 +50,12 @@ import scanner
 from scanner.processing.geometry import CameraModel
 from scanner.processing.laser import extract_line, extract_line_baseline
 from scanner.processing.triangulate import camera_to_object, triangulate_laser
+from sim.realism import REALISMS
 from sim.truth import evaluate, surface_distances
 
 
-def bench_object(name: str, steps: int, seed: int) -> dict[str, float]:
-    rig = scanner.open_rig(scanner.SimulatorOptions(object=name, seed=seed))
+def bench_object(name: str, steps: int, seed: int, realism: str) -> dict[str, float]:
+    rig = scanner.open_rig(scanner.SimulatorOptions(object=name, seed=seed, realism=realism))
     cal = rig.exact_calibration()
     settings = scanner.ScanSettings(steps=steps)
     pinhole = CameraModel(cal.camera.matrix, np.zeros(5), cal.camera.size)
@@ -93,7 +107,7 @@ def bench_object(name: str, steps: int, seed: int) -> dict[str, float]:
     rig.close()
 
     print(f"\n== {name}: {steps} steps, 2 lasers, {rig.rig.camera.width}x"
-          f"{rig.rig.camera.height}, noise on ==")
+          f"{rig.rig.camera.height}, noise on, {realism} realism ==")
     print(f"triscan : {acc.summary()}")
     for label, (pts, rms, p95) in rows.items():
         print(f"{label}: {len(pts)} points: RMS {rms:.4f} mm, p95 {p95:.4f} mm; ratio to "
@@ -140,10 +154,12 @@ def main() -> int:
     parser.add_argument("--objects", default="vase,star,cube")
     parser.add_argument("--steps", type=int, default=720)
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--realism", choices=REALISMS, default="webcam",
+                        help="simulator image formation (default webcam)")
     args = parser.parse_args()
-    results = {name: bench_object(name, args.steps, args.seed)
+    results = {name: bench_object(name, args.steps, args.seed, args.realism)
                for name in args.objects.split(",")}
-    print("\nsummary:")
+    print(f"\nsummary ({args.realism} realism, {args.steps} steps):")
     for name, r in results.items():
         print(f"  {name:10s} RMS {r['rms']:.4f} mm  p95 {r['p95']:.4f} mm  "
               f"coverage {100 * r['coverage']:.1f} %  {'met' if r['ok'] else 'NOT met'}")
