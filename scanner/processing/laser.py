@@ -47,6 +47,8 @@ import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
+from scanner.processing.stripe_fit import run_ids, smooth_along, subsurface_shift
+
 __all__ = [
     "LaserLine",
     "LineParams",
@@ -161,6 +163,23 @@ class LineParams:
         ``max_jump`` plus their mean width apart, pixels: a stripe slanting
         across the rows (on a face seen edge-on, such as the top of a box)
         is wide in each row by about as much as it moves from row to row.
+    along_sigma : float
+        Smoothing of the centres along the stripe, rows: a local linear fit
+        with Gaussian weights of this sigma through the centres of the same
+        run (:func:`scanner.processing.stripe_fit.smooth_along`).  Laser
+        speckle moves each row's centre independently; the surface does not.
+        0 keeps one independent centre per row.  The default 1.5 lowered the
+        per-frame RMS point error on the simulator by 10-25 % under both
+        ``ideal`` and ``webcam`` realism (bench/bench_extract.py); 2-3 helps
+        webcam frames more but blurs sharp edges of ideal ones.
+    subsurface : bool
+        Correct the shift of a translucent material: light scattered under
+        the surface gives the stripe profile an exponential tail into the
+        body, which moves its centre by the tail's mean ``tau``; with this
+        on, each centre is the profile's centroid minus ``tau`` estimated
+        from the third moment (the median of its run).  Measured on the
+        simulator: translucent errors fall about 3.5x, but on opaque
+        materials the noisy moment adds ~0.05 mm, so it is off by default.
     """
 
     min_contrast: float = 12.0
@@ -175,6 +194,8 @@ class LineParams:
     fit_floor: float = 0.1
     min_run: int = 3
     max_jump: float = 4.0
+    along_sigma: float = 1.5
+    subsurface: bool = False
 
     def __post_init__(self) -> None:
         def finite(name: str, value: object) -> float:
@@ -222,6 +243,10 @@ class LineParams:
             raise ValueError(f"LineParams.min_run must be an int >= 1, got {self.min_run!r}")
         if finite("max_jump", self.max_jump) <= 0:
             raise ValueError(f"LineParams.max_jump must be > 0, got {self.max_jump}")
+        if finite("along_sigma", self.along_sigma) < 0:
+            raise ValueError(f"LineParams.along_sigma must be >= 0, got {self.along_sigma}")
+        if not isinstance(self.subsurface, bool | np.bool_):
+            raise ValueError(f"LineParams.subsurface must be a bool, got {self.subsurface!r}")
         if self.saturation_level is not None and (
             finite("saturation_level", self.saturation_level) <= 0
         ):
@@ -535,25 +560,29 @@ def extract_line(
     )
     rows = r[ok] + y0
     cols = j[ok] + offset[ok] + x0
-    keep = _in_runs(rows, cols, width[ok], params.min_run, params.max_jump)
+    runs = run_ids(rows, cols, width[ok], params.max_jump)
+    keep = np.bincount(runs)[runs] >= params.min_run if runs.size else np.ones(0, bool)
+    rows, cols, width_k = rows[keep], cols[keep], width[ok][keep]
+    if params.subsurface or params.along_sigma > 0.0:
+        # Dropping short runs leaves the others whole, so their numbering still holds.
+        runs = runs[keep]
+    if params.subsurface and rows.size:
+        sel = np.flatnonzero(ok)[keep]
+        # Window on the fitted centre, not the peak pixel: a skewed profile's peak sits
+        # on its steep side, and a window there would cut the tail off.
+        c0 = np.clip(np.rint(cols - x0).astype(np.int64), 0, w - 1)
+        tight = run_ids(rows, cols, np.zeros_like(cols), params.max_jump)
+        mu, tau = subsurface_shift(d, sel, c0, width_k, tight, min_half=params.window)
+        fixed = np.isfinite(mu)
+        cols = np.where(fixed, c0 + mu - tau + x0, cols)
+    if params.along_sigma > 0.0:
+        cols = smooth_along(rows, cols, runs, params.along_sigma)
     return LaserLine(
-        rows=rows[keep],
-        cols=cols[keep],
+        rows=rows,
+        cols=cols,
         peak=peak[ok][keep],
-        width=width[ok][keep],
+        width=width_k,
     )
-
-
-def _in_runs(
-    rows: np.ndarray, cols: np.ndarray, width: np.ndarray, min_run: int, max_jump: float
-) -> np.ndarray:
-    """Mask of points (rows ascending) lying in runs of >= min_run coherent consecutive rows."""
-    if min_run <= 1 or rows.size == 0:
-        return np.ones(rows.size, bool)
-    reach = max_jump + 0.5 * (width[1:] + width[:-1])
-    linked = (np.diff(rows) == 1) & (np.abs(np.diff(cols)) <= reach)
-    run_id = np.concatenate([[0], np.cumsum(~linked)])
-    return np.bincount(run_id)[run_id] >= min_run
 
 
 # What Horus (bq/horus) does by default when scanning, paraphrased from

@@ -7,15 +7,29 @@ import numpy as np
 import pytest
 
 from scanner.processing.laser import LaserLine, LineParams, extract_line, extract_line_baseline
+from scanner.processing.stripe_fit import run_ids, smooth_along
 
 H, W = 240, 320
 
 
 def stripe_centres(rng: np.random.Generator, h: int = H, w: int = W) -> np.ndarray:
-    """(h,) slanted, curved stripe centres with a random sub-pixel part in [-0.5, 0.5]."""
+    """(h,) slanted, curved stripe centres, a continuous surface's, at a random sub-pixel phase.
+
+    The slope (0.12 px/row) sweeps every sub-pixel phase along the stripe.  No
+    per-row jitter: no surface does that, and ``extract_line`` smooths along the
+    stripe (``LineParams.along_sigma``); :data:`PER_ROW` turns that off.
+    """
     v = np.arange(h)
-    base = 0.4 * w + 0.12 * v + 6.0 * np.sin(v / 30.0)
-    return np.round(base) + rng.uniform(-0.5, 0.5, h)
+    return 0.4 * w + 0.12 * v + 6.0 * np.sin(v / 30.0) + rng.uniform(-0.5, 0.5)
+
+
+def jittered_centres(rng: np.random.Generator, h: int = H, w: int = W) -> np.ndarray:
+    """(h,) stripe centres with an independent random sub-pixel part per row."""
+    return np.round(stripe_centres(rng, h, w)) + rng.uniform(-0.5, 0.5, h)
+
+
+#: One independent centre per row: the cross-section fit alone.
+PER_ROW = LineParams(along_sigma=0.0)
 
 
 def gaussian_rows(centres: np.ndarray, sigma: float, amp: float, w: int = W) -> np.ndarray:
@@ -89,7 +103,7 @@ def test_gaussian_fit_unbiased_without_quantisation(sigma: float) -> None:
     on, off, centres = make_pair(
         sigma=sigma, amp=200.0, full_scale=65535.0, dtype=np.uint16, seed=3
     )
-    line = extract_line(on, off)
+    line = extract_line(on, off, PER_ROW)
     assert len(line) == H
     err = errors(line, centres)
     assert np.max(np.abs(err)) < 2e-3
@@ -232,7 +246,7 @@ def test_pedestal_under_the_stripe_does_not_bias(sigma: float) -> None:
     rng = np.random.default_rng(19)
     c = stripe_centres(rng)
     on = gaussian_rows(c, sigma, 100.0) + 15.0
-    line = extract_line(np.rint(on * 257.0).astype(np.uint16))
+    line = extract_line(np.rint(on * 257.0).astype(np.uint16), params=PER_ROW)
     assert len(line) == H
     assert np.max(np.abs(line.cols - c[line.rows])) < 5e-3
 
@@ -433,6 +447,9 @@ def test_bad_roi_raises(roi: tuple[int, int, int, int]) -> None:
         {"saturation_level": 0.0},
         {"fit_floor": 0.5},
         {"min_contrast": float("inf")},
+        {"along_sigma": -1.0},
+        {"along_sigma": float("nan")},
+        {"subsurface": 1},
     ],
 )
 def test_bad_params_raise(kwargs: dict) -> None:
@@ -464,3 +481,61 @@ def test_run_filter_splits_at_jumps() -> None:
         centre = 50.0 if row % 2 == 0 else 150.0  # alternating: no coherent run
         on[row] = np.clip(100 * np.exp(-0.5 * ((cols - centre) / 1.5) ** 2), 0, 255)
     assert len(extract_line(on, np.zeros_like(on))) == 0
+
+
+def test_smoothing_along_the_stripe_averages_speckle_out() -> None:
+    # Speckle moves each row's centre independently (here +-0.3 px RMS) while the
+    # surface is smooth: the fit along the stripe must take most of that out.
+    rng = np.random.default_rng(23)
+    truth = stripe_centres(rng)
+    seen = truth + rng.normal(0.0, 0.3, H)
+    on = np.rint(gaussian_rows(seen, 1.5, 150.0) + 5.0).astype(np.uint8)
+    off = np.full_like(on, 5)
+    per_row = extract_line(on, off, PER_ROW)
+    smooth = extract_line(on, off)
+    assert len(smooth) == len(per_row) == H
+    rms_row = np.sqrt(np.mean((per_row.cols - truth) ** 2))
+    rms_smooth = np.sqrt(np.mean((smooth.cols - truth) ** 2))
+    assert rms_row == pytest.approx(0.3, rel=0.2)
+    assert rms_smooth < 0.6 * rms_row
+
+
+def test_smooth_along_keeps_lines_and_runs_apart() -> None:
+    # A straight slanted line stays exact up to the ends of its run (a local line,
+    # not a moving average), and a second run 30 px over is not pulled toward it.
+    rows = np.r_[np.arange(0, 40), np.arange(40, 60)]
+    cols = np.r_[100.0 + 0.7 * np.arange(40), 130.0 + 0.7 * np.arange(40, 60)]
+    runs = run_ids(rows, cols, np.full(rows.size, 3.0), 4.0)
+    np.testing.assert_array_equal(runs, np.r_[np.zeros(40), np.ones(20)])
+    out = smooth_along(rows, cols, runs, 2.0)
+    np.testing.assert_allclose(out, cols, atol=1e-9)
+    np.testing.assert_array_equal(smooth_along(rows, cols, runs, 0.0), cols)
+    noisy = cols + np.where(np.arange(rows.size) % 2 == 0, 0.2, -0.2)
+    assert np.max(np.abs(smooth_along(rows, noisy, runs, 2.0) - cols)) < 0.12
+
+
+def exgauss_rows(centres: np.ndarray, sigma: float, tau: float, amp: float) -> np.ndarray:
+    """(H, W) Gaussian profiles convolved with an exponential tail of mean ``tau`` px (> 0:
+    toward larger columns), as subsurface scattering makes them; peak about ``amp``."""
+    x = np.arange(W, dtype=np.float64)
+    t = np.arange(0.0, 8.0 * abs(tau), 0.05)
+    k = np.exp(-t / abs(tau))
+    k /= k.sum()
+    prof = np.zeros((centres.size, W))
+    for shift, weight in zip(np.sign(tau) * t, k, strict=True):
+        prof += weight * np.exp(-0.5 * ((x[None, :] - centres[:, None] - shift) / sigma) ** 2)
+    return amp * prof / prof.max(axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("tau", [1.2, -1.2])
+def test_subsurface_correction_finds_the_entry_point(tau: float) -> None:
+    # A translucent profile: its centre is tau px into the body; the moment
+    # correction puts it back on the surface, on either side.
+    truth = stripe_centres(np.random.default_rng(5))
+    on = np.rint(exgauss_rows(truth, 2.0, tau, 180.0) * 257.0).astype(np.uint16)
+    off = np.zeros_like(on)
+    plain = extract_line(on, off)
+    fixed = extract_line(on, off, LineParams(subsurface=True))
+    assert len(fixed) == len(plain) == H
+    assert abs(np.median(plain.cols - truth) - tau) < 0.5 * abs(tau)
+    assert np.max(np.abs(fixed.cols - truth)) < 0.15

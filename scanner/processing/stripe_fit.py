@@ -1,0 +1,165 @@
+"""Refinements of a laser stripe along its length, used by ``laser.extract_line``.
+
+A stripe's per-row centres are noisy mostly through laser speckle, whose grains
+are independent from one row to the next to a good degree; the surface under
+the stripe is smooth over a few rows.  :func:`smooth_along` fits a local line
+through the centres of neighbouring rows of the same run (a locally weighted
+linear regression), which averages the speckle out but, unlike a plain moving
+average, leaves a straight slanted stripe, also at the ends of a run,
+unbiased.
+
+:func:`subsurface_shift` estimates how far subsurface scattering (a translucent
+material) pushes the light centroid into the body: the profile across the
+stripe is then the beam's Gaussian convolved with an exponential tail, whose
+mean ``tau`` is ``cbrt(m3 / 2)`` (``m3`` the third central moment).
+
+Both work on arrays of accepted stripe points, never loop over image rows.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.ndimage import correlate1d
+
+__all__ = ["run_ids", "smooth_along", "subsurface_shift"]
+
+
+def run_ids(rows: np.ndarray, cols: np.ndarray, width: np.ndarray, max_jump: float) -> np.ndarray:
+    """Run index of each stripe point: consecutive rows whose centres join up.
+
+    Parameters
+    ----------
+    rows : (M,) int array
+        Image rows, increasing.
+    cols : (M,) float array
+        Stripe centres, pixels.
+    width : (M,) float array
+        Stripe widths (FWHM), pixels.
+    max_jump : float
+        Two consecutive rows join when their centres are at most ``max_jump``
+        plus their mean width apart, pixels (as :class:`LineParams` says).
+
+    Returns
+    -------
+    (M,) int64 array
+        0, 1, ... numbering the runs in row order.
+    """
+    if rows.size == 0:
+        return np.zeros(0, np.int64)
+    reach = max_jump + 0.5 * (width[1:] + width[:-1])
+    linked = (np.diff(rows) == 1) & (np.abs(np.diff(cols)) <= reach)
+    return np.concatenate([[0], np.cumsum(~linked)]).astype(np.int64)
+
+
+def smooth_along(rows: np.ndarray, cols: np.ndarray, runs: np.ndarray,
+                 sigma: float) -> np.ndarray:
+    """Stripe centres smoothed along the stripe by a local linear fit within each run.
+
+    Parameters
+    ----------
+    rows : (M,) int array
+        Image rows, increasing.
+    cols : (M,) float array
+        Stripe centres, pixels.
+    runs : (M,) int array
+        Run index of each point (:func:`run_ids`); runs are never mixed.
+    sigma : float
+        Gaussian weight of the neighbours, rows (truncated at 3 sigma); 0
+        returns ``cols`` unchanged.
+
+    Returns
+    -------
+    (M,) float64 array
+        Centres, pixels: the value at each row of the weighted least-squares
+        line through the run's centres within ``3 sigma`` rows.
+    """
+    cols = np.asarray(cols, np.float64)
+    if sigma <= 0.0 or cols.size < 2:
+        return cols.copy()
+    radius = max(1, math.ceil(3.0 * sigma))
+    # Lay the points out on one axis, runs separated by empty slots, so one
+    # correlation serves every run without mixing them.
+    pos = rows - rows[0] + runs * (2 * radius + 1)
+    n = int(pos[-1]) + 1
+    m = np.zeros(n)
+    y = np.zeros(n)
+    m[pos] = 1.0
+    y[pos] = cols - cols.mean()  # centred: keeps the sums well conditioned
+    t = np.arange(-radius, radius + 1, dtype=np.float64)
+    g = np.exp(-0.5 * (t / sigma) ** 2)
+    # S_k = sum m g t^k, T_k = sum m y g t^k, t = neighbour row - this row.
+    s0 = correlate1d(m, g, mode="constant")[pos]
+    s1 = correlate1d(m, g * t, mode="constant")[pos]
+    s2 = correlate1d(m, g * t * t, mode="constant")[pos]
+    t0 = correlate1d(y, g, mode="constant")[pos]
+    t1 = correlate1d(y, g * t, mode="constant")[pos]
+    det = s0 * s2 - s1 * s1
+    # A run of one or two points has no usable line (det ~ 0): keep the weighted mean.
+    ok = det > 1e-9 * s0 * s0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        line = np.where(ok, (s2 * t0 - s1 * t1) / np.where(ok, det, 1.0), t0 / s0)
+    return line + cols.mean()
+
+
+def subsurface_shift(d: np.ndarray, rows: np.ndarray, peak_cols: np.ndarray,
+                     width: np.ndarray, runs: np.ndarray, *, min_half: int = 3,
+                     max_half: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid of the stripe profile and the shift that subsurface scattering gives it.
+
+    Parameters
+    ----------
+    d : (h, w) float array
+        The on - off difference, levels.
+    rows : (M,) int array
+        Rows of ``d`` with a stripe point.
+    peak_cols : (M,) int array
+        Column of each row's peak pixel.
+    width : (M,) float array
+        FWHM of each row, pixels: the centroid window is ``1.5 * width`` either
+        side (the tail must be inside it), clipped to ``[min_half, max_half]``.
+    runs : (M,) int array
+        Run index of each row (:func:`run_ids`): the shift is a property of
+        the material and the geometry, so one value (the median) per run.
+    min_half, max_half : int
+        Bounds of the centroid window's half-width, pixels.
+
+    Returns
+    -------
+    centroid : (M,) float64 array
+        Intensity-weighted mean column offset from ``peak_cols``, pixels
+        (NaN without signal), over the window, after removing the lower of
+        the two levels just outside it.
+    tau : (M,) float64 array
+        Mean of the exponential tail, ``cbrt(m3 / 2)``, pixels, signed (positive:
+        the tail runs toward larger columns); the median of its run.
+    """
+    w = d.shape[1]
+    offs = np.arange(-max_half - 2, max_half + 3)
+    half = np.clip(np.ceil(1.5 * np.nan_to_num(width)), min_half, max_half)
+    cols = peak_cols[:, None] + offs
+    inside = (cols >= 0) & (cols < w)
+    v = np.where(inside, d[rows[:, None], np.clip(cols, 0, w - 1)], 0.0).astype(np.float64)
+    a = np.abs(offs)[None, :]
+    # Pedestal: the lower of the two 2-pixel shoulders just outside the window.
+    shoulder = (a > half[:, None]) & (a <= half[:, None] + 2) & inside
+    left, right = shoulder & (offs < 0), shoulder & (offs > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ped_l = np.where(left, v, 0.0).sum(axis=1) / left.sum(axis=1)
+        ped_r = np.where(right, v, 0.0).sum(axis=1) / right.sum(axis=1)
+    pedestal = np.nan_to_num(np.fmin(ped_l, ped_r))
+    v = np.where((a <= half[:, None]) & inside, np.maximum(v - pedestal[:, None], 0.0), 0.0)
+    m0 = v.sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mu = (v @ offs.astype(np.float64)) / m0
+        x = offs[None, :] - mu[:, None]
+        m3 = (v * x**3).sum(axis=1) / m0
+    tau = np.cbrt(np.nan_to_num(m3) / 2.0)
+    if tau.size:
+        # Median per run: sort by (run, tau) and take each run's middle element.
+        order = np.lexsort((tau, runs))
+        count = np.bincount(runs)
+        start = np.concatenate([[0], np.cumsum(count)[:-1]])
+        tau = tau[order][start + count // 2][runs]
+    return mu, tau
