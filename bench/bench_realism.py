@@ -36,7 +36,7 @@ The last lines are a markdown table for the README and the medians over the
 cases of the three ratios.  Every figure comes from one process and one set
 of frames per case.
 
-Run: ``python bench/bench_realism.py [--cases vase:matte,star:dark] [--steps 240]
+Run: ``python bench/bench_realism.py [--cases vase:matte,star:dark] [--steps 180]
 [--realism webcam|ideal]``.
 """
 
@@ -260,7 +260,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", default=DEFAULT_CASES,
                         help="object:material pairs, comma separated")
-    parser.add_argument("--steps", type=int, default=240)
+    parser.add_argument("--steps", type=int, default=180)
     parser.add_argument("--realism", choices=REALISMS, default="webcam")
     parser.add_argument("--size", default="1280x960", help="camera WIDTHxHEIGHT")
     parser.add_argument("--mesh-samples", type=int, default=100_000)
