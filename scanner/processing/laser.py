@@ -34,6 +34,15 @@ Method of :func:`extract_line`
    are saturated use the midpoint of the two half-maximum crossings instead
    (the log of a flat top is no parabola).  A centre outside the fit window or
    outside the half-maximum crossings is a failed fit and the row is dropped.
+5. Runs: consecutive rows whose centres join up (``min_run``, ``max_jump``);
+   shorter runs are dropped.
+6. Optionally (``subsurface``), translucent materials: the centre becomes the
+   profile's centroid minus the mean of its exponential tail
+   (:func:`scanner.processing.stripe_fit.subsurface_shift`).
+7. Centres smoothed along the stripe within each run by a local linear fit
+   (``along_sigma`` rows, ``edge_sigma`` where the two fits differ by more than
+   ``edge_tolerance``): speckle moves each row's centre independently, the
+   surface does not.
 
 No step loops over rows in Python.
 """
@@ -168,18 +177,28 @@ class LineParams:
         with Gaussian weights of this sigma through the centres of the same
         run (:func:`scanner.processing.stripe_fit.smooth_along`).  Laser
         speckle moves each row's centre independently; the surface does not.
-        0 keeps one independent centre per row.  The default 1.5 lowered the
-        per-frame RMS point error on the simulator by 10-25 % under both
-        ``ideal`` and ``webcam`` realism (bench/bench_extract.py); 2-3 helps
-        webcam frames more but blurs sharp edges of ideal ones.
+        0 keeps one independent centre per row.
+    edge_sigma : float
+        The narrower fit, rows, used where the ``along_sigma`` fit departs
+        from it by more than ``edge_tolerance``: edges and corners, which the
+        wide fit would round off; at most ``along_sigma`` takes effect.
+    edge_tolerance : float
+        Pixels; a departure below it is taken for noise (0.2 px is about 0.05
+        mm on the simulated rig, under the speckle noise of one point).
+        Measured (bench/bench_extract.py, per-frame RMS point error): webcam
+        matte vase 0.054 mm per row -> 0.041 (1.5 rows alone) -> 0.033 (3 / 1.5
+        / 0.2); ideal star, sharp edges: 0.034 -> 0.030 -> 0.030, where 3 rows
+        alone gives 0.042.
     subsurface : bool
         Correct the shift of a translucent material: light scattered under
         the surface gives the stripe profile an exponential tail into the
         body, which moves its centre by the tail's mean ``tau``; with this
         on, each centre is the profile's centroid minus ``tau`` estimated
         from the third moment (the median of its run).  Measured on the
-        simulator: translucent errors fall about 3.5x, but on opaque
-        materials the noisy moment adds ~0.05 mm, so it is off by default.
+        simulator: translucent errors fall 4x (0.44 -> 0.11 mm), but on
+        opaque materials the cube root of a small, noisy third moment is a
+        false shift of 0.3-0.8 px (matte vase 0.04 -> 0.13 mm), and the
+        profile's skewness does not tell the two apart: off by default.
     """
 
     min_contrast: float = 12.0
@@ -194,7 +213,9 @@ class LineParams:
     fit_floor: float = 0.1
     min_run: int = 3
     max_jump: float = 4.0
-    along_sigma: float = 1.5
+    along_sigma: float = 3.0
+    edge_sigma: float = 1.5
+    edge_tolerance: float = 0.2
     subsurface: bool = False
 
     def __post_init__(self) -> None:
@@ -245,6 +266,12 @@ class LineParams:
             raise ValueError(f"LineParams.max_jump must be > 0, got {self.max_jump}")
         if finite("along_sigma", self.along_sigma) < 0:
             raise ValueError(f"LineParams.along_sigma must be >= 0, got {self.along_sigma}")
+        if finite("edge_sigma", self.edge_sigma) < 0:
+            raise ValueError(f"LineParams.edge_sigma must be >= 0, got {self.edge_sigma}")
+        if finite("edge_tolerance", self.edge_tolerance) < 0:
+            raise ValueError(
+                f"LineParams.edge_tolerance must be >= 0, got {self.edge_tolerance}"
+            )
         if not isinstance(self.subsurface, bool | np.bool_):
             raise ValueError(f"LineParams.subsurface must be a bool, got {self.subsurface!r}")
         if self.saturation_level is not None and (
@@ -576,7 +603,9 @@ def extract_line(
         fixed = np.isfinite(mu)
         cols = np.where(fixed, c0 + mu - tau + x0, cols)
     if params.along_sigma > 0.0:
-        cols = smooth_along(rows, cols, runs, params.along_sigma)
+        wide = smooth_along(rows, cols, runs, params.along_sigma)
+        narrow = smooth_along(rows, cols, runs, min(params.edge_sigma, params.along_sigma))
+        cols = np.where(np.abs(wide - narrow) > params.edge_tolerance, narrow, wide)
     return LaserLine(
         rows=rows,
         cols=cols,

@@ -88,10 +88,12 @@ def errors(line: LaserLine, centres: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("sigma", [0.8, 1.0, 1.5, 2.0, 2.5, 3.0])
 def test_noise_free_subpixel_error(sigma: float) -> None:
     on, off, centres = make_pair(sigma=sigma, amp=200.0, seed=int(sigma * 10))
-    line = extract_line(on, off)
+    line = extract_line(on, off, PER_ROW)
     assert len(line) == H
     np.testing.assert_array_equal(line.rows, np.arange(H))
     assert np.max(np.abs(errors(line, centres))) < 0.02
+    # Smoothed along the stripe: the curvature (6 px over 30 rows) costs < 0.04 px.
+    assert np.max(np.abs(errors(extract_line(on, off), centres))) < 0.04
     fwhm = 2.0 * np.sqrt(2.0 * np.log(2.0)) * sigma
     assert np.median(line.width) == pytest.approx(fwhm, rel=0.15)
     assert np.median(line.peak) == pytest.approx(200.0, rel=0.1)
@@ -174,7 +176,7 @@ def test_secondary_reflection_rejects_the_row() -> None:
 
 def test_narrow_stripe_and_hot_pixels() -> None:
     on, off, centres = make_pair(sigma=0.5, amp=200.0, seed=17)
-    line = extract_line(on, off)
+    line = extract_line(on, off, PER_ROW)
     assert len(line) == H
     assert np.max(np.abs(errors(line, centres))) < 0.02
 
@@ -221,7 +223,7 @@ def test_saturation_level_for_12_bit_data_in_uint16() -> None:
 
 def test_uint16_frames_scale_the_contrast_threshold() -> None:
     on, off, centres = make_pair(amp=150.0, full_scale=65535.0, dtype=np.uint16, seed=8)
-    line = extract_line(on, off)
+    line = extract_line(on, off, PER_ROW)
     assert len(line) == H
     assert np.median(line.peak) == pytest.approx(150.0, rel=0.05)  # still 8-bit levels
     assert np.max(np.abs(errors(line, centres))) < 0.01
@@ -266,7 +268,7 @@ def test_channel_weights_select_the_laser_colour() -> None:
 def test_roi_limits_search_and_keeps_frame_coordinates() -> None:
     on, off, centres = make_pair(seed=14)
     roi = (60, 50, 260, 180)
-    line = extract_line(on, off, roi=roi)
+    line = extract_line(on, off, PER_ROW, roi=roi)
     np.testing.assert_array_equal(line.rows, np.arange(50, 180))
     assert np.max(np.abs(errors(line, centres))) < 0.02
     # An roi beside the stripe finds nothing.
@@ -450,6 +452,8 @@ def test_bad_roi_raises(roi: tuple[int, int, int, int]) -> None:
         {"along_sigma": -1.0},
         {"along_sigma": float("nan")},
         {"subsurface": 1},
+        {"edge_sigma": -1.0},
+        {"edge_tolerance": -0.1},
     ],
 )
 def test_bad_params_raise(kwargs: dict) -> None:
@@ -539,3 +543,20 @@ def test_subsurface_correction_finds_the_entry_point(tau: float) -> None:
     assert len(fixed) == len(plain) == H
     assert abs(np.median(plain.cols - truth) - tau) < 0.5 * abs(tau)
     assert np.max(np.abs(fixed.cols - truth)) < 0.15
+
+
+def test_edges_keep_the_narrow_fit() -> None:
+    # A corner (the stripe turns by 1.5 px/row) is rounded off by the wide fit;
+    # there the narrow one takes over, while straight parts get the wide one.
+    rows = np.arange(80)
+    cols = 100.0 + np.where(rows < 40, 0.0, 1.5 * (rows - 40))
+    on = np.rint(gaussian_rows(cols, 1.5, 150.0, w=W)[:80] * 257.0).astype(np.uint16)
+    truth = cols
+    line = extract_line(on, np.zeros_like(on), LineParams(max_jump=6.0))
+    wide_only = extract_line(on, np.zeros_like(on),
+                             LineParams(max_jump=6.0, edge_tolerance=1e3))
+    assert len(line) == len(wide_only) == 80
+    near = np.abs(rows - 40) <= 3
+    assert np.max(np.abs(wide_only.cols - truth)[near]) > 0.5
+    assert np.max(np.abs(line.cols - truth)[near]) < 0.5 * np.max(
+        np.abs(wide_only.cols - truth)[near])
