@@ -186,7 +186,7 @@ class LineParams:
         Pixels; a departure below it is taken for noise (0.2 px is about 0.05
         mm on the simulated rig, under the speckle noise of one point).
         Measured (bench/bench_extract.py, per-frame RMS point error): webcam
-        matte vase 0.054 mm per row -> 0.041 (1.5 rows alone) -> 0.033 (3 / 1.5
+        matte vase 0.051 mm per row -> 0.041 (1.5 rows alone) -> 0.032 (3 / 1.5
         / 0.2); ideal star, sharp edges: 0.034 -> 0.030 -> 0.030, where 3 rows
         alone gives 0.042.
     subsurface : bool
