@@ -36,6 +36,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                      help="laser scans: the stripe's smallest peak (needs --keep-frames)")
     rec.add_argument("--max-width", type=float, metavar="PX",
                      help="laser scans: the widest stripe kept (needs --keep-frames)")
+    rec.add_argument("--translucent", action="store_true", default=None,
+                     help="laser sessions with kept frames: correct the stripe centres for "
+                          "light scattered under a translucent surface")
     rec.add_argument("--max-gap", type=float, metavar="MM",
                      help="structured scans: the ray gap gate")
     rec.add_argument("--max-error", type=float, metavar="PX",
@@ -71,6 +74,8 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
             changes[name] = getattr(args, opt)
     line = {k: getattr(args, k) for k in ("min_contrast", "max_width")
             if getattr(args, k) is not None}
+    if args.translucent:
+        line["subsurface"] = True
     if session.mode == "laser":
         if args.max_gap is not None or args.max_error is not None or args.stride is not None:
             raise InputError("--max-gap, --max-error and --stride are for structured sessions")
@@ -80,7 +85,8 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         changes.update(line)
     else:
         if line or args.lasers:
-            raise InputError("--lasers, --min-contrast and --max-width are for laser sessions")
+            raise InputError("--lasers, --min-contrast, --max-width and --translucent are for "
+                             "laser sessions")
         for opt, name in (("max_gap", "max_gap_mm"), ("max_error", "max_error_px"),
                           ("stride", "stride")):
             if getattr(args, opt) is not None:

@@ -87,6 +87,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     scan.add_argument("--sim-pose", default="", metavar="TURNS",
                       help="simulator: turn the object before it is placed, e.g. x90 (on its "
                            "side) or x90,z30: a second pose for --merge-with")
+    scan.add_argument("--translucent", action="store_true",
+                      help="laser scans of a translucent object (milky plastic, wax, skin): "
+                           "correct the stripe centres for the light scattered under the "
+                           "surface (on an opaque object it costs accuracy)")
     add_realism_options(scan)
     scan.add_argument("--sim-light", type=float, default=1.0, metavar="F",
                       help="simulator: room light (ambient and the lamp, which also lights the "
@@ -140,6 +144,7 @@ def cmd_scan(args: argparse.Namespace) -> int:
     from scanner.pipeline.plan import Outputs
     from scanner.pipeline.scan_job import ScanJob
     from scanner.pipeline.structured_scan import StructuredSettings
+    from scanner.processing.laser import LineParams
 
     out = check_output(args.out, ".ply", "the point cloud is written as PLY")
     outputs = Outputs(out, args.preview)
@@ -169,7 +174,8 @@ def cmd_scan(args: argparse.Namespace) -> int:
             settings = ScanSettings(
                 steps=args.steps or 200,
                 lasers=laser_names(args.lasers, [las.name for las in calibration.lasers]),
-                laser_controls=laser, texture_controls=texture)
+                laser_controls=laser, texture_controls=texture,
+                line=LineParams(subsurface=args.translucent))
         job = ScanJob(rig, calibration, settings, session=args.session,
                       keep_frames=args.keep_frames, models=models, outputs=outputs)
         if args.session:

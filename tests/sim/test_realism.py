@@ -296,11 +296,18 @@ def test_scan_and_resume_under_webcam_realism(tmp_path) -> None:
 
     small = ("--resolution", "320x240", "--steps", "8", "--lasers", "left", "--no-progress")
     proc = triscan("scan", "--sim", *small, "--sim-realism", "webcam", "--sim-material",
-                   "translucent", "--session", "s", "--out", "w.ply", cwd=tmp_path)
+                   "translucent", "--session", "s", "--keep-frames", "--out", "w.ply",
+                   cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    rig = json.loads((tmp_path / "s" / "session.json").read_text())["rig"]
-    assert rig["realism"] == "webcam" and rig["material"] == "translucent"
+    info = json.loads((tmp_path / "s" / "session.json").read_text())
+    assert info["rig"]["realism"] == "webcam" and info["rig"]["material"] == "translucent"
+    assert info["settings"]["line"]["subsurface"] is False
     assert (tmp_path / "w.ply").stat().st_size > 1000
+    # The subsurface correction, from the kept frames: other centres, as many points.
+    proc = triscan("reconstruct", "s", "--translucent", "--out", "t.ply", "--no-progress",
+                   cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "t.ply").read_bytes() != (tmp_path / "w.ply").read_bytes()
     bad = triscan("scan", "--sim", *small, "--sim-realism", "film", cwd=tmp_path)
     assert bad.returncode == 2 and "invalid choice: 'film'" in bad.stderr
     proc = triscan("calibrate", "--help", cwd=tmp_path)
