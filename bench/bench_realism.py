@@ -18,7 +18,9 @@ printed:
   ray and the laser ray (from that laser's origin) to the point, combined as
   the RMS over the points; also the nominal value at 300 mm and 30 degrees.
   The ratio points / limit is the figure of merit (goal <= 1.3);
-* from the same frames (a ``frame_hook``), Horus' method as Horus runs it by
+* from the same frames (a ``frame_hook``), Horus' method (and how many points
+  it keeps: its threshold of 50 after the background subtraction drops dim
+  stripes, so on a dark object its RMS is that of a few bright rows) as Horus runs it by
   default (:func:`scanner.processing.laser.extract_line_baseline` with the
   laser-off frame subtracted, centre of mass, no undistortion), triangulated
   and bounded as triscan's points are (as ``bench/bench_scan.py`` does), and
@@ -278,14 +280,15 @@ def main() -> int:
           f"per case: RMS over the points' own distance and triangulation angle (nominal "
           f"300 mm / 30 deg: {nominal:.3f} mm)\n")
     print("| object:material | points | RMS | p95 | coverage | speckle limit | RMS / limit "
-          "| Horus RMS | Horus / triscan | Horus + undist. RMS | mesh RMS | mesh / limit "
-          "| mesh RMS where scanned (share) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| Horus points | Horus RMS | Horus / triscan | Horus + undist. RMS | mesh RMS "
+          "| mesh / limit | mesh RMS where scanned (share) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         print(f"| {r.case} | {r.points / 1e3:.0f}k | {r.rms_mm:.3f} mm | {r.p95_mm:.3f} mm | "
               f"{100 * r.coverage:.1f} % | {r.limit_mm:.3f} mm | {r.over_limit:.2f} | "
-              f"{r.horus_rms_mm:.3f} mm | {r.horus_ratio:.1f}x | {r.horus_undist_rms_mm:.3f} mm "
-              f"| {r.mesh_rms_mm:.3f} mm | {r.mesh_over_limit:.2f} | {r.mesh_seen_rms_mm:.3f} mm "
+              f"{r.horus_points / 1e3:.1f}k | {r.horus_rms_mm:.3f} mm | {r.horus_ratio:.1f}x | "
+              f"{r.horus_undist_rms_mm:.3f} mm | {r.mesh_rms_mm:.3f} mm | "
+              f"{r.mesh_over_limit:.2f} | {r.mesh_seen_rms_mm:.3f} mm "
               f"({100 * r.mesh_seen:.0f} %) |")
     med = {label: statistics.median(getattr(r, attr) for r in results) for label, attr in (
         ("points / limit", "over_limit"), ("Horus / triscan", "horus_ratio"),
