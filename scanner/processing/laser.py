@@ -173,7 +173,9 @@ class LineParams:
         across the rows (on a face seen edge-on, such as the top of a box)
         is wide in each row by about as much as it moves from row to row.
     along_sigma : float
-        Smoothing of the centres along the stripe, rows: a local linear fit
+        Smoothing of the centres along the stripe, rows of a frame
+        ``along_reference_rows`` high (scaled with the frame's height, so it
+        covers the same share of the view at any resolution): a local linear fit
         with Gaussian weights of this sigma through the centres of the same
         run (:func:`scanner.processing.stripe_fit.smooth_along`).  Laser
         speckle moves each row's centre independently; the surface does not.
@@ -183,12 +185,19 @@ class LineParams:
         from it by more than ``edge_tolerance``: edges and corners, which the
         wide fit would round off; at most ``along_sigma`` takes effect.
     edge_tolerance : float
-        Pixels; a departure below it is taken for noise (0.2 px is about 0.05
-        mm on the simulated rig, under the speckle noise of one point).
+        Pixels, scaled like ``along_sigma``; a departure
+        below it is taken for noise (0.2 px is about 0.05 mm on the simulated
+        rig, under the speckle noise of one point).
         Measured (bench/bench_extract.py, per-frame RMS point error): webcam
         matte vase 0.051 mm per row -> 0.041 (1.5 rows alone) -> 0.032 (3 / 1.5
         / 0.2); ideal star, sharp edges: 0.034 -> 0.030 -> 0.030, where 3 rows
         alone gives 0.042.
+    along_reference_rows : float or None
+        Frame height, rows, that ``along_sigma``, ``edge_sigma`` and
+        ``edge_tolerance`` are given for (960: measured at 1280x960); a
+        240-row frame's row spans four times the surface, so it gets a quarter
+        of the smoothing (a full 3 rows there rounded the base of the vase off
+        by 1.6 mm at 320x240).  None: rows of the frame itself.
     subsurface : bool
         Correct the shift of a translucent material: light scattered under
         the surface gives the stripe profile an exponential tail into the
@@ -216,6 +225,7 @@ class LineParams:
     along_sigma: float = 3.0
     edge_sigma: float = 1.5
     edge_tolerance: float = 0.2
+    along_reference_rows: float | None = 960.0
     subsurface: bool = False
 
     def __post_init__(self) -> None:
@@ -266,6 +276,10 @@ class LineParams:
             raise ValueError(f"LineParams.max_jump must be > 0, got {self.max_jump}")
         if finite("along_sigma", self.along_sigma) < 0:
             raise ValueError(f"LineParams.along_sigma must be >= 0, got {self.along_sigma}")
+        if self.along_reference_rows is not None and not (
+                finite("along_reference_rows", self.along_reference_rows) > 0):
+            raise ValueError("LineParams.along_reference_rows must be > 0 or None, got "
+                             f"{self.along_reference_rows}")
         if finite("edge_sigma", self.edge_sigma) < 0:
             raise ValueError(f"LineParams.edge_sigma must be >= 0, got {self.edge_sigma}")
         if finite("edge_tolerance", self.edge_tolerance) < 0:
@@ -603,9 +617,15 @@ def extract_line(
         fixed = np.isfinite(mu)
         cols = np.where(fixed, c0 + mu - tau + x0, cols)
     if params.along_sigma > 0.0:
-        wide = smooth_along(rows, cols, runs, params.along_sigma)
-        narrow = smooth_along(rows, cols, runs, min(params.edge_sigma, params.along_sigma))
-        cols = np.where(np.abs(wide - narrow) > params.edge_tolerance, narrow, wide)
+        # The lengths are rows of a 960-row frame: the same share of the view at any
+        # resolution (a row of a 240-row frame spans 4 times the surface, and its
+        # centre already averages 4 times the speckle grains).
+        ref = params.along_reference_rows
+        scale = 1.0 if ref is None else on.shape[0] / ref
+        wide = smooth_along(rows, cols, runs, params.along_sigma * scale)
+        narrow = smooth_along(rows, cols, runs,
+                              min(params.edge_sigma, params.along_sigma) * scale)
+        cols = np.where(np.abs(wide - narrow) > params.edge_tolerance * scale, narrow, wide)
     return LaserLine(
         rows=rows,
         cols=cols,

@@ -30,6 +30,9 @@ def jittered_centres(rng: np.random.Generator, h: int = H, w: int = W) -> np.nda
 
 #: One independent centre per row: the cross-section fit alone.
 PER_ROW = LineParams(along_sigma=0.0)
+# The synthetic frames stand for rows of a high-resolution camera (per-row noise as there):
+# the along-stripe lengths in their own rows, not scaled down for a 240-row frame.
+UNSCALED = LineParams(along_reference_rows=None)
 
 
 def gaussian_rows(centres: np.ndarray, sigma: float, amp: float, w: int = W) -> np.ndarray:
@@ -115,7 +118,7 @@ def test_gaussian_fit_unbiased_without_quantisation(sigma: float) -> None:
 @pytest.mark.parametrize("sigma", [1.0, 2.0, 3.0])
 def test_noisy_frames_beat_centre_of_mass(sigma: float) -> None:
     on, off, centres = make_pair(sigma=sigma, amp=120.0, read_noise=2.0, texture=20.0, seed=7)
-    line = extract_line(on, off)
+    line = extract_line(on, off, UNSCALED)
     assert len(line) >= 0.95 * H
     rms = np.sqrt(np.mean(errors(line, centres) ** 2))
     assert rms < 0.1
@@ -496,12 +499,27 @@ def test_smoothing_along_the_stripe_averages_speckle_out() -> None:
     on = np.rint(gaussian_rows(seen, 1.5, 150.0) + 5.0).astype(np.uint8)
     off = np.full_like(on, 5)
     per_row = extract_line(on, off, PER_ROW)
-    smooth = extract_line(on, off)
+    smooth = extract_line(on, off, UNSCALED)
     assert len(smooth) == len(per_row) == H
     rms_row = np.sqrt(np.mean((per_row.cols - truth) ** 2))
     rms_smooth = np.sqrt(np.mean((smooth.cols - truth) ** 2))
     assert rms_row == pytest.approx(0.3, rel=0.2)
     assert rms_smooth < 0.6 * rms_row
+
+
+def test_smoothing_scales_with_the_frame_height() -> None:
+    # Rows of a 240-row frame span 4x the view of a 960-row frame's: a quarter of the smoothing.
+    rng = np.random.default_rng(29)
+    seen = stripe_centres(rng) + rng.normal(0.0, 0.3, H)
+    on = np.rint(gaussian_rows(seen, 1.5, 150.0) + 5.0).astype(np.uint8)
+    off = np.full_like(on, 5)
+    scaled = extract_line(on, off)
+    quarter = extract_line(on, off, LineParams(along_sigma=0.75, edge_sigma=0.375,
+                                               edge_tolerance=0.05, along_reference_rows=None))
+    np.testing.assert_allclose(scaled.cols, quarter.cols, atol=1e-9)
+    assert np.abs(scaled.cols - extract_line(on, off, UNSCALED).cols).max() > 0.05
+    with pytest.raises(ValueError, match="along_reference_rows"):
+        LineParams(along_reference_rows=0.0)
 
 
 def test_smooth_along_keeps_lines_and_runs_apart() -> None:
@@ -552,9 +570,11 @@ def test_edges_keep_the_narrow_fit() -> None:
     cols = 100.0 + np.where(rows < 40, 0.0, 1.5 * (rows - 40))
     on = np.rint(gaussian_rows(cols, 1.5, 150.0, w=W)[:80] * 257.0).astype(np.uint16)
     truth = cols
-    line = extract_line(on, np.zeros_like(on), LineParams(max_jump=6.0))
+    line = extract_line(on, np.zeros_like(on),
+                        LineParams(max_jump=6.0, along_reference_rows=None))
     wide_only = extract_line(on, np.zeros_like(on),
-                             LineParams(max_jump=6.0, edge_tolerance=1e3))
+                             LineParams(max_jump=6.0, edge_tolerance=1e3,
+                                        along_reference_rows=None))
     assert len(line) == len(wide_only) == 80
     near = np.abs(rows - 40) <= 3
     assert np.max(np.abs(wide_only.cols - truth)[near]) > 0.5
