@@ -34,6 +34,10 @@ printed:
   within 1 mm of a scan point, which leaves out what Poisson filled in where
   no laser looked (the vase's mouth, the star's inner corners).
 
+The translucent case is scanned with the stripe extraction's subsurface
+correction on (``LineParams(subsurface=True)``, ``triscan scan --translucent``),
+as a user who knows the object is translucent would; the others with the defaults.
+
 The last lines are a markdown table for the README and the medians over the
 cases of the three ratios.  Every figure comes from one process and one set
 of frames per case.
@@ -57,7 +61,7 @@ import scanner
 from scanner.models.mesh import Mesh
 from scanner.pipeline.models import mesh_cloud
 from scanner.processing.geometry import CameraModel, rotation_z
-from scanner.processing.laser import extract_line_baseline
+from scanner.processing.laser import LineParams, extract_line_baseline
 from scanner.processing.triangulate import camera_to_object, triangulate_laser
 from sim.objects import SimObject
 from sim.realism import REALISMS, dorsch_limit_mm
@@ -180,7 +184,9 @@ def bench_case(case: str, steps: int, realism: str, seed: int, size: tuple[int, 
     t0 = time.perf_counter()
     rig = scanner.open_rig(options)
     cal = rig.exact_calibration()
-    settings = scanner.ScanSettings(steps=steps)
+    # A translucent object is scanned as a user would: `triscan scan --translucent`.
+    settings = scanner.ScanSettings(
+        steps=steps, line=LineParams(subsurface=material == "translucent"))
     pinhole = CameraModel(cal.camera.matrix, np.zeros(5), cal.camera.size)
     horus: list[np.ndarray] = []
     horus_undist: list[np.ndarray] = []
