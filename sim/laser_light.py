@@ -260,18 +260,22 @@ class LaserLight:
             las = self.rig.lasers[i]
             os_ = (speckle_model.oversampling(las.wavelength_nm, optics.f_number,
                                               optics.pixel_pitch_um) if optics.speckle else 1)
-            rgb = np.zeros((ph, pw, 3), np.float32)  # pixel-centre light, for the colour share
+            surf = np.zeros((ph, pw, 3), np.float32)  # light at the pixel centres' surface
+            rgb = np.zeros((ph, pw, 3), np.float32)  # all of it per pixel: the colour share
             fine = np.zeros((ph * os_, pw * os_), np.float32) if optics.speckle else None
             for _, sel, surface, under, depth, origin in group:
                 sv, su = np.divmod(sel, w)
-                np.add.at(rgb, (sv - v0, su - u0), surface)
+                np.add.at(surf, (sv - v0, su - u0), surface)
                 if under.any():
+                    # The volume's light goes to ``rgb`` per pixel and, with speckle, to the
+                    # fine grid directly (not through ``surf``: it would count twice).
                     self._splat_subsurface(geom, sel, under, depth, origin, rgb, fine,
                                            (v0, u0), os_)
+            rgb += surf
             if fine is not None:
-                # The geometric image on the fine grid: the pixel-centre samples interpolated
-                # (the stripe is a few pixels wide), plus the volume's light splatted there.
-                fine += cv2.resize(rgb.sum(axis=2), (pw * os_, ph * os_),
+                # The geometric image on the fine grid: the surface's pixel-centre samples
+                # interpolated (the stripe is a few pixels wide), plus the volume's light.
+                fine += cv2.resize(surf.sum(axis=2), (pw * os_, ph * os_),
                                    interpolation=cv2.INTER_LINEAR)
                 cutoff = speckle_model.pupil_cutoff(las.wavelength_nm, optics.f_number,
                                                     optics.pixel_pitch_um, os_)
