@@ -89,6 +89,10 @@ def settings_from_dict(mode: str, doc: Mapping[str, Any],
         unknown = sorted(set(line) - line_names)
         if unknown:
             raise InputError(f"settings: unknown line extraction setting {unknown[0]!r}")
+        if line and "along_sigma" not in line:
+            # Recorded before the smoothing along the stripe existed: its steps were
+            # extracted one centre per row, and a resumed scan must go on the same way.
+            line["along_sigma"] = 0.0
         for k in list(changes):
             if k in line_names:
                 line[k] = changes.pop(k)
