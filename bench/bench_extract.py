@@ -38,11 +38,13 @@ webcam       old           new           new+subsurf.  Horus         new/limit H
 ============ ============= ============= ============= ============= ========= =========
 matte        0.051 / 0.100 0.032 / 0.062 0.129 / 0.168 0.039 / 0.078 0.56      1.23
 glossy       0.054 / 0.104 0.035 / 0.067 0.131 / 0.176 0.044 / 0.085 0.62      1.24
-translucent  0.445 / 0.607 0.439 / 0.542 0.104 / 0.125 0.416 / 0.540 (1.8)     (4.0)
+translucent  0.309 / 0.442 0.302 / 0.378 0.133 / 0.198 0.241 / 0.350 (2.3)     (1.8)
 dark         0.067 / 0.131 0.038 / 0.075 0.132 / 0.195 0.069 / 0.126 0.66      1.83
 ============ ============= ============= ============= ============= ========= =========
 
-(translucent: new+subsurface over the limit, and Horus over it.)
+(translucent: new+subsurface over the limit, and Horus over it; re-measured after the
+simulator stopped counting the subsurface light twice under speckle, which had
+made the raw shift 0.44 mm and the corrected 0.10 mm.)
 
 ============ ============= ============= ============= =============
 ideal        old           new           new+subsurf.  Horus
@@ -78,7 +80,8 @@ What helped, what did not (webcam matte vase unless said; * = 6 angles):
   1.5 / 0.2: 0.035; 2.5 / 1.0 / 0.1: 0.039.  The cost: curvature bias
   ``u'' sigma**2 / 2``, 0.03 px on a stripe bending 6 px over 30 rows.
 * Subsurface correction (centroid minus the exponential tail's mean from the
-  third moment, the median of each run): translucent 0.44 -> 0.10 mm.  The
+  third moment, the median of each run): translucent 0.44 -> 0.10 mm (0.30 ->
+  0.13 mm once the simulator's double-counted subsurface light was fixed).  The
   frame's median instead: 0.127; per row, no median: 0.24; rows with a
   saturated peak left uncorrected: 0.22.  A plain centroid is no better than
   the Gaussian fit (0.43-0.50).  On opaque materials the cube root of a
