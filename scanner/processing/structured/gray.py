@@ -45,6 +45,7 @@ from scanner.processing.structured.common import (
     check_thresholds,
     grey_planes,
 )
+from scanner.processing.structured.sequence import FlatBlock, GrayBlock, PatternSequence
 
 __all__ = [
     "AxisCode",
@@ -59,10 +60,6 @@ __all__ = [
 def _bits_for(size: int) -> int:
     """Bits to give ``size`` codes distinct values: ceil(log2(size)), exactly, in integers."""
     return (size - 1).bit_length()
-
-
-def _gray(values: np.ndarray) -> np.ndarray:
-    return values ^ (values >> 1)
 
 
 @dataclass(frozen=True)
@@ -132,6 +129,18 @@ class GrayCodeSpec:
         return (f"a {self.width}x{self.height} {kind} capture has {self.n_images} "
                 f"({n} patterns, their inverses, white, black)")
 
+    def sequence(self) -> PatternSequence:
+        """This capture as a :class:`~scanner.processing.structured.sequence.PatternSequence`.
+
+        The one definition of triscan's Gray-code output: columns then rows, each
+        bit followed by its inverse, white, black.
+        """
+        return PatternSequence(
+            "triscan-graycode" if self.centred else "opencv-graycode", (self.width, self.height),
+            (GrayBlock("x", bits=self.col_bits, offset=self.col_offset),
+             GrayBlock("y", bits=self.row_bits, offset=self.row_offset),
+             FlatBlock("white"), FlatBlock("black")))
+
     def stripes(self) -> tuple[np.ndarray, np.ndarray]:
         """The bit planes as 1-D arrays, most significant bit first.
 
@@ -142,11 +151,8 @@ class GrayCodeSpec:
         rows : (row_bits, height) bool array
             The same for the rows.
         """
-        gx = _gray(np.arange(self.width, dtype=np.int64) + self.col_offset)
-        gy = _gray(np.arange(self.height, dtype=np.int64) + self.row_offset)
-        kx = np.arange(self.col_bits - 1, -1, -1)[:, None]
-        ky = np.arange(self.row_bits - 1, -1, -1)[:, None]
-        return ((gx[None, :] >> kx) & 1).astype(bool), ((gy[None, :] >> ky) & 1).astype(bool)
+        seq = self.sequence()
+        return seq.gray_planes(0), seq.gray_planes(1)
 
     def patterns(self) -> list[np.ndarray]:
         """The images to project, in capture order.
@@ -156,20 +162,7 @@ class GrayCodeSpec:
         list of (height, width) uint8 arrays
             ``n_images`` images with values 0 and 255.
         """
-        cols, rows = self.stripes()
-        shape = (self.height, self.width)
-        out: list[np.ndarray] = []
-        for line in cols:
-            lit = np.broadcast_to(line[None, :], shape)
-            out.append(np.where(lit, 255, 0).astype(np.uint8))
-            out.append(np.where(lit, 0, 255).astype(np.uint8))
-        for line in rows:
-            lit = np.broadcast_to(line[:, None], shape)
-            out.append(np.where(lit, 255, 0).astype(np.uint8))
-            out.append(np.where(lit, 0, 255).astype(np.uint8))
-        out.append(np.full(shape, 255, np.uint8))
-        out.append(np.zeros(shape, np.uint8))
-        return out
+        return self.sequence().patterns()
 
 
 @dataclass
