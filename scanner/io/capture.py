@@ -17,6 +17,7 @@ import numpy as np
 from scanner.errors import BadFile, InputError
 from scanner.io.atomic import atomic_write
 from scanner.processing.structured import DecodeResult, GrayCodeSpec, PhaseGraySpec, decode_gray
+from scanner.processing.structured.sequence import PatternSequence
 
 __all__ = ["IMAGE_SUFFIXES", "decode_folder", "read_capture", "write_maps"]
 
@@ -28,8 +29,9 @@ def _natural_key(path: Path) -> list[object]:
     return [int(s) if s.isdigit() else s.lower() for s in re.split(r"(\d+)", path.name)]
 
 
-def read_capture(folder: str | os.PathLike[str], spec: GrayCodeSpec | PhaseGraySpec
-                 ) -> list[np.ndarray]:
+def read_capture(folder: str | os.PathLike[str],
+                 spec: GrayCodeSpec | PhaseGraySpec | PatternSequence,
+                 *, pattern: str = "*") -> list[np.ndarray]:
     """Read a capture folder's images in name order.
 
     Files ending ``.png``, ``.tif``, ``.tiff``, ``.jpg`` or ``.jpeg`` (any case)
@@ -39,8 +41,11 @@ def read_capture(folder: str | os.PathLike[str], spec: GrayCodeSpec | PhaseGrayS
     Parameters
     ----------
     folder : path
-    spec : GrayCodeSpec or PhaseGraySpec
+    spec : GrayCodeSpec, PhaseGraySpec or PatternSequence
         Gives the number of images expected.
+    pattern : str
+        Only files whose names match this glob (e.g. ``"pat*.png"``, when the
+        folder also holds other pictures).
 
     Returns
     -------
@@ -58,7 +63,7 @@ def read_capture(folder: str | os.PathLike[str], spec: GrayCodeSpec | PhaseGrayS
         raise InputError(f"capture folder {folder} does not exist")
     if not folder.is_dir():
         raise InputError(f"capture folder {folder} is not a folder")
-    files = sorted((f for f in folder.iterdir()
+    files = sorted((f for f in folder.glob(pattern)
                     if f.suffix.lower() in IMAGE_SUFFIXES and f.is_file()), key=_natural_key)
     if len(files) != spec.n_images:
         raise InputError(f"capture folder {folder} holds {len(files)} images; "
@@ -131,8 +136,9 @@ def write_maps(result: DecodeResult, path_npz: str | os.PathLike[str],
     atomic_write(Path(path_png), png.tobytes(), "map picture")
 
 
-def decode_folder(folder: str | os.PathLike[str], projector_size: tuple[int, int], *,
-                  centred: bool = False, out: str | os.PathLike[str] | None = None
+def decode_folder(folder: str | os.PathLike[str], projector_size: tuple[int, int] | None, *,
+                  centred: bool = False, out: str | os.PathLike[str] | None = None,
+                  sequence: PatternSequence | None = None, pattern: str = "*"
                   ) -> DecodeResult:
     """Read and decode a Gray-code capture folder; optionally save the maps.
 
@@ -144,6 +150,11 @@ def decode_folder(folder: str | os.PathLike[str], projector_size: tuple[int, int
         Projector ``(width, height)``, pixels.
     centred : bool
         Whether the capture used centred codes (see :class:`GrayCodeSpec`).
+    sequence : PatternSequence or None
+        Any other pattern sequence (then ``projector_size`` and ``centred`` are
+        not used): decoded by :func:`~scanner.processing.structured.generic.decode_sequence`.
+    pattern : str
+        Glob of the frames' file names in the folder.
     out : path, optional
         Where to write the ``.npz`` maps; the picture goes beside it with the
         suffix ``.png`` (``maps.npz`` -> ``maps.png``).
@@ -157,13 +168,18 @@ def decode_folder(folder: str | os.PathLike[str], projector_size: tuple[int, int
     InputError
         A bad folder, capture or projector size, or an unwritable output.
     """
-    try:
-        width, height = projector_size
-    except (TypeError, ValueError):
-        raise InputError(f"projector size must be (width, height), got {projector_size!r}"
-                         ) from None
-    spec = GrayCodeSpec(width, height, centred=centred)
-    result = decode_gray(read_capture(folder, spec), spec)
+    if sequence is not None:
+        from scanner.processing.structured.generic import decode_sequence
+
+        result = decode_sequence(read_capture(folder, sequence, pattern=pattern), sequence)
+    else:
+        try:
+            width, height = projector_size  # type: ignore[misc]
+        except (TypeError, ValueError):
+            raise InputError(f"projector size must be (width, height), got "
+                             f"{projector_size!r}") from None
+        spec = GrayCodeSpec(width, height, centred=centred)
+        result = decode_gray(read_capture(folder, spec, pattern=pattern), spec)
     if out is not None:
         out = Path(out)
         write_maps(result, out, out.with_suffix(".png"))

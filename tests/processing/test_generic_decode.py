@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -130,3 +131,32 @@ def test_real_skull_and_slstudio_board_decode_to_smooth_maps() -> None:
     assert cal.mask.mean() > 0.4  # measured 0.55
     for proj, axis in ((cal.proj_x, 1), (cal.proj_y, 0)):  # measured 0.92, 0.96
         assert _monotonic_share(proj, cal.mask, axis) > 0.85
+
+
+def test_decode_command_takes_a_sequence(tmp_path: Path) -> None:
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from cliutil import assert_one_line_error, triscan
+
+    skull = REALDATA / "slstudio" / "skull_gray"
+    if not skull.is_dir():
+        if ON_CI:
+            pytest.fail(f"real data missing: {skull}")
+        pytest.skip(f"real data missing: {skull}")
+    proc = triscan("decode", str(skull), "--sequence", "slstudio-gray", "--out", "s.npz",
+                   cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    maps = np.load(tmp_path / "s.npz")
+    assert np.isfinite(maps["proj_x"]).mean() > 0.1 and (tmp_path / "s.png").is_file()
+    assert "shadow" in proc.stderr + proc.stdout
+    (tmp_path / "seq.json").write_text(json.dumps(load_sequence("slstudio-gray").to_dict()))
+    again = triscan("decode", str(skull), "--sequence", "seq.json", "--out", "t.npz",
+                    cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert np.array_equal(np.load(tmp_path / "t.npz")["proj_x"], maps["proj_x"], equal_nan=True)
+    assert_one_line_error(triscan("decode", str(skull), "--sequence", "opencv-graycode",
+                                  cwd=tmp_path), "holds 12 images", "42 frames")
+    assert_one_line_error(triscan("decode", str(skull), "--sequence", "zebra", cwd=tmp_path),
+                          "no such preset")
+    assert_one_line_error(triscan("decode", str(skull), cwd=tmp_path), "--projector-size")

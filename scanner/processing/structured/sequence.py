@@ -264,6 +264,16 @@ class PatternSequence:
         """Frames in a capture of this sequence."""
         return sum(b.n_frames(self._size(b)) for b in self.frames)
 
+    @property
+    def n_images(self) -> int:
+        """The same as :attr:`n_frames` (the name capture readers use)."""
+        return self.n_frames
+
+    def describe_capture(self) -> str:
+        """What a capture of this sequence holds, for messages."""
+        return (f"sequence {self.name!r} ({self.projector[0]}x{self.projector[1]}) has "
+                f"{self.n_frames} frames")
+
     def roles(self) -> list[FrameRole]:
         """What each frame is, in capture order (``n_frames`` entries)."""
         out: list[FrameRole] = []
