@@ -133,6 +133,17 @@ def test_real_skull_and_slstudio_board_decode_to_smooth_maps() -> None:
         assert _monotonic_share(proj, cal.mask, axis) > 0.85
 
 
+def test_real_kamino410_capture_unwraps_with_its_gray_code() -> None:
+    # Its shifts are added to the phase: with the preset's signs the phase rises along x
+    # and wraps at the Gray cells' edges (with the other signs 56 % failed to unwrap).
+    images = _real("phaseshift/object1", "pat*.png")
+    res = decode_sequence(images, load_sequence("kamino410"))
+    assert res.mask.mean() > 0.4  # measured 0.55 (25 % shadow, 17 % low contrast)
+    assert res.invalid_reasons["unwrap"].mean() < 0.05  # measured 0.016
+    assert _monotonic_share(res.proj_x, res.mask, 1) > 0.85  # measured 0.94
+    assert _monotonic_share(res.proj_y, res.mask, 0) > 0.85  # measured 0.97
+
+
 def test_decode_command_takes_a_sequence(tmp_path: Path) -> None:
     import sys
 

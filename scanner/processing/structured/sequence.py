@@ -472,7 +472,10 @@ def _slstudio_calibration(size: tuple[int, int]) -> PatternSequence:
 
 
 def _kamino410(size: tuple[int, int], step: int = 200) -> PatternSequence:
-    third = (-120.0, 0.0, 120.0)
+    # Its shifts are -120, 0, +120 degrees added to the phase (cos(phi + d)); in this
+    # module's cos(phi - d) they are the opposite (measured on the real capture: with
+    # them the phase rises along x and wraps at the Gray cells' edges).
+    third = (120.0, 0.0, -120.0)
     cell = step // 2
     return PatternSequence("kamino410", size, (
         PhaseBlock("x", 3, step / 3.0, third), PhaseBlock("x", 3, step / 2.0, third),
