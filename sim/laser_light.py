@@ -26,6 +26,8 @@ from sim.view import ViewGeometry
 
 __all__ = ["LaserLight"]
 
+_MIRROR = np.array([1.0, 1.0, -1.0])  # through the table top, the plane z = 0
+
 
 class LaserLight:
     """The laser part of :class:`sim.render.Renderer` (see the module docstring)."""
@@ -66,7 +68,7 @@ class LaserLight:
                * np.exp(-0.5 * (d / sigma) ** 2)).astype(np.float32)
         return sel[lit], irr
 
-    def _physical_lasers(self, geom: ViewGeometry) -> bool:
+    def _physical_lasers(self) -> bool:
         """Whether laser light needs more than point samples and a blur (speckle, materials)."""
         return (self.rig.optics.speckle or self.rig.table_material.glossy
                 or any(m.glossy or m.translucent for m in self.materials))
@@ -81,7 +83,7 @@ class LaserLight:
         h, w = self._shape
         optics = self.rig.optics
         gain = np.float32(optics.exposure * optics.full_well)
-        if self._physical_lasers(geom):
+        if self._physical_lasers():
             patch, (v0, v1, u0, u1) = self._physical_laser_patch(geom, lit)
             if patch is None:
                 return electrons, noise_sd
@@ -179,9 +181,8 @@ class LaserLight:
         las = self.rig.lasers[laser_index]
         if ks <= 0 or geom.material is None:
             return np.zeros(0, np.int64), np.zeros(0, np.float32)
-        flip = np.array([1.0, 1.0, -1.0])
-        origin = las.origin * flip
-        plane = Plane.from_point_normal(origin, las.plane.normal * flip)
+        origin = las.origin * _MIRROR
+        plane = Plane.from_point_normal(origin, las.plane.normal * _MIRROR)
         normal = plane.normal.astype(np.float32)
         dist = geom.points @ normal - np.float32(plane.distance)
         sigma = las.sigma_mm
@@ -234,8 +235,7 @@ class LaserLight:
             colour = las.color.astype(np.float32)
             sources = [(*self.laser_irradiance(geom, i), las.origin)]
             if self.rig.table_material.glossy:
-                flip = np.array([1.0, 1.0, -1.0])
-                sources.append((*self.mirror_irradiance(geom, i), las.origin * flip))
+                sources.append((*self.mirror_irradiance(geom, i), las.origin * _MIRROR))
             for sel, irr, origin in sources:
                 if sel.size:
                     surface, under, depth = self._laser_terms(geom, sel, irr, origin, colour)
@@ -322,18 +322,21 @@ class LaserLight:
         # Sideways spread inside the body, about the scattering length (in pixels there).
         mm_per_px = float(np.median(geom.depth[sel])) / float(self.rig.camera.matrix[0, 0])
         sigma_px = float(np.median(depth)) / max(mm_per_px, 1e-6)
+        # Where the camera sees each scattering depth: projected once, splatted to each grid.
+        seen = []
+        for qk in quant:
+            uv = self.rig.camera.project(to_cam.apply(p + t * (depth * qk)[:, None]))
+            ok = np.isfinite(uv).all(axis=1)
+            seen.append((uv[ok], under[ok]))
         for target, factor in ((rgb, 1), (fine, os_)):
             if target is None:
                 continue
             volume = np.zeros_like(target)
-            for qk in quant:
-                q = p + t * (depth * qk)[:, None]
-                uv = self.rig.camera.project(to_cam.apply(q))
-                ok = np.isfinite(uv).all(axis=1)
+            for uv, light in seen:
                 # Bilinear splat; fine-grid samples sit at (u + 0.5) * os - 0.5.
-                x = (uv[ok, 0] - u0 + 0.5) * factor - 0.5
-                y = (uv[ok, 1] - v0 + 0.5) * factor - 0.5
-                weight = under[ok] * (scale * factor * factor)
+                x = (uv[:, 0] - u0 + 0.5) * factor - 0.5
+                y = (uv[:, 1] - v0 + 0.5) * factor - 0.5
+                weight = light * (scale * factor * factor)
                 if volume.ndim == 2:
                     weight = weight.sum(axis=1)
                 x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
@@ -349,4 +352,3 @@ class LaserLight:
             if sigma_px * factor > 0.3:
                 volume = cv2.GaussianBlur(volume, (0, 0), sigma_px * factor)
             target += volume
-
