@@ -23,7 +23,11 @@ and triangulation angle at the frame's points.  Methods:
   kept where the two differ by more than 0.2 px (edges, corners);
 * ``new+subsurface``: with ``LineParams(subsurface=True)``, the correction for
   translucent materials (opt-in);
-* ``Horus``: Horus' scanning defaults (:func:`extract_line_baseline`).
+* ``Horus``: Horus' scanning defaults (:func:`extract_line_baseline`: laser-off
+  frame subtracted, threshold 50, centre of mass, its Savitzky-Golay smoothing);
+  its pixels are triangulated with triscan's lens model like the others, so the
+  columns compare line finders alone (Horus itself does not undistort: see
+  ``bench/bench_realism.py`` for Horus as it scans).
 
 The table also gives Horus against ``new`` on the rows both report (Horus
 drops dim and slanted rows), and the share of points more than 0.3 mm off.
