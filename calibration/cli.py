@@ -13,8 +13,9 @@ import argparse
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, TypeVar
 
+from calibration.cli_jobs import run_job
+from calibration.laser_cli import add_laser_options
 from scanner.cli.common import (
     add_device_options,
     add_realism_options,
@@ -29,14 +30,6 @@ from scanner.devices.open import open_rig
 from scanner.devices.rig import HardwareOptions, SimulatorOptions
 from scanner.errors import InputError
 
-if TYPE_CHECKING:
-    from calibration.procam_routine import ProcamView
-    from calibration.routine import PromptPlacer
-    from scanner.cli.common import ProgressBar
-    from scanner.pipeline.job import Job
-
-R = TypeVar("R")
-
 __all__ = ["add_parser", "cmd_calibrate"]
 
 
@@ -46,16 +39,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "calibrate", help="calibrate camera, turntable axis and laser planes",
         description="Calibrate the scanner with a printed board: hand-held views for the camera, "
                     "then the board standing on the turntable for the axis and the lasers.")
-    cal.add_argument("target", nargs="*", metavar="board | projector [CAPTURE_DIR...]",
+    cal.add_argument("target", nargs="*", metavar="board | projector [CAPTURE_DIR...] | laser DIR",
                      help="'board' writes the board to print (PDF/PNG); 'projector' "
-                          "calibrates a projector from Gray-code captures of the board "
-                          "(folders of frames, or --sim)")
+                          "calibrates a projector from structured-light captures of the board "
+                          "(folders of frames, or --sim); 'laser' fits a laser plane from "
+                          "photographs of the board with the stripe on it")
     cal.add_argument("--page", default="a4", choices=("a4", "letter", "a3"),
                      help="'calibrate board': paper size of the PDF (default a4)")
     cal.add_argument("--sim", action="store_true",
                      help="calibrate the rendered simulator (unattended)")
     cal.add_argument("--projector-size", type=resolution, metavar="WxH",
                      help="projector resolution, for 'calibrate projector' (--sim: 1024x768)")
+    cal.add_argument("--sequence", metavar="NAME|FILE.json",
+                     help="'calibrate projector' from folders: what each frame shows, a preset "
+                          "(opencv-graycode, slstudio-calibration, kamino410, ...) or a "
+                          "pattern-sequence file (default: OpenCV's Gray code, white, black)")
     cal.add_argument("--calibration", type=Path, metavar="FILE.json",
                      help="'calibrate projector': keep this calibration's camera and turntable "
                           "(and lasers) and add the projector")
@@ -110,6 +108,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     cal.add_argument("--sim-board", metavar="SPEC",
                      help="simulator: the board actually printed, if not --board's")
     cal.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_laser_options(cal)
     cal.set_defaults(func=cmd_calibrate)
 
 
@@ -130,96 +129,21 @@ def cmd_calibrate_board(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int:
-    """``triscan calibrate projector CAPTURE_DIR... | --sim``."""
-    import numpy as np
-
-    from calibration.board import BoardSpec
-    from calibration.jobs import ProjectorCalibrationJob
-    from calibration.procam_routine import observe_folders, solve_procam
-    from scanner.io.calibration_file import Calibration
-    from scanner.processing.structured import GrayCodeSpec
-
-    out = check_output(args.out)
-    board = BoardSpec.parse(args.board or "chessboard:9x6:15mm")
-    base = Calibration.load(args.calibration) if args.calibration else None
-    t0 = time.perf_counter()
-    if args.sim:
-        if folders:
-            raise InputError("calibrate projector: give capture folders or --sim, not both")
-        rig = open_rig(SimulatorOptions(seed=args.seed, width=args.resolution[0],
-                                        height=args.resolution[1], noise=not args.no_noise,
-                                        projector=True))
-        try:
-            if args.projector_size and tuple(args.projector_size) != tuple(rig.projector.size):
-                raise InputError(f"--projector-size: the simulated projector is "
-                                 f"{rig.projector.size[0]}x{rig.projector.size[1]}")
-            spec = GrayCodeSpec(*rig.projector.size)
-            placer = rig.board_placer(board, views=args.views, for_projector=True)
-            print(f"{rig.describe()}; board {board}, {args.views} poses", file=sys.stderr)
-            bar = progress_bar(args.views, disabled=args.no_progress, desc="calibrating",
-                                unit="pose")
-            job = ProjectorCalibrationJob(rig, board, views=args.views, spec=spec, base=base,
-                                          store=args.save_images, placer=placer)
-            outcome = _run_job(job, bar=bar)
-        finally:
-            rig.close()
-        cal, result, notes = outcome.calibration, outcome.result, outcome.notes
-    elif not folders:
-        # Live on the real rig: the projector on its display, the profile's camera.
-        from calibration.routine import PromptPlacer
-
-        with open_rig(HardwareOptions(profile=args.profile, video=args.video,
-                                      display=args.display, board=False,
-                                      projector=True)) as hw:
-            for note in hw.notes():
-                print(f"note: {note}", file=sys.stderr)
-            if args.projector_size and tuple(args.projector_size) != hw.projector.size:
-                raise InputError(f"--projector-size: {hw.projector.name} is "
-                                 f"{hw.projector.size[0]}x{hw.projector.size[1]}")
-            spec = GrayCodeSpec(*hw.projector.size)
-            print(f"camera {hw.camera.name}, projector {hw.projector.name}; board {board}, "
-                  f"{args.views} poses", file=sys.stderr)
-            job = ProjectorCalibrationJob(hw, board, views=args.views, spec=spec, base=base,
-                                          store=args.save_images)
-            outcome = _run_job(job, prompt=PromptPlacer(0.0))
-        cal, result, notes = outcome.calibration, outcome.result, outcome.notes
-    else:
-        if args.projector_size is None:
-            raise InputError("calibrate projector: --projector-size WxH is needed")
-        spec = GrayCodeSpec(*args.projector_size)
-        views = observe_folders(folders, spec, board)
-        import cv2
-
-        first = sorted(p for p in Path(folders[0]).iterdir() if p.suffix.lower() == ".png")
-        img = cv2.imread(str(first[0]), cv2.IMREAD_UNCHANGED) if first else None
-        if img is None:
-            raise InputError(f"capture folder {folders[0]}: cannot read its first image")
-        image_size = (img.shape[1], img.shape[0])
-        for v in views:
-            print(_pose_line(v), file=sys.stderr)
-        cal, result, notes = solve_procam(views, board, (spec.width, spec.height), image_size,
-                                          base=base)
-    cal.save(out)
-    k = result.projector.matrix
-    t = result.camera_to_projector.translation
-    print(f"projector: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px; "
-          f"reprojection {result.rms_projector_px:.3f} px (camera {result.rms_camera_px:.3f} px)"
-          f"; baseline {np.linalg.norm(t):.2f} mm", file=sys.stderr)
-    for note in notes:
-        print(f"note: {note}", file=sys.stderr)
-    print(f"calibration written to {out}; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
-    return 0
-
-
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """``triscan calibrate``: capture (or read saved images), solve, write file and report."""
     if args.target:
         if args.target[0] == "board":
             return cmd_calibrate_board(args)
+        if args.target[0] == "laser":
+            from calibration.laser_cli import cmd_calibrate_laser
+
+            return cmd_calibrate_laser(args, args.target[1:])
         if args.target[0] != "projector":
-            raise InputError(f"calibrate: unknown target {args.target[0]!r} ('board' or "
-                             "'projector'; without a target the laser scanner is calibrated)")
+            raise InputError(f"calibrate: unknown target {args.target[0]!r} ('board', "
+                             "'projector' or 'laser'; without a target the laser scanner is "
+                             "calibrated)")
+        from calibration.projector_cli import cmd_calibrate_projector
+
         return cmd_calibrate_projector(args, args.target[1:])
     if args.projector_size or args.calibration:
         raise InputError("--projector-size and --calibration belong to 'calibrate projector'")
@@ -316,7 +240,7 @@ def _calibrate_sim(args: argparse.Namespace, board, lasers, camera):
         job = CalibrationJob(rig, settings, camera=camera, store=store, placer=placer)
         bar = progress_bar(job.total, disabled=args.no_progress, desc="calibrating",
                            unit="frame")
-        return _run_job(job, bar=bar)
+        return run_job(job, bar=bar)
     finally:
         rig.close()
 
@@ -339,54 +263,7 @@ def _calibrate_hardware(args: argparse.Namespace, board, lasers, camera):
         store = (ImageStore(args.save_images, settings, hw.camera.size)
                  if args.save_images else None)
         job = CalibrationJob(hw, settings, camera=camera, store=store)
-        return _run_job(job, prompt=placer)
-
-
-def _run_job(job: Job[R | None], *, bar: ProgressBar | None = None,
-             prompt: PromptPlacer | None = None) -> R:
-    """Run a calibration job in this thread and return what it solved.
-
-    ``bar`` (a progress bar) moves with the job; ``prompt`` (a
-    :class:`~calibration.routine.PromptPlacer`) asks the person at the terminal for
-    each board placement the job asks for.  Each projector pose's line is said once
-    the capture is over, also when the solve then fails.
-    """
-    from calibration.jobs import TABLE, PlaceBoard, ProcamViewResult
-
-    poses: list[str] = []
-
-    def listener(event: object) -> None:
-        if isinstance(event, PlaceBoard) and prompt is not None:
-            if event.what == TABLE:
-                prompt.stand_on_table()
-            else:
-                prompt.hold_view(event.index, event.total, event.hint)
-            event.placed()
-        elif isinstance(event, ProcamViewResult):
-            poses.append(_pose_line(event.view))
-
-    job.subscribe(listener)
-    if bar is not None:
-        job.subscribe(bar)
-    try:
-        result = job.run()
-    finally:
-        if bar is not None:
-            bar.close()
-        # After the bar and the prompts, together: the poses side by side.
-        for line in poses:
-            print(line, file=sys.stderr)
-    if result is None:  # only a stop() from elsewhere; Ctrl-C raises
-        raise InputError(f"{job.name} stopped: {job.stop_requested}")
-    return result
-
-
-def _pose_line(view: ProcamView) -> str:
-    """What one projector calibration pose gave, one line."""
-    got = 0 if view.projection is None else int(view.projection.ok.sum())
-    return (f"{view.name}: {view.decoded_fraction * 100:.1f} % of pixels decoded; "
-            + (f"{got} of {len(view.detection.ids)} corners with projector coordinates"
-               if view.detection.ok else f"board not found: {view.detection.reason}"))
+        return run_job(job, prompt=placer)
 
 
 def _camera_only(obs, settings, args: argparse.Namespace, out: Path, report_path: Path,

@@ -41,6 +41,10 @@ Format (version 2; version 1, without ``board`` and ``quality``, is still read):
 ``projector`` (optional; a structured-light rig) maps camera-frame points to
 the projector frame (``p_proj = R p_cam + t``); ``lasers`` may then be empty.
 
+``units`` is ``"mm"``, or ``"board squares"`` for a calibration from a board whose
+square size was not known (``--board chessboard:13x9``): lengths (translations,
+plane distances, the points triangulated with it) are then in squares of that board.
+
 ``turntable.rotation``/``translation`` map turntable-frame points to the camera
 frame (``p_cam = R p_table + t``).  Laser planes are given in the camera frame
 (``normal . p_cam = distance``), since lasers are fixed to the camera rig.
@@ -63,6 +67,8 @@ from scanner.processing.geometry import CameraModel, Plane, RigidTransform
 FORMAT_NAME = "triscan-calibration"
 FORMAT_VERSION = 2
 READ_VERSIONS = (1, 2)
+#: Units a calibration file may be in: millimetres, or squares of a board of unknown size.
+UNITS = ("mm", "board squares")
 
 
 @dataclass(frozen=True)
@@ -131,6 +137,8 @@ class Calibration:
         The board used (``spec``, ``origin_height_mm``); empty when none was.
     projector : ProjectorCalibration or None
         The projector of a structured-light rig.
+    units : str
+        Unit of every length: ``"mm"``, or ``"board squares"`` (see module docstring).
     """
 
     camera: CameraModel
@@ -142,6 +150,12 @@ class Calibration:
     quality: dict[str, Any] = field(default_factory=dict)
     board: dict[str, Any] = field(default_factory=dict)
     projector: ProjectorCalibration | None = None
+    units: str = "mm"
+
+    def __post_init__(self) -> None:
+        if self.units not in UNITS:
+            raise CalibrationError(f"calibration units must be one of {', '.join(UNITS)}, "
+                                   f"not {self.units!r}")
 
     def laser(self, name: str) -> LaserCalibration:
         """The laser called ``name``; :class:`CalibrationError` if there is none."""
@@ -162,7 +176,7 @@ class Calibration:
         return {
             "format": FORMAT_NAME,
             "version": FORMAT_VERSION,
-            "units": "mm",
+            "units": self.units,
             "created": self.created,
             "source": self.source,
             "device": dict(self.device),
@@ -226,7 +240,8 @@ class Calibration:
             f"{', '.join(map(str, READ_VERSIONS))})",
         )
         units = v.get(doc, "units", str)
-        v.require(units == "mm", "units", f"expected 'mm', found {units!r}")
+        v.require(units in UNITS, "units",
+                  f"expected one of {', '.join(map(repr, UNITS))}, found {units!r}")
         cam_doc = v.get(doc, "camera", dict)
         size = v.numbers(cam_doc, "image_size", (2,), "camera.")
         v.require(all(s > 0 and s == int(s) for s in size), "camera.image_size",
@@ -314,6 +329,7 @@ class Calibration:
             quality=quality,
             board=board,
             projector=projector,
+            units=units,
         )
 
     @classmethod

@@ -54,7 +54,7 @@ def _damage(path: Path, edit) -> Path:
         (lambda d: d["lasers"][0].__setitem__("normal", [0, 0, 2]),
          r"lasers\[0\]\.normal: must be a unit vector"),
         (lambda d: d.__setitem__("version", 99), r"version: version 99 is not supported"),
-        (lambda d: d.__setitem__("units", "inch"), r"units: expected 'mm'"),
+        (lambda d: d.__setitem__("units", "inch"), r"units: expected one of 'mm'"),
         (lambda d: d["turntable"].__setitem__("rotation", np.diag([1, 1, -1]).tolist()),
          r"turntable\.rotation: is not a rotation matrix"),
         (lambda d: d.__setitem__("lasers", []), r"lasers: needs at least one laser"),

@@ -1,0 +1,99 @@
+"""``triscan calibrate projector``: the projector of a projector-camera rig, from
+captures of a board under structured light (folders, the simulator or the live rig)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from calibration.cli_jobs import pose_line, run_job
+from scanner.cli.common import check_output, progress_bar
+from scanner.devices.open import open_rig
+from scanner.devices.rig import HardwareOptions, SimulatorOptions
+from scanner.errors import InputError
+
+__all__ = ["cmd_calibrate_projector"]
+
+
+def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int:
+    """``triscan calibrate projector CAPTURE_DIR... | --sim``."""
+    import numpy as np
+
+    from calibration.board import BoardSpec
+    from calibration.jobs import ProjectorCalibrationJob
+    from calibration.procam_routine import observe_folders, solve_procam
+    from scanner.io.calibration_file import Calibration
+    from scanner.processing.structured import GrayCodeSpec
+
+    out = check_output(args.out)
+    board = BoardSpec.parse(args.board or "chessboard:9x6:15mm")
+    base = Calibration.load(args.calibration) if args.calibration else None
+    t0 = time.perf_counter()
+    if args.sim:
+        if folders:
+            raise InputError("calibrate projector: give capture folders or --sim, not both")
+        rig = open_rig(SimulatorOptions(seed=args.seed, width=args.resolution[0],
+                                        height=args.resolution[1], noise=not args.no_noise,
+                                        projector=True))
+        try:
+            if args.projector_size and tuple(args.projector_size) != tuple(rig.projector.size):
+                raise InputError(f"--projector-size: the simulated projector is "
+                                 f"{rig.projector.size[0]}x{rig.projector.size[1]}")
+            spec = GrayCodeSpec(*rig.projector.size)
+            placer = rig.board_placer(board, views=args.views, for_projector=True)
+            print(f"{rig.describe()}; board {board}, {args.views} poses", file=sys.stderr)
+            bar = progress_bar(args.views, disabled=args.no_progress, desc="calibrating",
+                                unit="pose")
+            job = ProjectorCalibrationJob(rig, board, views=args.views, spec=spec, base=base,
+                                          store=args.save_images, placer=placer)
+            outcome = run_job(job, bar=bar)
+        finally:
+            rig.close()
+        cal, result, notes = outcome.calibration, outcome.result, outcome.notes
+    elif not folders:
+        # Live on the real rig: the projector on its display, the profile's camera.
+        from calibration.routine import PromptPlacer
+
+        with open_rig(HardwareOptions(profile=args.profile, video=args.video,
+                                      display=args.display, board=False,
+                                      projector=True)) as hw:
+            for note in hw.notes():
+                print(f"note: {note}", file=sys.stderr)
+            if args.projector_size and tuple(args.projector_size) != hw.projector.size:
+                raise InputError(f"--projector-size: {hw.projector.name} is "
+                                 f"{hw.projector.size[0]}x{hw.projector.size[1]}")
+            spec = GrayCodeSpec(*hw.projector.size)
+            print(f"camera {hw.camera.name}, projector {hw.projector.name}; board {board}, "
+                  f"{args.views} poses", file=sys.stderr)
+            job = ProjectorCalibrationJob(hw, board, views=args.views, spec=spec, base=base,
+                                          store=args.save_images)
+            outcome = run_job(job, prompt=PromptPlacer(0.0))
+        cal, result, notes = outcome.calibration, outcome.result, outcome.notes
+    else:
+        if args.projector_size is None:
+            raise InputError("calibrate projector: --projector-size WxH is needed")
+        spec = GrayCodeSpec(*args.projector_size)
+        views = observe_folders(folders, spec, board)
+        import cv2
+
+        first = sorted(p for p in Path(folders[0]).iterdir() if p.suffix.lower() == ".png")
+        img = cv2.imread(str(first[0]), cv2.IMREAD_UNCHANGED) if first else None
+        if img is None:
+            raise InputError(f"capture folder {folders[0]}: cannot read its first image")
+        image_size = (img.shape[1], img.shape[0])
+        for v in views:
+            print(pose_line(v), file=sys.stderr)
+        cal, result, notes = solve_procam(views, board, (spec.width, spec.height), image_size,
+                                          base=base)
+    cal.save(out)
+    k = result.projector.matrix
+    t = result.camera_to_projector.translation
+    print(f"projector: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px; "
+          f"reprojection {result.rms_projector_px:.3f} px (camera {result.rms_camera_px:.3f} px)"
+          f"; baseline {np.linalg.norm(t):.2f} mm", file=sys.stderr)
+    for note in notes:
+        print(f"note: {note}", file=sys.stderr)
+    print(f"calibration written to {out}; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return 0
