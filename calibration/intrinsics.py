@@ -7,6 +7,13 @@ module fits the OpenCV pinhole model with five distortion coefficients
 that do not fit (a misdetected board, a blurred frame), refuses degenerate
 sets of views, and reports where in the image corners are still missing.
 
+Every result carries the standard deviation of each intrinsic (OpenCV's, from
+the residuals; the focal lengths' also from a profile of the error, which sees
+the degeneracies a pseudo-inverse hides), how far the lens distortion is
+uncertain at the image corners (from the intrinsics' covariance with the
+poses eliminated), and warnings in words when the views leave a parameter
+uncertain (:func:`calibration.uncertainty.conditioning_warnings`).
+
 Conventions are those of `scanner.processing.geometry`: pixels with centres at integer
 ``(u, v)``, board points in millimetres on the board plane ``z = 0``, and poses
 mapping board coordinates to camera coordinates.
@@ -15,15 +22,17 @@ mapping board coordinates to camera coordinates.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
+from calibration.uncertainty import conditioning_warnings, covariance_from_normal, distortion_std_px
 from scanner.errors import CalibrationError
 from scanner.processing.geometry import CameraModel, RigidTransform
 
 __all__ = [
+    "DISTORTION_NAMES",
     "MIN_CORNERS",
     "IntrinsicsResult",
     "calibrate_camera",
@@ -31,6 +40,9 @@ __all__ = [
     "coverage_hint",
     "view_errors",
 ]
+
+DISTORTION_NAMES = ("k1", "k2", "p1", "p2", "k3")
+"""Names of the distortion coefficients, in OpenCV's order."""
 
 MIN_CORNERS = 6
 """Fewest corners a view needs to take part in the fit (a pose has 6 unknowns)."""
@@ -83,12 +95,26 @@ class IntrinsicsResult:
         Board-to-camera pose (mm) per view; None for views not used.
     std_fx_px, std_fy_px, std_cx_px, std_cy_px : float
         Standard deviations of ``fx, fy, cx, cy`` (pixels) as estimated by
-        ``cv2.calibrateCameraExtended`` from the residuals.
+        ``cv2.calibrateCameraExtended`` from the residuals; for ``fx, fy`` the
+        larger of that and the profile of the error (see `calibrate_camera`).
     coverage : (gy, gx) int array
         Corners of the views used that fall in each cell of a grid laid over the
         image; row 0 is the top of the image.
     coverage_hint : str
         ``""`` when every cell has corners, else a line naming the empty cells.
+    std_distortion : (5,) float array
+        Standard deviations of ``(k1, k2, p1, p2, k3)`` (unitless; 0 for a
+        coefficient held fixed).
+    distortion_std_px : float
+        σ of the displacement the distortion gives at the image corners, pixels
+        (the coefficients are strongly correlated; this is what they pin down).
+    covariance : (9, 9) float array
+        Covariance of ``(fx, fy, cx, cy, k1, k2, p1, p2, k3)`` with the views'
+        poses eliminated, px² / unitless (``inf`` for undetermined parameters).
+    warnings : tuple of str
+        One line per parameter the views leave uncertain, saying what to do,
+        e.g. ``"fx is uncertain by 0.8 % (σ 5.1 px): the views do not pin the
+        focal length down; add views tilted 30-45° toward the corners"``.
     """
 
     camera: CameraModel
@@ -103,6 +129,27 @@ class IntrinsicsResult:
     std_cy_px: float
     coverage: np.ndarray
     coverage_hint: str
+    std_distortion: np.ndarray = field(default_factory=lambda: np.full(5, np.nan))
+    distortion_std_px: float = float("nan")
+    covariance: np.ndarray = field(default_factory=lambda: np.full((9, 9), np.nan))
+    warnings: tuple[str, ...] = ()
+
+    def std_quality(self) -> dict[str, float]:
+        """The standard deviations as calibration-file quality keys.
+
+        Returns
+        -------
+        dict of str to float
+            ``std_fx_px, std_fy_px, std_cx_px, std_cy_px`` (pixels),
+            ``std_k1, std_k2, std_p1, std_p2, std_k3`` (unitless) and
+            ``std_distortion_px`` (pixels at the image corners).
+        """
+        out = {"std_fx_px": self.std_fx_px, "std_fy_px": self.std_fy_px,
+               "std_cx_px": self.std_cx_px, "std_cy_px": self.std_cy_px}
+        out |= {f"std_{n}": float(s) for n, s in zip(DISTORTION_NAMES, self.std_distortion,
+                                                     strict=True)}
+        out["std_distortion_px"] = self.distortion_std_px
+        return out
 
 
 @dataclass(frozen=True)
@@ -237,7 +284,8 @@ def _check_conditioning(
     objects: list[np.ndarray],
     image_size: tuple[int, int],
     flags: int,
-) -> None:
+) -> float:
+    """The focal lengths' relative σ (OpenCV's or the profile's, the larger); raises above 1 %."""
     f = fit.camera.matrix[[0, 1], [0, 1]]
     std_f = fit.std_intrinsics[:2]
     rel_cv = float(np.max(std_f / f)) if np.all(np.isfinite(std_f)) else float("inf")
@@ -245,6 +293,29 @@ def _check_conditioning(
     if rel > _MAX_FOCAL_REL_STD:
         how = "not determined" if not np.isfinite(rel) else f"uncertain by {100 * rel:.1f} %"
         raise CalibrationError(f"camera calibration failed: {_TILT_ADVICE} (focal length {how})")
+    return rel
+
+
+def _intrinsics_covariance(fit: _Fit, objects: list[np.ndarray], fix_k3: bool) -> np.ndarray:
+    """Covariance (9, 9) of ``fx fy cx cy k1 k2 p1 p2 k3``, the poses eliminated.
+
+    The Schur complement of the pose blocks in ``JᵀJ`` is the inverse of the
+    intrinsics' marginal covariance; each view's Jacobian comes from
+    ``cv2.projectPoints`` (columns: rvec, tvec, fx fy, cx cy, distortion).
+    """
+    n_in = 8 if fix_k3 else 9
+    normal = np.zeros((n_in, n_in))
+    for obj, pose in zip(objects, fit.poses, strict=True):
+        rvec = cv2.Rodrigues(pose.rotation)[0]
+        _, jac = cv2.projectPoints(obj.reshape(-1, 1, 3), rvec, pose.translation.reshape(3, 1),
+                                   fit.camera.matrix, fit.camera.distortion)
+        jp, ji = jac[:, :6], jac[:, 6:6 + n_in]
+        b = ji.T @ jp
+        normal += ji.T @ ji - b @ np.linalg.solve(jp.T @ jp, b.T)
+    dof = max(2 * fit.n_corners - n_in - 6 * len(objects), 1)
+    cov = np.zeros((9, 9))
+    cov[:n_in, :n_in] = covariance_from_normal(normal, fit.sse_px2 / dof)
+    return cov
 
 
 def _pnp_rms(camera: CameraModel, img: np.ndarray, obj: np.ndarray) -> float:
@@ -378,7 +449,7 @@ def calibrate_camera(
         if used.sum() < min_views:
             raise _too_few(min_views, int(used.sum()), reasons)
 
-    _check_conditioning(fit, images, objects, size, flags)
+    focal_rel = _check_conditioning(fit, images, objects, size, flags)
 
     view_rms = np.full(n_views, np.nan)
     view_rms[idx] = rms
@@ -389,7 +460,15 @@ def calibrate_camera(
         view_rms[n] = _pnp_rms(fit.camera, *views[n])
 
     coverage = coverage_grid(images, size, grid)
-    std = fit.std_intrinsics
+    std = np.zeros(9)
+    std[:min(9, fit.std_intrinsics.size)] = fit.std_intrinsics[:9]
+    # The profile sees a focal length a pseudo-inverse would call well determined.
+    std[:2] = np.maximum(std[:2], focal_rel * fit.camera.matrix[[0, 1], [0, 1]])
+    cov = _intrinsics_covariance(fit, objects, fix_k3)
+    lens_px = distortion_std_px(fit.camera.matrix, size, cov[4:, 4:])
+    warnings = conditioning_warnings(
+        fit.camera.matrix, size,
+        {"fx": std[0], "fy": std[1], "cx": std[2], "cy": std[3], "distortion_px": lens_px})
     return IntrinsicsResult(
         camera=fit.camera,
         rms_px=float(np.sqrt(fit.sse_px2 / max(fit.n_corners, 1))),
@@ -403,6 +482,10 @@ def calibrate_camera(
         std_cy_px=float(std[3]),
         coverage=coverage,
         coverage_hint=coverage_hint(coverage),
+        std_distortion=std[4:9].copy(),
+        distortion_std_px=lens_px,
+        covariance=cov,
+        warnings=tuple(warnings),
     )
 
 

@@ -5,6 +5,13 @@ every stripe pixel that falls on the printed pattern is a 3-D point: its
 undistorted camera ray meets the board plane there.  The points of all angles
 lie on the laser plane; a RANSAC fit finds it among stray points (stripe on the
 board's edge, a reflection), then least squares on the inliers refines it.
+
+The fit reports its own uncertainty: the covariance of the total-least-squares
+plane (two tilts and the offset at the inliers' centroid, from the Jacobian of
+the point-to-plane residuals; :func:`calibration.uncertainty.parameter_covariance`)
+gives the normal's RMS angle (degrees) and the distance's σ (mm).  It treats
+the points as independent and their board poses as exact, so it is a lower
+bound: stripe points of one view share that view's pose error.
 """
 
 from __future__ import annotations
@@ -13,9 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calibration.uncertainty import parameter_covariance, tangent_angle_std_deg
 from scanner.processing.geometry import CameraModel, Plane, RigidTransform, intersect_rays_plane
 
-__all__ = ["PlaneFit", "board_points", "fit_plane", "uniform_background"]
+__all__ = ["PlaneFit", "board_points", "fit_plane", "plane_std", "uniform_background"]
 
 
 @dataclass(frozen=True)
@@ -34,6 +42,12 @@ class PlaneFit:
         Points used in the final least-squares fit.
     reason : str
         Why the fit failed; empty when it succeeded.
+    std_normal_deg : float
+        RMS angle between the fitted and the true normal that the points'
+        scatter explains, degrees (NaN on failure).
+    std_distance_mm : float
+        σ of the plane's distance from the camera centre
+        (``normal . p = distance``), mm (NaN on failure).
     """
 
     plane: Plane | None
@@ -41,6 +55,8 @@ class PlaneFit:
     residuals_mm: np.ndarray
     inliers: np.ndarray
     reason: str = ""
+    std_normal_deg: float = float("nan")
+    std_distance_mm: float = float("nan")
 
     @property
     def ok(self) -> bool:
@@ -131,7 +147,45 @@ def fit_plane(
                            "(they lie near a single line)")
     residuals = np.where(p_ok, plane.signed_distance(np.where(p_ok[:, None], p, 0.0)), np.nan)
     rms = float(np.sqrt(np.mean(residuals[inliers] ** 2)))
-    return PlaneFit(plane, rms, residuals, inliers)
+    std_normal, std_distance = plane_std(p[inliers], plane)
+    return PlaneFit(plane, rms, residuals, inliers, "", std_normal, std_distance)
+
+
+def plane_std(points: np.ndarray, plane: Plane) -> tuple[float, float]:
+    """Uncertainty of a least-squares plane from the scatter of its points.
+
+    Parameters
+    ----------
+    points : (N, 3) array
+        The points the plane was fitted to, mm.
+    plane : Plane
+        The fitted plane (``normal . p = distance``).
+
+    Returns
+    -------
+    std_normal_deg : float
+        RMS angle of the normal's error, degrees.
+    std_distance_mm : float
+        σ of ``distance``, mm.
+
+    Notes
+    -----
+    The plane is perturbed as ``n' = n + a e1 + b e2`` about the centroid
+    ``c`` (``e1, e2`` in-plane axes), offset by ``o`` along ``n``; the
+    residuals ``(p - c) . n' - o`` are linear in ``(a, b, o)``, so their
+    covariance is exact to first order.  ``distance = n' . c + o``.
+    """
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    n = plane.normal
+    c = p.mean(axis=0)
+    e1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    q = p - c
+    jac = np.column_stack([q @ e1, q @ e2, -np.ones(len(p))])
+    cov = parameter_covariance(jac, q @ n - (plane.distance - n @ c))
+    grad = np.array([c @ e1, c @ e2, 1.0])  # d(distance)/d(a, b, o)
+    return tangent_angle_std_deg(cov[:2, :2]), float(np.sqrt(max(grad @ cov @ grad, 0.0)))
 
 
 def board_points(

@@ -11,11 +11,17 @@ Gauge: the turntable frame's origin is put on the table top (from the height of
 the board's lowest corner row above the table, which the user measures) and
 its -y axis toward the camera, so that the frame is the same for every
 calibration of the same rig.
+
+Uncertainty: the covariance of the ten parameters, ``s² (JᵀJ)⁻¹`` from the
+fit's Jacobian and residuals (:func:`calibration.uncertainty.parameter_covariance`),
+is carried through the gauge to the axis direction (RMS angle, degrees) and
+to the table-top centre across the axis (RMS, mm).  Both are conditional on
+the camera intrinsics, which the fit holds fixed.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -23,6 +29,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from calibration.uncertainty import parameter_covariance, tangent_angle_std_deg
 from scanner.errors import CalibrationError
 from scanner.processing.geometry import CameraModel, RigidTransform, rotation_z
 
@@ -88,6 +95,13 @@ class TurntableFit:
         Table angle of each view, degrees.
     warnings : tuple of str
         Things that are odd but not fatal.
+    std_axis_direction_deg : float
+        RMS angle between the fitted and the true axis direction that the
+        corner noise explains, degrees (``sqrt`` of the trace of the
+        direction's covariance; given the camera).
+    std_axis_point_mm : float
+        RMS distance, across the axis, between the fitted and the true
+        table-top centre that the corner noise explains, mm.
     """
 
     table_to_camera: RigidTransform
@@ -98,6 +112,8 @@ class TurntableFit:
     observed_poses: tuple[RigidTransform, ...]
     angles_deg: np.ndarray
     warnings: tuple[str, ...] = field(default=())
+    std_axis_direction_deg: float = float("nan")
+    std_axis_point_mm: float = float("nan")
 
     def board_to_camera(self, angle_deg: float) -> RigidTransform:
         """The board -> camera pose the model predicts at a table angle (degrees)."""
@@ -240,9 +256,14 @@ def fit_turntable(
     view_rms = np.array([np.sqrt(np.mean(err[view_of == k] ** 2)) for k in range(n)])
 
     # Gauge: origin on the table top, -y toward the camera.
-    z = table.rotation[:, 2]
-    corner_z = board.apply(all_obj)[:, 2]
-    origin = table.translation + z * (corner_z.min() - origin_height_mm)
+    def gauge(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        table, board = unpack(x)
+        z = table.rotation[:, 2]
+        corner_z = board.apply(all_obj)[:, 2]
+        return z, table.translation + z * (corner_z.min() - origin_height_mm)
+
+    z, origin = gauge(sol.x)
+    std_dir, std_point = _axis_std(gauge, sol.x, parameter_covariance(sol.jac, sol.fun))
     to_camera = -origin - z * (-origin @ z)
     warnings = []
     if np.linalg.norm(to_camera) < 1e-6:
@@ -261,4 +282,25 @@ def fit_turntable(
     seen = [p.apply(o) for p, o in zip(poses, objs, strict=True)]
     d = np.linalg.norm(np.concatenate(model) - np.concatenate(seen), axis=1)
     return TurntableFit(final, board_final, fit.residual_px, float(np.sqrt(np.mean(d ** 2))),
-                        view_rms, tuple(poses), angles, tuple(warnings))
+                        view_rms, tuple(poses), angles, tuple(warnings), std_dir, std_point)
+
+
+def _axis_std(gauge: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], x: np.ndarray,
+              cov: np.ndarray) -> tuple[float, float]:
+    """σ of the axis direction (RMS angle, degrees) and of the table-top centre across the
+    axis (RMS, mm), from the parameters' covariance through the gauge (central differences)."""
+    if not np.all(np.isfinite(cov)):
+        return float("inf"), float("inf")
+    z, _ = gauge(x)
+    grads = []
+    for k in range(len(x)):
+        h = 1e-6 * max(1.0, abs(x[k]))
+        dx = np.zeros(len(x))
+        dx[k] = h
+        (zp, op), (zm, om) = gauge(x + dx), gauge(x - dx)
+        grads.append(np.concatenate([zp - zm, op - om]) / (2 * h))
+    g = np.array(grads).T  # (6, 10): d(z, origin)/dx
+    out = g @ cov @ g.T
+    across = np.eye(3) - np.outer(z, z)
+    point = across @ out[3:, 3:] @ across
+    return tangent_angle_std_deg(out[:3, :3]), float(np.sqrt(max(np.trace(point), 0.0)))
