@@ -61,11 +61,11 @@ DARK_LEVEL = 60
 # Bits of black border around each ArUco marker's code (OpenCV's default).
 
 _NUM = r"([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)"
-_CHESS_RE = re.compile(rf"chessboard:(\d+)x(\d+):{_NUM}(?:mm)?", re.IGNORECASE)
+_CHESS_RE = re.compile(rf"chessboard:(\d+)x(\d+)(?::{_NUM}(?:mm)?)?", re.IGNORECASE)
 _CHARUCO_RE = re.compile(
     rf"charuco:(\d+)x(\d+):{_NUM}(?:mm)?:{_NUM}(?:mm)?(?::(\w+))?", re.IGNORECASE
 )
-_CHESS_FORM = "chessboard:COLSxROWS:SIZEmm"
+_CHESS_FORM = "chessboard:COLSxROWS[:SIZEmm]"
 _CHARUCO_FORM = "charuco:COLSxROWS:SQUAREmm:MARKERmm[:DICT_NAME]"
 
 
@@ -137,6 +137,9 @@ class BoardSpec:
         ChArUco only: side of one ArUco marker (black border included), mm.
     dictionary : str
         ChArUco only: name of a predefined ``cv2.aruco`` dictionary.
+    sized : bool
+        False for a chessboard whose square size is not known: ``square_mm`` is
+        then 1 and every length computed with the board is in its squares.
     """
 
     kind: str
@@ -145,6 +148,7 @@ class BoardSpec:
     square_mm: float
     marker_mm: float = 0.0
     dictionary: str = DEFAULT_DICTIONARY
+    sized: bool = True
 
     def __post_init__(self) -> None:
         problem = _problem(*self._fields())
@@ -163,7 +167,8 @@ class BoardSpec:
         Parameters
         ----------
         text : str
-            ``chessboard:COLSxROWS:SIZEmm`` (inner corners, square size) or
+            ``chessboard:COLSxROWS:SIZEmm`` (inner corners, square size; without
+            the size, a board of unknown size measured in its squares) or
             ``charuco:COLSxROWS:SQUAREmm:MARKERmm[:DICT_NAME]`` (squares, square
             size, marker size, ``cv2.aruco`` dictionary, default ``DICT_5X5_100``).
             Sizes are in mm; the ``mm`` suffix is optional.
@@ -185,6 +190,10 @@ class BoardSpec:
             m = _CHESS_RE.fullmatch(spec)
             if m is None:
                 raise InputError(f"board {text!r}: expected {_CHESS_FORM}")
+            if m[3] is None:
+                board = cls._checked(text, CHESSBOARD, int(m[1]), int(m[2]), 1.0, 0.0,
+                                     DEFAULT_DICTIONARY)
+                return dataclasses.replace(board, sized=False)
             return cls._checked(
                 text, CHESSBOARD, int(m[1]), int(m[2]), float(m[3]), 0.0, DEFAULT_DICTIONARY
             )
@@ -209,7 +218,14 @@ class BoardSpec:
             raise InputError(f"board {text!r}: {problem}")
         return cls(*fields)  # type: ignore[arg-type]
 
+    @property
+    def units(self) -> str:
+        """Unit of the lengths measured with this board: ``"mm"`` or ``"board squares"``."""
+        return "mm" if self.sized else "board squares"
+
     def _canonical(self) -> str:
+        if not self.sized:
+            return f"{self.kind}:{self.cols}x{self.rows}"
         size = f"{self.cols}x{self.rows}:{_fmt_mm(self.square_mm)}mm"
         if self.kind == CHARUCO:
             return f"{self.kind}:{size}:{_fmt_mm(self.marker_mm)}mm:{self.dictionary}"

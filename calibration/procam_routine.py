@@ -39,6 +39,9 @@ from scanner.io.calibration_file import Calibration, ProjectorCalibration
 from scanner.io.capture import read_capture
 from scanner.processing.geometry import RigidTransform
 from scanner.processing.structured import GrayCodeSpec, decode_gray
+from scanner.processing.structured.generic import decode_sequence
+from scanner.processing.structured.sequence import PatternSequence
+from scanner.processing.structured.texture import texture_image
 
 log = logging.getLogger(__name__)
 
@@ -59,37 +62,48 @@ class ProcamView:
         Projector coordinates of those corners (None when the board was not found).
     decoded_fraction : float
         Share of the camera's pixels decoded validly.
+    image_size : (int, int)
+        Camera ``(width, height)`` of the frames, pixels.
     """
 
     name: str
     detection: Detection
     projection: CornerProjection | None
     decoded_fraction: float
+    image_size: tuple[int, int] = (0, 0)
 
 
-def observe_capture(images: Sequence[np.ndarray], spec: GrayCodeSpec, board: BoardSpec,
-                    name: str = "capture") -> ProcamView:
+def observe_capture(images: Sequence[np.ndarray], spec: GrayCodeSpec | PatternSequence,
+                    board: BoardSpec, name: str = "capture") -> ProcamView:
     """Decode one capture and give its board corners projector coordinates.
 
     Parameters
     ----------
     images : sequence of (H, W) or (H, W, 3) arrays
-        The frames, in pattern order (white second to last, black last).
-    spec : GrayCodeSpec
+        The frames, in pattern order: triscan's Gray code (white second to last,
+        black last) for a :class:`GrayCodeSpec`, or any :class:`PatternSequence`
+        (Gray code, phase shift or both; the corners are then found on its white
+        frame, or without one on the mean of a phase block).
+    spec : GrayCodeSpec or PatternSequence
         The patterns shown.
     board : BoardSpec
     name : str
         For messages.
     """
-    dec = decode_gray(images, spec)
-    white = images[-2]
-    if white.dtype != np.uint8:  # 16-bit captures: the detector wants 8 bits
-        white = cv2.convertScaleAbs(white, alpha=255.0 / max(float(white.max()), 1.0))
+    if isinstance(spec, PatternSequence):
+        dec = decode_sequence(images, spec)
+        white = texture_image(images, spec)
+    else:
+        dec = decode_gray(images, spec)
+        white = images[-2]
+        if white.dtype != np.uint8:  # 16-bit captures: the detector wants 8 bits
+            white = cv2.convertScaleAbs(white, alpha=255.0 / max(float(white.max()), 1.0))
     det = board.detect(white)
     proj = None
     if det.ok:
         proj = corner_projector_points(dec.proj_x, dec.proj_y, det.image_points)
-    return ProcamView(name, det, proj, float(dec.mask.mean()))
+    h, w = np.asarray(images[0]).shape[:2]
+    return ProcamView(name, det, proj, float(dec.mask.mean()), (int(w), int(h)))
 
 
 def capture_procam(
@@ -162,18 +176,20 @@ def capture_procam(
     return out
 
 
-def observe_folders(folders: Sequence[str | Path], spec: GrayCodeSpec,
-                    board: BoardSpec) -> list[ProcamView]:
+def observe_folders(folders: Sequence[str | Path], spec: GrayCodeSpec | PatternSequence,
+                    board: BoardSpec, *, pattern: str = "*") -> list[ProcamView]:
     """:func:`observe_capture` for each capture folder.
 
     Parameters
     ----------
     folders : sequence of str or Path
         Capture folders, frames in ``spec``'s order.
-    spec : GrayCodeSpec
-        The patterns (projector size).
+    spec : GrayCodeSpec or PatternSequence
+        The patterns (and the projector size).
     board : BoardSpec
         The printed board.
+    pattern : str
+        Only the files matching this glob (e.g. ``"frameSeq_*.png"``).
 
     Returns
     -------
@@ -187,7 +203,7 @@ def observe_folders(folders: Sequence[str | Path], spec: GrayCodeSpec,
     """
     views = []
     for folder in folders:
-        images = read_capture(folder, spec)
+        images = read_capture(folder, spec, pattern=pattern)
         views.append(observe_capture(images, spec, board, Path(folder).name))
     return views
 
@@ -228,6 +244,10 @@ def solve_procam(
         Naming the step that failed and why.
     """
     notes: list[str] = []
+    if base is not None and not board.sized:
+        raise CalibrationError(
+            f"board {board} has no square size, but --calibration's lengths are in "
+            f"{base.units}: give the board's square size (chessboard:COLSxROWS:SIZEmm)")
     found = [v for v in views if v.detection.ok]
     if len(found) < len(views):
         missing = ", ".join(v.name for v in views if not v.detection.ok)
@@ -240,9 +260,12 @@ def solve_procam(
         intr = calibrate_camera([v.detection.image_points for v in found],
                                 [v.detection.object_points for v in found], image_size)
         camera = intr.camera
-        notes.append(f"camera calibrated from the white frames: {intr.rms_px:.3f} px RMS")
+        camera_rms: float | None = intr.rms_px
+        notes.append(f"camera calibrated from the board's plain frames: {intr.rms_px:.3f} px "
+                     f"RMS over {int(intr.used.sum())} views")
     else:
         camera = base.camera
+        camera_rms = None
         if tuple(camera.size) != tuple(image_size):
             raise CalibrationError(
                 f"--calibration is for a {camera.width}x{camera.height} camera but the captures "
@@ -260,16 +283,25 @@ def solve_procam(
     notes += list(result.rejected)
     proj = ProjectorCalibration(result.projector, result.camera_to_projector,
                                 result.rms_projector_px)
+    # Stereo: both devices' corners together, as stereoCalibrate reports it.
+    stereo = float(np.sqrt((result.rms_camera_px ** 2 + result.rms_projector_px ** 2) / 2.0))
     quality = {"projector_rms_px": result.rms_projector_px,
                "projector_camera_rms_px": result.rms_camera_px,
+               "stereo_rms_px": stereo,
                "projector_views_used": int(np.sum(result.views_used))}
     created = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     if base is None:
         cal = Calibration(camera=camera, table_to_camera=RigidTransform(np.eye(3), np.zeros(3)),
                           lasers=(), source="triscan calibrate projector",
                           device={"camera": "from captures"}, quality=quality,
-                          board={"spec": str(board), "origin_height_mm": 0.0}, projector=proj)
+                          board={"spec": str(board), "origin_height_mm": 0.0}, projector=proj,
+                          units=board.units)
+        if camera_rms is not None:
+            cal.quality["reprojection_rms_px"] = camera_rms
         notes.append("no turntable calibration given: points are in the camera frame")
+        if not board.sized:
+            notes.append(f"board {board} has no square size: lengths (the baseline, the "
+                         "points) are in board squares")
     else:
         cal = dataclasses.replace(base, projector=proj, quality={**base.quality, **quality},
                                   created=created,

@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 from calibration.cli_jobs import pose_line, run_job
 from scanner.cli.common import check_output, progress_bar
@@ -72,27 +71,32 @@ def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int
             outcome = run_job(job, prompt=PromptPlacer(0.0))
         cal, result, notes = outcome.calibration, outcome.result, outcome.notes
     else:
-        if args.projector_size is None:
-            raise InputError("calibrate projector: --projector-size WxH is needed")
-        spec = GrayCodeSpec(*args.projector_size)
-        views = observe_folders(folders, spec, board)
-        import cv2
+        from scanner.processing.structured.sequence import PRESETS, load_sequence
 
-        first = sorted(p for p in Path(folders[0]).iterdir() if p.suffix.lower() == ".png")
-        img = cv2.imread(str(first[0]), cv2.IMREAD_UNCHANGED) if first else None
-        if img is None:
-            raise InputError(f"capture folder {folders[0]}: cannot read its first image")
-        image_size = (img.shape[1], img.shape[0])
+        if args.sequence is not None:
+            if args.projector_size is not None and args.sequence not in PRESETS:
+                raise InputError("--projector-size goes with a preset; a sequence file gives "
+                                 "its projector size")
+            spec = load_sequence(args.sequence, args.projector_size)
+            size = spec.projector
+        elif args.projector_size is None:
+            raise InputError("calibrate projector: --projector-size WxH is needed (or "
+                             "--sequence NAME|FILE)")
+        else:
+            spec = GrayCodeSpec(*args.projector_size)
+            size = (spec.width, spec.height)
+        views = observe_folders(folders, spec, board, pattern=args.frames)
+        image_size = views[0].image_size
         for v in views:
             print(pose_line(v), file=sys.stderr)
-        cal, result, notes = solve_procam(views, board, (spec.width, spec.height), image_size,
-                                          base=base)
+        cal, result, notes = solve_procam(views, board, tuple(size), image_size, base=base)
     cal.save(out)
     k = result.projector.matrix
     t = result.camera_to_projector.translation
     print(f"projector: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px; "
-          f"reprojection {result.rms_projector_px:.3f} px (camera {result.rms_camera_px:.3f} px)"
-          f"; baseline {np.linalg.norm(t):.2f} mm", file=sys.stderr)
+          f"reprojection {result.rms_projector_px:.3f} px (camera {result.rms_camera_px:.3f} px, "
+          f"stereo {cal.quality['stereo_rms_px']:.3f} px); baseline {np.linalg.norm(t):.2f} "
+          f"{'mm' if cal.units == 'mm' else cal.units}", file=sys.stderr)
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
     print(f"calibration written to {out}; {time.perf_counter() - t0:.1f} s", file=sys.stderr)

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from importlib.metadata import entry_points
 
 from scanner.cli import (
+    cloud,
     decode,
     devices,
     doctor,
@@ -33,7 +34,8 @@ from scanner.errors import TriscanError
 __all__ = ["build_parser", "main"]
 
 #: The commands of :mod:`scanner` itself, in the order ``--help`` lists them.
-COMMANDS = (scan, resume, reconstruct, mesh, merge, devices, doctor, decode, firmware, ui)
+COMMANDS = (scan, resume, reconstruct, mesh, merge, devices, doctor, decode, cloud, firmware,
+            ui)
 
 
 def build_parser() -> argparse.ArgumentParser:
