@@ -54,6 +54,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                      help="'calibrate projector' from folders: what each frame shows, a preset "
                           "(opencv-graycode, slstudio-calibration, kamino410, ...) or a "
                           "pattern-sequence file (default: OpenCV's Gray code, white, black)")
+    cal.add_argument("--frames", default="*", metavar="GLOB",
+                     help="'calibrate projector' from folders: only the files matching this, "
+                          "e.g. 'frameSeq_*.png' (default: every image)")
     cal.add_argument("--calibration", type=Path, metavar="FILE.json",
                      help="'calibrate projector': keep this calibration's camera and turntable "
                           "(and lasers) and add the projector")
@@ -148,7 +151,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.projector_size or args.calibration:
         raise InputError("--projector-size and --calibration belong to 'calibrate projector'")
     from calibration.board import BoardSpec
-    from calibration.report import write_report
+    from calibration.report import camera_uncertainty_text, plus_minus, write_report
     from calibration.routine import observe_folder, parse_lasers, solve
     from scanner.io.calibration_file import Calibration
 
@@ -194,17 +197,22 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     write_report(outcome.report, report_path)
     if args.opencv:
         cal.export_opencv(args.opencv)
-    k = cal.camera.matrix
-    print(f"camera: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px, "
-          f"reprojection {_fmt(cal.quality.get('reprojection_rms_px'), 'px')}", file=sys.stderr)
-    print(f"turntable: axis model {outcome.turntable.residual_px:.3f} px RMS "
-          f"({outcome.turntable.residual_mm:.3f} mm) over {len(outcome.turntable.angles_deg)} "
-          "angles", file=sys.stderr)
+    q = cal.quality
+    figures, lens = camera_uncertainty_text(cal.camera, q)
+    print(f"camera: {figures}, reprojection {_fmt(q.get('reprojection_rms_px'), 'px')}",
+          file=sys.stderr)
+    if lens:
+        print(f"camera distortion: {lens}", file=sys.stderr)
+    tt = outcome.turntable
+    print(f"turntable: axis model {tt.residual_px:.3f} px RMS ({tt.residual_mm:.3f} mm) over "
+          f"{len(tt.angles_deg)} angles; direction{plus_minus(tt.std_axis_direction_deg, '°')}, "
+          f"centre{plus_minus(tt.std_axis_point_mm, 'mm')}", file=sys.stderr)
     for las in cal.lasers:
         pf = outcome.planes[las.name]
         print(f"laser {las.name}: plane residual {pf.rms_mm:.3f} mm RMS over "
-              f"{int(pf.inliers.sum())} points ({100 * pf.outlier_fraction:.1f} % outliers)",
-              file=sys.stderr)
+              f"{int(pf.inliers.sum())} points ({100 * pf.outlier_fraction:.1f} % outliers); "
+              f"normal{plus_minus(pf.std_normal_deg, '°')}, "
+              f"distance{plus_minus(pf.std_distance_mm, 'mm')}", file=sys.stderr)
     for note in outcome.notes:
         print(f"note: {note}", file=sys.stderr)
     print(f"calibration written to {out}; report {report_path}"
@@ -271,13 +279,15 @@ def _camera_only(obs, settings, args: argparse.Namespace, out: Path, report_path
     """``calibrate --from DIR`` with hand-held views only: intrinsics, as OpenCV YAML."""
     import numpy as np
 
-    from calibration.report import ReportData, write_report
+    from calibration.report import ReportData, camera_uncertainty_text, write_report
     from calibration.routine import solve_camera
     from scanner.io.calibration_file import export_opencv
 
     intr = solve_camera(obs, settings)
     yaml = args.opencv or out.with_suffix(".yaml")
     export_opencv(intr.camera, yaml, intr.rms_px)
+    figures, lens = camera_uncertainty_text(intr.camera, intr.std_quality())
+    warnings = [*intr.warnings] + ([intr.coverage_hint] if intr.coverage_hint else [])
     empty = np.zeros((0, 3))
     write_report(ReportData(
         image_size=tuple(obs.image_size), corners=[d.image_points for d in obs.views],
@@ -285,13 +295,14 @@ def _camera_only(obs, settings, args: argparse.Namespace, out: Path, report_path
         coverage_hint=intr.coverage_hint, laser_residuals_mm={}, laser_rms_mm={},
         laser_outlier_fraction={}, axis_point_mm=np.zeros(3), axis_direction=np.zeros(3),
         board_origins_mm=empty, board_model_origins_mm=empty, angles_deg=np.zeros(0),
-        axis_residual_mm=float("nan"), notes=list(intr.rejected)), report_path)
-    k = intr.camera.matrix
-    print(f"camera: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px, "
-          f"reprojection {intr.rms_px:.3f} px RMS over {int(intr.used.sum())} of "
-          f"{len(obs.views)} views", file=sys.stderr)
-    if intr.coverage_hint:
-        print(f"note: {intr.coverage_hint}", file=sys.stderr)
+        axis_residual_mm=float("nan"),
+        notes=[f"camera: {figures}", f"distortion: {lens}", *intr.rejected, *warnings]),
+        report_path)
+    print(f"camera: {figures}, reprojection {intr.rms_px:.3f} px RMS over "
+          f"{int(intr.used.sum())} of {len(obs.views)} views", file=sys.stderr)
+    print(f"camera distortion: {lens}", file=sys.stderr)
+    for note in warnings:
+        print(f"note: {note}", file=sys.stderr)
     print(f"no turntable views, so no calibration file: camera intrinsics written to {yaml}; "
           f"report {report_path}; {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     return 0

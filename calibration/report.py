@@ -22,6 +22,7 @@ import math
 import os
 import secrets
 import textwrap
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,8 +35,10 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, Rectangle
 
 from scanner.errors import InputError
+from scanner.processing.geometry import CameraModel
 
-__all__ = ["ReportData", "render_report", "write_png", "write_report"]
+__all__ = ["ReportData", "camera_uncertainty_text", "plus_minus", "render_report",
+           "uncertainty_lines", "write_png", "write_report"]
 
 FIGURE_SIZE_IN = (16.0, 11.0)
 DPI = 100
@@ -581,3 +584,101 @@ def _notes_panel(ax: Axes, data: ReportData) -> None:
         lines = [*lines[: _MAX_NOTE_LINES - 1], f"... ({extra} more lines)"]
     ax.text(0.03, 0.97, "\n".join(lines), transform=ax.transAxes, ha="left", va="top",
             fontsize=_TICK_FS, family="monospace", linespacing=1.35)
+
+
+# --- the figures with their uncertainty, as text -------------------------------------------------
+
+
+def plus_minus(std: object, unit: str = "") -> str:
+    """``" ± 0.81 px"`` for a standard deviation (two significant figures).
+
+    Parameters
+    ----------
+    std : float or None
+        The standard deviation; None or NaN (not measured) gives ``""``, inf
+        (undetermined) ``" ± ? (not determined)"``.
+    unit : str
+        Appended after a space when given (``"px"``, ``"mm"``; ``"°"`` without one).
+    """
+    try:
+        s = float(std)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return ""
+    if math.isinf(s):
+        return " ± ? (not determined)"
+    if math.isnan(s):
+        return ""
+    sep = "" if unit in ("", "°") else " "
+    return f" ± {s:.2g}{sep}{unit}"
+
+
+def camera_uncertainty_text(camera: CameraModel, quality: Mapping[str, object]) -> tuple[str, str]:
+    """The camera's intrinsics and distortion with their σ.
+
+    Parameters
+    ----------
+    camera : CameraModel
+        The camera.
+    quality : mapping
+        Quality figures with the camera's ``std_`` keys (``std_fx_px``, ...,
+        ``std_k1``, ..., ``std_distortion_px``); missing ones are left out.
+
+    Returns
+    -------
+    intrinsics : str
+        E.g. ``"fx 1350.02 ± 0.26, fy 1350.01 ± 0.26, cx 646.41 ± 0.38, cy
+        476.09 ± 0.3 px"``.
+    distortion : str
+        E.g. ``"k1 -0.0900 ± 0.00085, k2 ..., k3 ...; ± 0.13 px at the image
+        corners"``; ``""`` when ``quality`` has no distortion σ.
+    """
+    q = quality
+    k = camera.matrix
+    figures = ", ".join(f"{n} {v:.2f}{plus_minus(q.get(f'std_{n}_px'))}" for n, v in
+                        (("fx", k[0, 0]), ("fy", k[1, 1]), ("cx", k[0, 2]), ("cy", k[1, 2])))
+    names = ("k1", "k2", "p1", "p2", "k3")
+    if not any(f"std_{n}" in q for n in names):
+        return figures + " px", ""
+    lens = ", ".join(f"{n} {v:.4f}{plus_minus(q.get(f'std_{n}'))}" for n, v in
+                     zip(names, camera.distortion, strict=True))
+    corners = plus_minus(q.get("std_distortion_px"), "px")
+    return figures + " px", lens + (f";{corners} at the image corners" if corners else "")
+
+
+def uncertainty_lines(camera: CameraModel | None, quality: Mapping[str, object],
+                      lasers: Sequence[str] = ()) -> list[str]:
+    """The calibration's parameters with their σ, one line per part.
+
+    Parameters
+    ----------
+    camera : CameraModel or None
+        The camera (its figures are left out when None).
+    quality : mapping
+        The calibration's quality figures, with the ``std_`` keys of
+        :mod:`scanner.io.calibration_file` (missing ones are left out).
+    lasers : sequence of str
+        Laser names whose plane σ to show.
+
+    Returns
+    -------
+    list of str
+        E.g. ``"camera: fx 1350.02 ± 0.26, fy 1350.01 ± 0.26, cx 646.41 ± 0.38,
+        cy 476.09 ± 0.3 px"``, ``"distortion: k1 -0.0900 ± 0.00085, ...;
+        ± 0.13 px at the image corners"``, ``"turntable axis: direction ±
+        0.002°, centre ± 0.015 mm"``, ``"laser left plane: normal ± 0.02°,
+        distance ± 0.003 mm"``.
+    """
+    q = dict(quality)
+    lines = []
+    if camera is not None:
+        figures, lens = camera_uncertainty_text(camera, q)
+        lines += [f"camera: {figures}"] + ([f"distortion: {lens}"] if lens else [])
+    if "std_axis_direction_deg" in q:
+        lines.append(f"turntable axis: direction{plus_minus(q['std_axis_direction_deg'], '°')}, "
+                     f"centre{plus_minus(q.get('std_axis_point_mm'), 'mm')}")
+    for name in lasers:
+        key = f"std_laser_{name}_normal_deg"
+        if key in q:
+            lines.append(f"laser {name} plane: normal{plus_minus(q[key], '°')}, distance"
+                         f"{plus_minus(q.get(f'std_laser_{name}_distance_mm'), 'mm')}")
+    return lines

@@ -16,7 +16,10 @@ whole solve can be re-run offline (``triscan calibrate --from DIR``).
 Solve (pure): intrinsics (:mod:`calibration.intrinsics`), the turntable axis
 from every corner of every table view (:mod:`calibration.turntable`), then
 each laser plane from its stripe points on the board
-(:mod:`calibration.laser_plane`).  Every failure is a
+(:mod:`calibration.laser_plane`).  Each fit's standard deviations go into the
+calibration's ``quality`` (the ``std_`` keys of
+:mod:`scanner.io.calibration_file`), and a warning in words into the notes
+when the views leave a parameter uncertain.  Every failure is a
 :class:`~scanner.errors.CalibrationError` with one line that says which step
 failed and why.
 
@@ -44,8 +47,9 @@ import numpy as np
 from calibration.board import BoardSpec, Detection
 from calibration.intrinsics import IntrinsicsResult, calibrate_camera, coverage_grid, coverage_hint
 from calibration.laser_plane import PlaneFit, board_points, fit_plane, uniform_background
-from calibration.report import ReportData
+from calibration.report import ReportData, uncertainty_lines
 from calibration.turntable import TurntableFit, fit_turntable
+from calibration.uncertainty import fit_warnings
 from scanner.devices.board import Board
 from scanner.devices.camera import Camera
 from scanner.errors import CalibrationError, InputError
@@ -655,6 +659,7 @@ def solve(obs: Observations, settings: CalibrationSettings, *,
             notes.append(f"camera: board not found in {len(obs.views) - len(good)} of "
                          f"{len(obs.views)} views: {_reasons(obs.views)}")
         notes += [f"camera: {r}" for r in intr.rejected if "corners" not in r]
+        notes += [f"camera: {w}" for w in intr.warnings]
         if intr.coverage_hint:
             notes.append(f"camera: {intr.coverage_hint}")
     elif tuple(camera.size) != tuple(obs.image_size):
@@ -726,17 +731,27 @@ def solve(obs: Observations, settings: CalibrationSettings, *,
             plane = Plane(-plane.normal, -plane.distance)
         lasers.append(LaserCalibration(name, output, plane, pf.rms_mm))
 
+    notes += fit_warnings((fit.std_axis_direction_deg, fit.std_axis_point_mm),
+                          {n: (pf.std_normal_deg, pf.std_distance_mm) for n, pf in planes.items()})
     quality = {
         "reprojection_rms_px": None if intr is None else intr.rms_px,
         "axis_residual_mm": fit.residual_mm,
         "axis_residual_px": fit.residual_px,
         "views_used": None if intr is None else int(intr.used.sum()),
         "table_views_used": len(seen),
+        # Standard deviations (calibration file: "std_" keys).
+        **({} if intr is None else intr.std_quality()),
+        "std_axis_direction_deg": fit.std_axis_direction_deg,
+        "std_axis_point_mm": fit.std_axis_point_mm,
     }
+    for n, pf in planes.items():
+        quality[f"std_laser_{n}_normal_deg"] = pf.std_normal_deg
+        quality[f"std_laser_{n}_distance_mm"] = pf.std_distance_mm
     cal = Calibration(camera=camera, table_to_camera=fit.table_to_camera, lasers=tuple(lasers),
                       source="triscan calibrate", device=dict(obs.device), quality=quality,
                       board={"spec": str(board), "origin_height_mm": settings.origin_height_mm})
-    report = _report_data(obs, intr, fit, planes, camera, notes)
+    report = _report_data(obs, intr, fit, planes, camera, [*uncertainty_lines(
+        camera, quality, list(planes)), *notes])
     return CalibrationOutcome(cal, intr, fit, planes, report, notes)
 
 
@@ -748,9 +763,7 @@ def _report_data(obs: Observations, intr: IntrinsicsResult | None, fit: Turntabl
         view_rms, used, rms, hint = np.zeros(0), np.zeros(0, bool), float("nan"), ""
     origins = np.array([p.translation for p in fit.observed_poses])
     model = np.array([fit.board_to_camera(a).translation for a in fit.angles_deg])
-    lines = [f"camera fx {camera.matrix[0, 0]:.2f} fy {camera.matrix[1, 1]:.2f} px, "
-             f"centre ({camera.matrix[0, 2]:.1f}, {camera.matrix[1, 2]:.1f})",
-             f"axis model RMS {fit.residual_px:.3f} px", *notes]
+    lines = [f"axis model RMS {fit.residual_px:.3f} px", *notes]
     return ReportData(
         image_size=tuple(obs.image_size), corners=[d.image_points for d in obs.views],
         view_rms_px=np.asarray(view_rms), view_used=np.asarray(used), rms_px=float(rms),

@@ -26,12 +26,17 @@ from collections.abc import Mapping
 import numpy as np
 
 __all__ = [
+    "AXIS_DEG_WARN",
+    "AXIS_MM_WARN",
     "CENTRE_REL_WARN",
     "DISTORTION_PX_WARN",
     "FOCAL_REL_WARN",
+    "PLANE_DEG_WARN",
+    "PLANE_MM_WARN",
     "conditioning_warnings",
     "covariance_from_normal",
     "distortion_std_px",
+    "fit_warnings",
     "parameter_covariance",
     "parameter_std",
     "tangent_angle_std_deg",
@@ -271,4 +276,46 @@ def conditioning_warnings(matrix: np.ndarray, image_size: tuple[int, int],
         sd = f"uncertain by {s:.2g} px" if np.isfinite(s) else "not determined"
         out.append(f"the lens distortion is {sd} at the image corners: add views with "
                    "the board near the corners of the image (or fix k3)")
+    return out
+
+
+AXIS_DEG_WARN = 0.05
+"""Turntable axis direction σ (degrees) above which the calibration warns."""
+AXIS_MM_WARN = 0.1
+"""Turntable axis position σ (mm) above which the calibration warns."""
+PLANE_DEG_WARN = 0.05
+"""Laser plane normal σ (degrees) above which the calibration warns."""
+PLANE_MM_WARN = 0.05
+"""Laser plane distance σ (mm) above which the calibration warns."""
+
+
+def fit_warnings(axis: tuple[float, float] | None = None,
+                 planes: Mapping[str, tuple[float, float]] | None = None) -> list[str]:
+    """Warnings, in words, for a turntable axis or laser planes the views leave uncertain.
+
+    Parameters
+    ----------
+    axis : (float, float) or None
+        σ of the axis direction (degrees) and of its position (mm).
+    planes : mapping of str to (float, float) or None
+        Per laser name: σ of the plane's normal (degrees) and distance (mm).
+
+    Returns
+    -------
+    list of str
+        One line per problem, prefixed ``"turntable: "`` or ``"laser NAME: "``;
+        thresholds `AXIS_DEG_WARN`, `AXIS_MM_WARN`, `PLANE_DEG_WARN`,
+        `PLANE_MM_WARN` (the accuracy bars of the calibration).
+    """
+    out = []
+    if axis is not None:
+        deg, mm = axis
+        if not (deg <= AXIS_DEG_WARN and mm <= AXIS_MM_WARN):
+            out.append(f"turntable: the axis is uncertain (direction σ {deg:.2g}°, position σ "
+                       f"{mm:.2g} mm): turn the table through more angles, over a wider range, "
+                       "with the whole board in view")
+    for name, (deg, mm) in (planes or {}).items():
+        if not (deg <= PLANE_DEG_WARN and mm <= PLANE_MM_WARN):
+            out.append(f"laser {name}: the plane is uncertain (normal σ {deg:.2g}°, distance σ "
+                       f"{mm:.2g} mm): stand the board where more of the laser line crosses it")
     return out

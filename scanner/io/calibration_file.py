@@ -45,6 +45,24 @@ the projector frame (``p_proj = R p_cam + t``); ``lasers`` may then be empty.
 square size was not known (``--board chessboard:13x9``): lengths (translations,
 plane distances, the points triangulated with it) are then in squares of that board.
 
+``quality`` holds flat numbers (or null), one per key: the fit figures
+(``reprojection_rms_px``, ``axis_residual_px``, ``axis_residual_mm``,
+``views_used``, ``table_views_used``, ...) and the standard deviations of the
+calibrated parameters, every one under a key starting ``std_`` (null: not
+determined), which must not be negative:
+
+* camera: ``std_fx_px``, ``std_fy_px``, ``std_cx_px``, ``std_cy_px`` (pixels),
+  ``std_k1``, ``std_k2``, ``std_p1``, ``std_p2``, ``std_k3`` (unitless) and
+  ``std_distortion_px`` (the distortion's σ at the image corners, pixels);
+* turntable: ``std_axis_direction_deg`` (RMS angle of the axis direction) and
+  ``std_axis_point_mm`` (RMS of the table-top centre across the axis);
+* each laser NAME: ``std_laser_NAME_normal_deg`` (RMS angle of the normal) and
+  ``std_laser_NAME_distance_mm``.
+
+Each is the first-order estimate from its fit's residuals, given what the fit
+held fixed (the turntable given the camera, a plane given the board poses).
+Files written before these keys existed load without them.
+
 ``turntable.rotation``/``translation`` map turntable-frame points to the camera
 frame (``p_cam = R p_table + t``).  Laser planes are given in the camera frame
 (``normal . p_cam = distance``), since lasers are fixed to the camera rig.
@@ -132,7 +150,8 @@ class Calibration:
     device : dict
         Identity of the devices calibrated (firmware, camera).
     quality : dict
-        Quality figures (reprojection RMS, axis residual...), numbers or None.
+        Quality figures (reprojection RMS, axis residual...) and standard
+        deviations (``std_`` keys, see module docstring), numbers or None.
     board : dict
         The board used (``spec``, ``origin_height_mm``); empty when none was.
     projector : ProjectorCalibration or None
@@ -164,6 +183,11 @@ class Calibration:
                 return las
         names = ", ".join(las.name for las in self.lasers) or "none"
         raise CalibrationError(f"calibration has no laser named {name!r} (it has: {names})")
+
+    @property
+    def uncertainty(self) -> dict[str, float | None]:
+        """The standard deviations among the quality figures (the ``std_`` keys)."""
+        return {k: v for k, v in self.quality.items() if k.startswith("std_")}
 
     @property
     def camera_center_table(self) -> np.ndarray:
@@ -312,6 +336,9 @@ class Calibration:
                                             and not isinstance(value, bool)
                                             and math.isfinite(value)),
                           f"quality.{key}", "must be a finite number or null")
+                v.require(not (key.startswith("std_") and value is not None and value < 0),
+                          f"quality.{key}", f"a standard deviation cannot be negative, "
+                          f"found {value}")
             quality.update(q)
             b = doc.get("board")
             if b is not None:
