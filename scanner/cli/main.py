@@ -21,6 +21,7 @@ from scanner.cli import (
     devices,
     doctor,
     firmware,
+    laser_cloud,
     merge,
     mesh,
     reconstruct,
@@ -34,8 +35,8 @@ from scanner.errors import TriscanError
 __all__ = ["build_parser", "main"]
 
 #: The commands of :mod:`scanner` itself, in the order ``--help`` lists them.
-COMMANDS = (scan, resume, reconstruct, mesh, merge, devices, doctor, decode, cloud, firmware,
-            ui)
+COMMANDS = (scan, resume, reconstruct, mesh, merge, devices, doctor, decode, cloud, laser_cloud,
+            firmware, ui)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -160,7 +160,8 @@ class ColourParams:
                 raise ValueError(f"ColourParams.{name} must be a finite number {rel} {lo}, "
                                  f"got {value!r}")
 
-        for name in ("min_contrast", "smooth_sigma", "detect_rows_sigma", "min_separation", "fit_floor",
+        for name in ("min_contrast", "smooth_sigma", "detect_rows_sigma", "min_separation",
+                     "fit_floor",
                      "along_sigma", "edge_sigma", "edge_tolerance"):
             number(name, 0.0)
         for name in ("noise_k", "max_width", "max_jump"):
