@@ -197,6 +197,8 @@ def render_thirdparty(folder: str | Path, *, obj: str | SimObject = "vase", step
     cal = rig.calibration()
     export_opencv(rig.camera, folder / "intrinsics.yaml")
     plane = cal.lasers[0].plane
+    if plane.distance < 0:  # written with d >= 0, as triscan calibrate laser writes it
+        plane = Plane(-plane.normal, -plane.distance)
     (folder / "plane.txt").write_text(f"{format_plane(plane)}\n")
     t = rig.table_to_camera
     axis = np.r_[t.translation, t.rotation[:, 2]]

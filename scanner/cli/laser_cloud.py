@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import re
 import time
 from pathlib import Path
 
@@ -31,11 +30,9 @@ import numpy as np
 
 from scanner.cli.common import check_output, number_type, say
 from scanner.errors import InputError
+from scanner.io.thirdparty import list_frames, read_frame
 
-__all__ = ["IMAGE_SUFFIXES", "add_parser", "cmd_laser_cloud", "list_frames", "natural_key"]
-
-#: File suffixes read as frames when no ``--frames`` pattern is given.
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
+__all__ = ["add_parser", "cmd_laser_cloud"]
 
 _positive = number_type(float, lambda v: math.isfinite(v) and v > 0, "must be a number > 0")
 _finite = number_type(float, math.isfinite, "must be a finite number")
@@ -90,54 +87,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-width", type=_positive, metavar="PX",
                    help="widest stripe kept, pixels (default 20)")
     p.set_defaults(func=cmd_laser_cloud)
-
-
-def natural_key(name: str) -> tuple:
-    """Sort key comparing runs of digits as numbers: ``img2`` < ``img10``."""
-    parts = re.split(r"(\d+)", name.lower())
-    return tuple((0, int(p), "") if p.isdigit() else (1, 0, p) for p in parts)
-
-
-def list_frames(folder: Path, pattern: str | None, exclude: tuple[Path, ...] = ()) -> list[Path]:
-    """The frame files of ``folder`` in natural name order.
-
-    Raises
-    ------
-    InputError
-        If the folder does not exist or holds no matching image.
-    """
-    if not folder.exists():
-        raise InputError(f"frame folder {folder} does not exist")
-    if not folder.is_dir():
-        raise InputError(f"{folder} is not a folder (give the folder of the frames)")
-    skip = {p.resolve() for p in exclude}
-    if pattern:
-        files = [p for p in folder.glob(pattern) if p.is_file()]
-    else:
-        files = [p for p in folder.iterdir()
-                 if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
-    files = [p for p in files if p.resolve() not in skip]
-    if not files:
-        what = f"matching {pattern!r}" if pattern else f"({', '.join(IMAGE_SUFFIXES[:4])}, ...)"
-        raise InputError(f"no frames {what} in {folder}")
-    return sorted(files, key=lambda p: natural_key(p.name))
-
-
-def read_frame(path: Path) -> np.ndarray:
-    """A colour frame (H, W, 3) uint8/uint16 BGR; :class:`InputError` naming the file if not."""
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(f"cannot read frame {path} as an image")
-    if img.ndim == 3 and img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
-    if img.ndim != 3 or img.shape[2] != 3:
-        raise InputError(f"frame {path} is not a colour image (shape {img.shape}); finding the "
-                         "laser by its colour needs colour frames")
-    if img.dtype not in (np.uint8, np.uint16):
-        raise InputError(f"frame {path} has {img.dtype} pixels (need 8 or 16 bits)")
-    return img
 
 
 def _calibration(args: argparse.Namespace, size: tuple[int, int]):

@@ -10,6 +10,8 @@ a turntable axis as a point and a direction.
   in the camera frame, mm (triscan's ``normal . p = distance``; a plane written
   ``a x + b y + c z + d = 0`` has the opposite sign of ``d``).
   :func:`format_plane` writes it back.
+* :func:`list_frames` and :func:`read_frame`: a folder of frames in natural
+  name order (``scan_2`` before ``scan_10``), each read as a colour image.
 * :func:`parse_axis` reads ``"px py pz dx dy dz"`` and :func:`table_from_axis`
   makes the turntable frame of it (origin at the point, +z along the direction).
 """
@@ -25,8 +27,12 @@ import numpy as np
 from scanner.errors import InputError
 from scanner.processing.geometry import CameraModel, Plane, RigidTransform
 
-__all__ = ["format_plane", "parse_axis", "parse_numbers", "parse_plane", "read_opencv_intrinsics",
+__all__ = ["IMAGE_SUFFIXES", "format_plane", "list_frames", "natural_key", "parse_axis",
+           "parse_numbers", "parse_plane", "read_frame", "read_opencv_intrinsics",
            "table_from_axis"]
+
+#: File suffixes read as frames when no ``--frames`` pattern is given.
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
 
 _MATRIX_KEYS = ("camera_matrix", "cameraMatrix", "CameraMatrix", "Camera_Matrix", "K",
                 "intrinsic_matrix", "intrinsics", "intrinsic", "M", "mtx", "camera_intrinsics")
@@ -275,3 +281,51 @@ def _checked_size(w: float, h: float, key: str, path: Path) -> tuple[int, int]:
         raise InputError(f"intrinsics file {path}: {key} must be positive whole pixels, "
                          f"got {w:g} x {h:g}")
     return int(w), int(h)
+
+
+def natural_key(name: str) -> tuple:
+    """Sort key comparing runs of digits as numbers: ``img2`` < ``img10``."""
+    parts = re.split(r"(\d+)", name.lower())
+    return tuple((0, int(p), "") if p.isdigit() else (1, 0, p) for p in parts)
+
+
+def list_frames(folder: Path, pattern: str | None, exclude: tuple[Path, ...] = ()) -> list[Path]:
+    """The frame files of ``folder`` in natural name order.
+
+    Raises
+    ------
+    InputError
+        If the folder does not exist or holds no matching image.
+    """
+    if not folder.exists():
+        raise InputError(f"frame folder {folder} does not exist")
+    if not folder.is_dir():
+        raise InputError(f"{folder} is not a folder (give the folder of the frames)")
+    skip = {p.resolve() for p in exclude}
+    if pattern:
+        files = [p for p in folder.glob(pattern) if p.is_file()]
+    else:
+        files = [p for p in folder.iterdir()
+                 if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
+    files = [p for p in files if p.resolve() not in skip]
+    if not files:
+        what = f"matching {pattern!r}" if pattern else f"({', '.join(IMAGE_SUFFIXES[:4])}, ...)"
+        raise InputError(f"no frames {what} in {folder}")
+    return sorted(files, key=lambda p: natural_key(p.name))
+
+
+def read_frame(path: Path) -> np.ndarray:
+    """A colour frame (H, W, 3) uint8/uint16 BGR; :class:`InputError` naming the file if not."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(f"cannot read frame {path} as an image")
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise InputError(f"frame {path} is not a colour image (shape {img.shape}); finding the "
+                         "laser by its colour needs colour frames")
+    if img.dtype not in (np.uint8, np.uint16):
+        raise InputError(f"frame {path} has {img.dtype} pixels (need 8 or 16 bits)")
+    return img
