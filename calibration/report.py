@@ -639,7 +639,7 @@ def camera_uncertainty_text(camera: CameraModel, quality: Mapping[str, object]) 
     names = ("k1", "k2", "p1", "p2", "k3")
     if not any(f"std_{n}" in q for n in names):
         return figures + " px", ""
-    lens = ", ".join(f"{n} {v:.4f}{plus_minus(q.get(f'std_{n}'))}" for n, v in
+    lens = ", ".join(f"{n} {v:.4g}{plus_minus(q.get(f'std_{n}'))}" for n, v in
                      zip(names, camera.distortion, strict=True))
     corners = plus_minus(q.get("std_distortion_px"), "px")
     return figures + " px", lens + (f";{corners} at the image corners" if corners else "")

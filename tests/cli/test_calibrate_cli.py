@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -28,6 +29,14 @@ def test_calibrate_save_images_rerun_from_them_and_scan(tmp_path: Path) -> None:
     first = json.loads((tmp_path / "cal.json").read_text())
     assert first["version"] == 2 and first["board"]["spec"] == "chessboard:9x6:15mm"
     assert first["quality"]["reprojection_rms_px"] < 0.2
+    # Every figure with its σ, in the file and in what the command prints.
+    q = first["quality"]
+    assert 0 < q["std_fx_px"] < 1 and 0 < q["std_k1"] and 0 < q["std_axis_direction_deg"] < 0.05
+    assert 0 < q["std_laser_left_normal_deg"] < 0.05 and 0 < q["std_laser_right_distance_mm"]
+    assert re.search(r"camera: fx [\d.]+ ± [\d.]+, fy", proc.stderr), proc.stderr
+    assert re.search(r"turntable: .* direction ± [\d.]+°, centre ± [\d.]+ mm", proc.stderr)
+    assert re.search(r"laser left: plane residual .*; normal ± [\d.]+°, distance ± [\d.]+ mm",
+                     proc.stderr)
 
     again = triscan("calibrate", "--from", "imgs", "--out", "again.json", "--no-progress",
                     cwd=tmp_path)
@@ -46,6 +55,8 @@ def test_calibrate_save_images_rerun_from_them_and_scan(tmp_path: Path) -> None:
         (plain / f.name).write_bytes(f.read_bytes())
     camera_only = triscan("calibrate", "--from", "plain", "--out", "plain.json", cwd=tmp_path)
     assert camera_only.returncode == 0, camera_only.stderr
+    assert re.search(r"camera: fx [\d.]+ ± [\d.]+", camera_only.stderr), camera_only.stderr
+    assert "at the image corners" in camera_only.stderr
     assert not (tmp_path / "plain.json").exists()
     fs = cv2.FileStorage(str(tmp_path / "plain.yaml"), cv2.FILE_STORAGE_READ)
     np.testing.assert_allclose(fs.getNode("camera_matrix").mat(), first["camera"]["matrix"],
