@@ -156,7 +156,7 @@ def render_thirdparty(folder: str | Path, *, obj: str | SimObject = "vase", step
     obj : str or SimObject
         The object (a built-in name or a mesh).
     steps : int
-        Frames over a full turn; the step is ``360 / steps`` degrees.
+        Frames over a full turn; the step is ``360 / steps`` degrees (0: none).
     width, height : int
         Image size, pixels.
     seed : int
@@ -183,7 +183,7 @@ def render_thirdparty(folder: str | Path, *, obj: str | SimObject = "vase", step
     rig = thirdparty_rig(width=width, height=height) if rig is None else rig
     thing = load_object(obj) if isinstance(obj, str) else obj
     renderer = Renderer(rig, thing, seed=seed)
-    step = 360.0 / steps
+    step = 360.0 / steps if steps else 0.0  # steps=0: only the background and the photos
     sign = 1.0 if direction == "ccw" else -1.0
     frames = []
     for k in range(steps):

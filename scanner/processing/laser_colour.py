@@ -29,7 +29,9 @@ Method
    than a stripe: coloured objects, colour casts of room light, gradients.
 4. Per row: the noise of that signal is estimated robustly (median and MAD of
    the row, floored by half the frame's median MAD), a peak must exceed
-   ``median + noise_k * MAD`` and ``min_contrast``.  No threshold is an
+   ``median + noise_k * MAD`` and ``min_contrast``, and the laser channel's
+   own narrow peak must not be dwarfed by the other channels' (``dominance``:
+   a stripe of another colour, whose JPEG chroma rings beside it).  No threshold is an
    absolute level tuned to one camera: a weak green stripe 15 levels over a
    white surface and a red one 200 levels over a dark one pass the same test.
 5. The sub-pixel centre is fitted to the top-hat of the *laser channel* itself
@@ -80,7 +82,7 @@ class ColourLine(LaserLine):
         Empty when rows were found; otherwise one line saying why none were
         (nothing above the noise, every row ambiguous, ...).
     rejected : dict
-        Rows dropped per cause: ``"weak"``, ``"wide"``, ``"ambiguous"``,
+        Rows dropped per cause: ``"weak"``, ``"other colour"``, ``"wide"``, ``"ambiguous"``,
         ``"fit"``, ``"short run"``.
     """
 
@@ -120,6 +122,10 @@ class ColourParams:
         None: the dtype's maximum.
     fit_floor : float
         Samples under this fraction of the peak are left out of the fit, ``[0, 0.5)``.
+    dominance : float
+        The laser channel's narrow peak (its top-hat) must be at least this
+        fraction of the other channels' there: else the stripe is another
+        colour's (whose JPEG chroma rings into this colour's contrast beside it).
     fit_channel : bool
         Fit the centre on the laser channel's top-hat (full resolution in a
         JPEG frame) rather than on the colour contrast.
@@ -142,6 +148,7 @@ class ColourParams:
     min_separation: float = 5.0
     saturation_level: float | None = None
     fit_floor: float = 0.1
+    dominance: float = 0.7
     fit_channel: bool = True
     min_run: int = 5
     max_jump: float = 4.0
@@ -164,7 +171,7 @@ class ColourParams:
                      "fit_floor",
                      "along_sigma", "edge_sigma", "edge_tolerance"):
             number(name, 0.0)
-        for name in ("noise_k", "max_width", "max_jump"):
+        for name in ("noise_k", "max_width", "max_jump", "dominance"):
             number(name, 0.0, lo_ok=False)
         if not 0.0 < float(self.secondary_ratio) <= 1.0:
             raise ValueError(f"ColourParams.secondary_ratio must be in (0, 1], "
@@ -426,13 +433,21 @@ def extract_line_colour(
     s[r[:, None], np.clip(j[:, None] + zoffs, 0, w - 1)] = -np.inf
     secondary = s.max(axis=1) - med
 
+    # Another colour's stripe: ringing of a JPEG frame's chroma beside a strong stripe of
+    # another colour looks like this colour's contrast; the other channels' own narrow peak
+    # there (their top-hat) then towers over the laser channel's.
+    t_other = _tophat(other, length)
+    near = np.clip(j[:, None] + np.arange(-2, 3), 0, w - 1)
+    t_lc = d[r, j] if params.fit_channel else _tophat(lc, length)[r, j]
+    own = t_lc >= params.dominance * t_other[r[:, None], near].max(axis=1)
     strong = (peak_s >= params.noise_k * noise) & (peak_s >= params.min_contrast)
     narrow = width <= params.max_width
     alone = secondary <= params.secondary_ratio * peak_s
-    ok = strong & narrow & alone & fit_ok
-    rejected = {"weak": int((~strong).sum()), "wide": int((strong & ~narrow).sum()),
-                "ambiguous": int((strong & narrow & ~alone).sum()),
-                "fit": int((strong & narrow & alone & ~fit_ok).sum())}
+    ok = strong & own & narrow & alone & fit_ok
+    rejected = {"weak": int((~strong).sum()), "other colour": int((strong & ~own).sum()),
+                "wide": int((strong & own & ~narrow).sum()),
+                "ambiguous": int((strong & own & narrow & ~alone).sum()),
+                "fit": int((strong & own & narrow & alone & ~fit_ok).sum())}
     if not ok.any():
         return _empty(frame_mad, _why_none(h, rejected, colour, params, frame_mad), rejected)
     rows = r[ok]
