@@ -29,6 +29,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                           "with a preset, default its rig's)")
     dec.add_argument("--centred", action="store_true",
                      help="the patterns used centred codes (not OpenCV's)")
+    dec.add_argument("--gamma", default="auto", metavar="auto|phase|flats|none|VALUE",
+                     help="with --sequence: compensate the projector gamma of phase-shift "
+                          "fringes; auto (default) estimates it from the capture and "
+                          "compensates it where it distorts the phase, phase / flats force that "
+                          "estimate, none turns it off, a number gives the gamma")
     dec.add_argument("--out", type=Path, default=Path("maps.npz"), metavar="FILE.npz",
                      help="maps to write (proj_x, proj_y, mask); a PNG beside it "
                           "(default: maps.npz)")
@@ -36,10 +41,27 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 
+def _gamma_option(text: str) -> float | str | None:
+    """``--gamma``: a method name, ``none`` or a number."""
+    from scanner.errors import InputError
+
+    word = text.strip().lower()
+    if word == "none":
+        return None
+    if word in ("auto", "phase", "flats"):
+        return word
+    try:
+        return float(word)
+    except ValueError:
+        raise InputError(f"--gamma must be auto, phase, flats, none or a number, got "
+                         f"{text!r}") from None
+
+
 def cmd_decode(args: argparse.Namespace) -> int:
     """``triscan decode CAPTURE_DIR --projector-size WxH``."""
     from scanner.errors import InputError
-    from scanner.io.capture import decode_folder
+    from scanner.io.capture import decode_folder, read_capture, write_maps
+    from scanner.processing.structured.generic import decode_sequence_gamma
     from scanner.processing.structured.sequence import PRESETS, load_sequence
 
     out = check_output(args.out, ".npz", "the maps are written as .npz")
@@ -54,9 +76,20 @@ def cmd_decode(args: argparse.Namespace) -> int:
         sequence = load_sequence(args.sequence, args.projector_size)
     elif args.projector_size is None:
         raise InputError("--projector-size WxH is needed (or --sequence NAME|FILE)")
+    gamma = _gamma_option(args.gamma)
     t0 = time.perf_counter()
-    result = decode_folder(args.folder, args.projector_size, centred=args.centred, out=out,
-                           sequence=sequence, pattern=args.frames)
-    say(f"{args.folder}: {result.summary()}; maps written to {out} and "
+    extra = ""
+    if sequence is not None:
+        images = read_capture(args.folder, sequence, pattern=args.frames)
+        result, est = decode_sequence_gamma(images, sequence, gamma=gamma)
+        write_maps(result, out, out.with_suffix(".png"))
+        if any(r.kind == "phase" for r in sequence.roles()):
+            extra = "; " + (f"{est.describe()} compensated" if est.ok else est.describe())
+    else:
+        if args.gamma != "auto":
+            raise InputError("--gamma goes with --sequence (phase-shift fringes)")
+        result = decode_folder(args.folder, args.projector_size, centred=args.centred,
+                               out=out, pattern=args.frames)
+    say(f"{args.folder}: {result.summary()}{extra}; maps written to {out} and "
         f"{out.with_suffix('.png')}; {time.perf_counter() - t0:.1f} s")
     return 0

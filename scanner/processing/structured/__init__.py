@@ -43,6 +43,11 @@ Where things are
 ``phase``
     Phase shift: :class:`PhaseShiftSpec`, :class:`PhaseGraySpec`,
     :func:`wrapped_phase`, :func:`decode_phase`.
+``gamma``
+    Projector gamma of phase-shift fringes: :func:`estimate_gamma_phase`,
+    :func:`estimate_gamma_flats`, :func:`refine_gamma`, :func:`compensate_phase`
+    and the ripple it leaves, :func:`measure_ripple` (used by
+    ``generic.decode_sequence``'s ``gamma``).
 
 A new pattern family goes in a module of its own here: a frozen spec
 dataclass (``n_images``, ``describe_capture()``, ``patterns()``) and a
@@ -60,6 +65,15 @@ from scanner.processing.structured.common import (
     check_projector_size,
     parse_projector_size,
 )
+from scanner.processing.structured.gamma import (
+    GammaEstimate,
+    RippleMeasure,
+    compensate_phase,
+    estimate_gamma_flats,
+    estimate_gamma_phase,
+    measure_ripple,
+    refine_gamma,
+)
 from scanner.processing.structured.gray import GrayCodeSpec, decode_gray
 from scanner.processing.structured.phase import (
     PhaseGraySpec,
@@ -71,12 +85,19 @@ from scanner.processing.structured.phase import (
 __all__ = [
     "REASONS",
     "DecodeResult",
+    "GammaEstimate",
     "GrayCodeSpec",
     "PhaseGraySpec",
     "PhaseShiftSpec",
+    "RippleMeasure",
     "check_projector_size",
+    "compensate_phase",
     "decode_gray",
     "decode_phase",
+    "estimate_gamma_flats",
+    "estimate_gamma_phase",
+    "measure_ripple",
     "parse_projector_size",
+    "refine_gamma",
     "wrapped_phase",
 ]
