@@ -32,6 +32,7 @@ from calibration.intrinsics import calibrate_camera
 from calibration.projector import ProjectorCalibrationResult, calibrate_projector
 from calibration.projector_corners import CornerProjection, corner_projector_points
 from calibration.routine import BoardPlacer
+from calibration.uncertainty import conditioning_warnings
 from scanner.devices.camera import Camera
 from scanner.devices.projector import Projector
 from scanner.errors import CalibrationError, DeviceError, InputError
@@ -44,6 +45,10 @@ from scanner.processing.structured.sequence import PatternSequence
 from scanner.processing.structured.texture import texture_image
 
 log = logging.getLogger(__name__)
+
+# Units of the projector σ keys in the calibration file's quality.
+_STD_UNITS = {"fx": "_px", "fy": "_px", "cx": "_px", "cy": "_px", "distortion_px": "",
+              "rotation_deg": ""}
 
 __all__ = ["ProcamView", "capture_procam", "observe_capture", "solve_procam"]
 
@@ -263,9 +268,12 @@ def solve_procam(
         camera_rms: float | None = intr.rms_px
         notes.append(f"camera calibrated from the board's plain frames: {intr.rms_px:.3f} px "
                      f"RMS over {int(intr.used.sum())} views")
+        notes += [f"camera: {w}" for w in intr.warnings]
+        camera_std = intr.std_quality()
     else:
         camera = base.camera
         camera_rms = None
+        camera_std = {}
         if tuple(camera.size) != tuple(image_size):
             raise CalibrationError(
                 f"--calibration is for a {camera.width}x{camera.height} camera but the captures "
@@ -281,6 +289,9 @@ def solve_procam(
         projs.append(v.projection.points[ok])
     result = calibrate_projector(camera, objs, cams, projs, projector_size)
     notes += list(result.rejected)
+    std = result.parameter_std
+    notes += [f"projector: {w}" for w in conditioning_warnings(
+        result.projector.matrix, projector_size, std, what="projector")]
     proj = ProjectorCalibration(result.projector, result.camera_to_projector,
                                 result.rms_projector_px)
     # Stereo: both devices' corners together, as stereoCalibrate reports it.
@@ -288,7 +299,10 @@ def solve_procam(
     quality = {"projector_rms_px": result.rms_projector_px,
                "projector_camera_rms_px": result.rms_camera_px,
                "stereo_rms_px": stereo,
-               "projector_views_used": int(np.sum(result.views_used))}
+               "projector_views_used": int(np.sum(result.views_used)),
+               **camera_std,
+               # Standard deviations of the projector's parameters (the joint fit's).
+               **{f"std_projector_{n}{_STD_UNITS.get(n, '')}": v for n, v in std.items()}}
     created = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     if base is None:
         cal = Calibration(camera=camera, table_to_camera=RigidTransform(np.eye(3), np.zeros(3)),

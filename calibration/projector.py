@@ -13,12 +13,13 @@ on the plane ``z = 0``, and rigid transforms mapping ``p_dst = R @ p_src + t``.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 from scipy.linalg import rq
 
+from calibration.uncertainty import distortion_std_px, parameter_covariance
 from scanner.errors import CalibrationError
 from scanner.processing.geometry import CameraModel, RigidTransform
 
@@ -56,6 +57,12 @@ class ProjectorCalibrationResult:
         Board-to-camera pose of each view (None for views not used), mm.
     corners_used : (V,) int array
         Corners of each view with both camera and projector points.
+    parameter_std : dict of str to float
+        Standard deviation of each shared parameter of the joint fit, from its
+        Jacobian: ``fx fy cx cy`` (pixels), ``k1 k2 p1 p2`` (and ``k3`` when
+        free; unitless), ``distortion_px`` (the distortion's effect at the image
+        corners, pixels), ``rotation_deg`` (RMS angle of the camera-to-projector
+        rotation) and ``translation`` (RMS over its axes, the board's units).
     intrinsics_rms_px : float
         Projector RMS of OpenCV's projector-alone fit (board poses free in the
         projector), pixels: much below ``rms_projector_px`` hints at bad camera
@@ -75,6 +82,7 @@ class ProjectorCalibrationResult:
     board_poses: tuple[RigidTransform | None, ...]
     corners_used: np.ndarray
     intrinsics_rms_px: float
+    parameter_std: dict[str, float] = field(default_factory=dict)
 
     @property
     def baseline_mm(self) -> float:
@@ -316,7 +324,9 @@ def _fit_joint(
     c2p: RigidTransform,
     poses: list[RigidTransform],
     fix_k3: bool,
-) -> tuple[np.ndarray, np.ndarray, RigidTransform, list[RigidTransform], list]:
+    size: tuple[int, int],
+) -> tuple[np.ndarray, np.ndarray, RigidTransform, list[RigidTransform], list,
+           dict[str, float]]:
     """Joint least squares from a start; returns the fit and its per-view errors.
 
     Two passes: the first in pixels of both devices, the second with each
@@ -341,7 +351,24 @@ def _fit_joint(
     k, dist, c2p_x, pose_x = joint.unpack(x)
     c2p = _rt(c2p_x[:3], c2p_x[3:])
     poses = [_rt(p[:3], p[3:]) for p in pose_x]
-    return k, dist, c2p, poses, errors
+    return k, dist, c2p, poses, errors, _shared_std(joint, x, k, size)
+
+
+def _shared_std(joint: _Joint, x: np.ndarray, k: np.ndarray,
+                size: tuple[int, int]) -> dict[str, float]:
+    """σ of the shared parameters of a converged joint fit (residuals in units of each
+    device's corner noise, so ``s²`` ~ 1 and the covariance is in parameter units)."""
+    cov = parameter_covariance(joint.jacobian(x), joint.residuals(x))
+    sd = np.sqrt(np.diag(cov))
+    names = ["fx", "fy", "cx", "cy", *("k1", "k2", "p1", "p2", "k3")[: joint.n_dist]]
+    out = {n: float(sd[i]) for i, n in enumerate(names)}
+    i = 4 + joint.n_dist
+    dist_cov = np.zeros((_N_DIST, _N_DIST))
+    dist_cov[: joint.n_dist, : joint.n_dist] = cov[4:i, 4:i]
+    out["distortion_px"] = float(distortion_std_px(k, size, dist_cov))
+    out["rotation_deg"] = float(np.degrees(np.sqrt(np.trace(cov[i : i + 3, i : i + 3]))))
+    out["translation"] = float(np.sqrt(np.trace(cov[i + 3 : i + 6, i + 3 : i + 6]) / 3.0))
+    return out
 
 
 def _dlt(points: np.ndarray, pixels: np.ndarray) -> tuple[np.ndarray, RigidTransform] | None:
@@ -598,7 +625,8 @@ def calibrate_projector(
         vs = [v for i, v in enumerate(views) if used[i] and v is not None]
         ps = [p for i, p in enumerate(cam_poses) if used[i] and p is not None]
         k, dist, c2p0, rms0 = _initial_guess(camera, vs, ps, size, fix_k3)
-        k, dist, c2p, poses, errors = _fit_joint(camera, vs, k, dist, c2p0, ps, fix_k3)
+        k, dist, c2p, poses, errors, std = _fit_joint(camera, vs, k, dist, c2p0, ps, fix_k3,
+                                                     size)
         view_cam = np.array([_rms(e[0]) for e in errors])
         view_proj = np.array([_rms(e[1]) for e in errors])
         worst_each = np.maximum(view_cam, view_proj)
@@ -635,4 +663,5 @@ def calibrate_projector(
         board_poses=tuple(board_poses),
         corners_used=corners_used,
         intrinsics_rms_px=rms0,
+        parameter_std=std,
     )

@@ -93,7 +93,17 @@ def cmd_calibrate_projector(args: argparse.Namespace, folders: list[str]) -> int
     cal.save(out)
     k = result.projector.matrix
     t = result.camera_to_projector.translation
-    print(f"projector: fx {k[0, 0]:.2f} fy {k[1, 1]:.2f} cx {k[0, 2]:.2f} cy {k[1, 2]:.2f} px; "
+    if "std_fx_px" in cal.quality:  # the camera was calibrated here too
+        kc, q = cal.camera.matrix, cal.quality
+        print(f"camera: fx {kc[0, 0]:.2f} ± {q['std_fx_px']:.2f}, fy {kc[1, 1]:.2f} ± "
+              f"{q['std_fy_px']:.2f}, cx {kc[0, 2]:.2f} ± {q['std_cx_px']:.2f}, cy "
+              f"{kc[1, 2]:.2f} ± {q['std_cy_px']:.2f} px; reprojection "
+              f"{q['reprojection_rms_px']:.3f} px", file=sys.stderr)
+    sd = result.parameter_std
+    print(f"projector: fx {k[0, 0]:.2f} ± {sd.get('fx', np.nan):.2f}, "
+          f"fy {k[1, 1]:.2f} ± {sd.get('fy', np.nan):.2f}, cx {k[0, 2]:.2f} ± "
+          f"{sd.get('cx', np.nan):.2f}, cy {k[1, 2]:.2f} ± {sd.get('cy', np.nan):.2f} px "
+          f"(distortion ± {sd.get('distortion_px', np.nan):.2f} px at the corners); "
           f"reprojection {result.rms_projector_px:.3f} px (camera {result.rms_camera_px:.3f} px, "
           f"stereo {cal.quality['stereo_rms_px']:.3f} px); baseline {np.linalg.norm(t):.2f} "
           f"{'mm' if cal.units == 'mm' else cal.units}", file=sys.stderr)
