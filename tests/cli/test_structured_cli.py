@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,10 @@ from cliutil import assert_one_line_error, triscan
 from sim.rig import default_rig
 
 REAL = Path(__file__).resolve().parents[2].parent / "shared" / "realdata" / "procam-graycode"
-needs_real = pytest.mark.skipif(not REAL.is_dir(), reason=f"real captures not present at {REAL}")
+# Skipped only off CI: under CI=true a missing capture makes the tests fail.
+ON_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
+needs_real = pytest.mark.skipif(not REAL.is_dir() and not ON_CI,
+                                reason=f"real captures not present at {REAL}")
 
 
 @needs_real
