@@ -126,6 +126,10 @@ class ColourParams:
         The laser channel's narrow peak (its top-hat) must be at least this
         fraction of the other channels' there: else the stripe is another
         colour's (whose JPEG chroma rings into this colour's contrast beside it).
+    both_peaks : bool
+        Detect on the smaller of the two top-hats, of the contrast and of the
+        laser channel: a stripe is a narrow peak of both, the edge of a
+        coloured patch only of the contrast.
     fit_channel : bool
         Fit the centre on the laser channel's top-hat (full resolution in a
         JPEG frame) rather than on the colour contrast.
@@ -149,6 +153,7 @@ class ColourParams:
     saturation_level: float | None = None
     fit_floor: float = 0.1
     dominance: float = 0.7
+    both_peaks: bool = True
     fit_channel: bool = True
     min_run: int = 5
     max_jump: float = 4.0
@@ -373,7 +378,13 @@ def extract_line_colour(
         contrast = contrast - np.maximum(laser_contrast(background, colour), 0.0)
     length = 2 * math.ceil(params.max_width) + 1
     d_det = _tophat(contrast, length)
-    s = _row_blur(d_det, params.smooth_sigma)
+    t_lc = _tophat(lc, length)
+    if params.both_peaks:
+        # A stripe is a narrow peak of the contrast *and* of the laser channel itself; the
+        # edge of a coloured patch is a narrow contrast peak but a step in the channel.
+        s = _row_blur(np.minimum(d_det, t_lc), params.smooth_sigma)
+    else:
+        s = _row_blur(d_det, params.smooth_sigma)
     if params.detect_rows_sigma > 0.0 and h > 1:
         # The stripe is continuous down the image, the noise is not: a short blur across
         # rows (detection only; the fit stays per row) lifts a weak stripe out of it.
@@ -389,7 +400,7 @@ def extract_line_colour(
     r = np.arange(h)
     j = s.argmax(axis=1)
     peak_s = s[r, j] - med
-    d = _tophat(lc, length) if params.fit_channel else d_det
+    d = t_lc if params.fit_channel else d_det
     nb = d[r[:, None], np.clip(j[:, None] + np.arange(-1, 2), 0, w - 1)]
     j = np.clip(j + nb.argmax(axis=1) - 1, 0, w - 1)
 
@@ -438,8 +449,7 @@ def extract_line_colour(
     # there (their top-hat) then towers over the laser channel's.
     t_other = _tophat(other, length)
     near = np.clip(j[:, None] + np.arange(-2, 3), 0, w - 1)
-    t_lc = d[r, j] if params.fit_channel else _tophat(lc, length)[r, j]
-    own = t_lc >= params.dominance * t_other[r[:, None], near].max(axis=1)
+    own = t_lc[r, j] >= params.dominance * t_other[r[:, None], near].max(axis=1)
     strong = (peak_s >= params.noise_k * noise) & (peak_s >= params.min_contrast)
     narrow = width <= params.max_width
     alone = secondary <= params.secondary_ratio * peak_s
