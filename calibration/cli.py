@@ -205,14 +205,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(f"camera distortion: {lens}", file=sys.stderr)
     tt = outcome.turntable
     print(f"turntable: axis model {tt.residual_px:.3f} px RMS ({tt.residual_mm:.3f} mm) over "
-          f"{len(tt.angles_deg)} angles; direction{plus_minus(tt.std_axis_direction_deg, '°')}, "
-          f"centre{plus_minus(tt.std_axis_point_mm, 'mm')}", file=sys.stderr)
+          f"{len(tt.angles_deg)} angles; direction"
+          f"{plus_minus(q.get('std_axis_direction_deg'), '°')}, centre"
+          f"{plus_minus(q.get('std_axis_point_mm'), 'mm')}", file=sys.stderr)
     for las in cal.lasers:
         pf = outcome.planes[las.name]
         print(f"laser {las.name}: plane residual {pf.rms_mm:.3f} mm RMS over "
               f"{int(pf.inliers.sum())} points ({100 * pf.outlier_fraction:.1f} % outliers); "
-              f"normal{plus_minus(pf.std_normal_deg, '°')}, "
-              f"distance{plus_minus(pf.std_distance_mm, 'mm')}", file=sys.stderr)
+              f"normal{plus_minus(q.get(f'std_laser_{las.name}_normal_deg'), '°')}, distance"
+              f"{plus_minus(q.get(f'std_laser_{las.name}_distance_mm'), 'mm')}", file=sys.stderr)
     for note in outcome.notes:
         print(f"note: {note}", file=sys.stderr)
     print(f"calibration written to {out}; report {report_path}"

@@ -23,7 +23,8 @@ import numpy as np
 from calibration.uncertainty import parameter_covariance, tangent_angle_std_deg
 from scanner.processing.geometry import CameraModel, Plane, RigidTransform, intersect_rays_plane
 
-__all__ = ["PlaneFit", "board_points", "fit_plane", "plane_std", "uniform_background"]
+__all__ = ["PlaneFit", "board_points", "fit_plane", "plane_std", "refine_plane",
+           "uniform_background"]
 
 
 @dataclass(frozen=True)
@@ -149,6 +150,32 @@ def fit_plane(
     rms = float(np.sqrt(np.mean(residuals[inliers] ** 2)))
     std_normal, std_distance = plane_std(p[inliers], plane)
     return PlaneFit(plane, rms, residuals, inliers, "", std_normal, std_distance)
+
+
+def refine_plane(points: np.ndarray, near: Plane, threshold_mm: float) -> Plane:
+    """Least-squares plane of the points within ``threshold_mm`` of ``near``.
+
+    For refitting a plane whose points moved a little (the same stripe under a
+    slightly different camera) without a new RANSAC.
+
+    Parameters
+    ----------
+    points : (N, 3) array
+        Points, mm.
+    near : Plane
+        The plane they were fitted to before.
+    threshold_mm : float
+        Distance from ``near`` within which a point is kept, mm.
+
+    Returns
+    -------
+    Plane
+        With its normal on the same side as ``near``'s.
+    """
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    plane, _ = _least_squares_plane(p[np.abs(near.signed_distance(p)) <= threshold_mm])
+    return plane if plane.normal @ near.normal >= 0 else Plane(-plane.normal, -plane.distance)
 
 
 def plane_std(points: np.ndarray, plane: Plane) -> tuple[float, float]:

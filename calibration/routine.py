@@ -47,6 +47,7 @@ import numpy as np
 from calibration.board import BoardSpec, Detection
 from calibration.intrinsics import IntrinsicsResult, calibrate_camera, coverage_grid, coverage_hint
 from calibration.laser_plane import PlaneFit, board_points, fit_plane, uniform_background
+from calibration.propagation import fit_std_quality
 from calibration.report import ReportData, uncertainty_lines
 from calibration.turntable import TurntableFit, fit_turntable
 from calibration.uncertainty import fit_warnings
@@ -694,17 +695,14 @@ def solve(obs: Observations, settings: CalibrationSettings, *,
     region = (x0 + 1.0, y0 + 1.0, x1 - 1.0, y1 - 1.0)
     planes: dict[str, PlaneFit] = {}
     lasers: list[LaserCalibration] = []
+    def laser_points(name: str, camera: CameraModel, fit: TurntableFit) -> np.ndarray:
+        parts = [board_points(v.stripes[name], camera, fit.board_to_camera(v.angle_deg),
+                              region)[0] for v in seen if len(v.stripes.get(name, ()))]
+        return np.concatenate(parts) if parts else np.zeros((0, 3))
+
     for name, output in settings.lasers:
-        parts = []
-        raw = 0
-        for view in seen:
-            pix = view.stripes.get(name)
-            raw += view.raw_counts.get(name, 0)
-            if pix is None or len(pix) == 0:
-                continue
-            pts, _ = board_points(pix, camera, fit.board_to_camera(view.angle_deg), region)
-            parts.append(pts)
-        points = np.concatenate(parts) if parts else np.zeros((0, 3))
+        raw = sum(view.raw_counts.get(name, 0) for view in seen)
+        points = laser_points(name, camera, fit)
         if len(points) < settings.min_laser_points:
             if raw == 0:
                 raise CalibrationError(
@@ -731,8 +729,18 @@ def solve(obs: Observations, settings: CalibrationSettings, *,
             plane = Plane(-plane.normal, -plane.distance)
         lasers.append(LaserCalibration(name, output, plane, pf.rms_mm))
 
-    notes += fit_warnings((fit.std_axis_direction_deg, fit.std_axis_point_mm),
-                          {n: (pf.std_normal_deg, pf.std_distance_mm) for n, pf in planes.items()})
+    def refit(cam: CameraModel) -> tuple[TurntableFit, dict[str, np.ndarray]]:
+        f = fit_turntable(cam, [v.detection.image_points for v in seen],
+                          [v.detection.object_points for v in seen], angles,
+                          settings.origin_height_mm, flip_centre_mm=flip)
+        return f, {n: laser_points(n, cam, f) for n in planes}
+
+    # The camera's uncertainty carried into the axis and planes (refitted under moved cameras).
+    std = fit_std_quality(fit, planes, camera=camera, refit=refit,
+                          camera_covariance=None if intr is None else intr.covariance)
+    notes += fit_warnings((std["std_axis_direction_deg"], std["std_axis_point_mm"]),
+                          {n: (std[f"std_laser_{n}_normal_deg"],
+                               std[f"std_laser_{n}_distance_mm"]) for n in planes})
     quality = {
         "reprojection_rms_px": None if intr is None else intr.rms_px,
         "axis_residual_mm": fit.residual_mm,
@@ -741,12 +749,8 @@ def solve(obs: Observations, settings: CalibrationSettings, *,
         "table_views_used": len(seen),
         # Standard deviations (calibration file: "std_" keys).
         **({} if intr is None else intr.std_quality()),
-        "std_axis_direction_deg": fit.std_axis_direction_deg,
-        "std_axis_point_mm": fit.std_axis_point_mm,
+        **std,
     }
-    for n, pf in planes.items():
-        quality[f"std_laser_{n}_normal_deg"] = pf.std_normal_deg
-        quality[f"std_laser_{n}_distance_mm"] = pf.std_distance_mm
     cal = Calibration(camera=camera, table_to_camera=fit.table_to_camera, lasers=tuple(lasers),
                       source="triscan calibrate", device=dict(obs.device), quality=quality,
                       board={"spec": str(board), "origin_height_mm": settings.origin_height_mm})

@@ -59,9 +59,10 @@ determined), which must not be negative:
 * each laser NAME: ``std_laser_NAME_normal_deg`` (RMS angle of the normal) and
   ``std_laser_NAME_distance_mm``.
 
-Each is the first-order estimate from its fit's residuals, given what the fit
-held fixed (the turntable given the camera, a plane given the board poses).
-Files written before these keys existed load without them.
+Each is a first-order estimate from the fits' residuals; the axis and plane
+ones include the camera's uncertainty carried through them (not when the camera
+came from an earlier calibration).  Files written before these keys existed
+load without them.
 
 ``turntable.rotation``/``translation`` map turntable-frame points to the camera
 frame (``p_cam = R p_table + t``).  Laser planes are given in the camera frame

@@ -13,6 +13,7 @@ import pytest
 
 from calibration.intrinsics import calibrate_camera
 from calibration.laser_plane import fit_plane
+from calibration.propagation import fit_std_quality, perturbed_camera
 from calibration.report import plus_minus, uncertainty_lines
 from calibration.turntable import fit_turntable
 from calibration.uncertainty import (
@@ -133,7 +134,7 @@ def test_conditioning_and_fit_warnings() -> None:
     assert lines[1].startswith("laser left: the plane is uncertain") and "0.5 mm" in lines[1]
 
 
-def test_turntable_std_matches_monte_carlo_spread() -> None:
+def _turntable_views():
     table = RigidTransform.look_at(np.array([3.0, -300.0, 112.0]), np.array([0.0, 0.0, 50.0]),
                                    np.array([0.02, 0.0, 1.0]))
     board = RigidTransform(np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]),
@@ -141,15 +142,25 @@ def test_turntable_std_matches_monte_carlo_spread() -> None:
     angles = np.arange(-60.0, 61.0, 10.0)
     clean = [CAMERA.project((table @ RigidTransform(rotation_z(a), np.zeros(3)) @ board)
                             .apply(BOARD)) for a in angles]
+    return table, angles, clean
+
+
+def _axis_errors(fit, table: RigidTransform) -> tuple[float, float]:
+    cos = min(1.0, float(fit.axis_direction @ table.rotation[:, 2]))
+    origin = table.inverse().apply(fit.axis_point[None])[0]
+    return float(np.degrees(np.arccos(cos))), float(np.hypot(origin[0], origin[1]))
+
+
+def test_turntable_std_matches_monte_carlo_spread() -> None:
+    table, angles, clean = _turntable_views()
     deg, mm, std_deg, std_mm = [], [], [], []
     for k in range(TRIALS):
         rng = np.random.default_rng(k)
         images = [c + rng.normal(0.0, 0.3, c.shape) for c in clean]
         fit = fit_turntable(CAMERA, images, [BOARD] * len(angles), angles, 23.0)
-        cos = min(1.0, float(fit.axis_direction @ table.rotation[:, 2]))
-        deg.append(np.degrees(np.arccos(cos)))
-        origin = table.inverse().apply(fit.axis_point[None])[0]
-        mm.append(np.hypot(origin[0], origin[1]))
+        d, m = _axis_errors(fit, table)
+        deg.append(d)
+        mm.append(m)
         std_deg.append(fit.std_axis_direction_deg)
         std_mm.append(fit.std_axis_point_mm)
     rms_deg, rms_mm = np.sqrt(np.mean(np.square(deg))), np.sqrt(np.mean(np.square(mm)))
@@ -157,6 +168,27 @@ def test_turntable_std_matches_monte_carlo_spread() -> None:
           f"σ {np.mean(std_mm):.4f} mm vs {rms_mm:.4f} mm")
     assert _agrees(np.mean(std_deg), rms_deg)
     assert _agrees(np.mean(std_mm), rms_mm)
+
+
+def test_camera_uncertainty_carried_into_the_axis_matches_monte_carlo() -> None:
+    # Exact corners, a camera known only to σ 1 px in f and c and 0.002 in k1: the axis's
+    # spread over cameras drawn from that covariance is the carried σ.
+    table, angles, clean = _turntable_views()
+    cov = np.diag([1.0, 1.0, 1.0, 1.0, 2e-3**2, 0.0, 0.0, 0.0, 0.0])
+
+    def refit(camera: CameraModel):
+        return fit_turntable(camera, clean, [BOARD] * len(angles), angles, 23.0), {}
+
+    std = fit_std_quality(refit(CAMERA)[0], {}, camera=CAMERA, camera_covariance=cov,
+                          refit=refit)
+    rng = np.random.default_rng(3)
+    errors = np.array([_axis_errors(refit(perturbed_camera(CAMERA, d))[0], table)
+                       for d in rng.multivariate_normal(np.zeros(9), cov, TRIALS)])
+    rms = np.sqrt(np.mean(errors ** 2, axis=0))
+    print(f"carried: σ {std['std_axis_direction_deg']:.4f}° vs {rms[0]:.4f}°, "
+          f"σ {std['std_axis_point_mm']:.4f} mm vs {rms[1]:.4f} mm")
+    assert _agrees(std["std_axis_direction_deg"], rms[0])
+    assert _agrees(std["std_axis_point_mm"], rms[1])
 
 
 def test_plane_std_matches_monte_carlo_spread() -> None:
