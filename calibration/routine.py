@@ -754,20 +754,21 @@ def solve(obs: Observations, settings: CalibrationSettings, *,
     cal = Calibration(camera=camera, table_to_camera=fit.table_to_camera, lasers=tuple(lasers),
                       source="triscan calibrate", device=dict(obs.device), quality=quality,
                       board={"spec": str(board), "origin_height_mm": settings.origin_height_mm})
-    report = _report_data(obs, intr, fit, planes, camera, [*uncertainty_lines(
-        camera, quality, list(planes)), *notes])
+    report = _report_data(obs, intr, fit, planes, camera, notes,
+                          uncertainty_lines(camera, quality, list(planes)))
     return CalibrationOutcome(cal, intr, fit, planes, report, notes)
 
 
 def _report_data(obs: Observations, intr: IntrinsicsResult | None, fit: TurntableFit,
-                 planes: dict[str, PlaneFit], camera: CameraModel, notes: list[str]) -> ReportData:
+                 planes: dict[str, PlaneFit], camera: CameraModel, notes: list[str],
+                 figures: list[str]) -> ReportData:
     if intr is not None:
         view_rms, used, rms, hint = intr.view_rms_px, intr.used, intr.rms_px, intr.coverage_hint
     else:
         view_rms, used, rms, hint = np.zeros(0), np.zeros(0, bool), float("nan"), ""
     origins = np.array([p.translation for p in fit.observed_poses])
     model = np.array([fit.board_to_camera(a).translation for a in fit.angles_deg])
-    lines = [f"axis model RMS {fit.residual_px:.3f} px", *notes]
+    lines = [*figures, f"axis model RMS {fit.residual_px:.3f} px", *notes]
     return ReportData(
         image_size=tuple(obs.image_size), corners=[d.image_points for d in obs.views],
         view_rms_px=np.asarray(view_rms), view_used=np.asarray(used), rms_px=float(rms),
