@@ -146,11 +146,32 @@ def test_a_known_gamma_is_estimated_and_its_ripple_removed(gamma: float) -> None
     err_before = np.sqrt(np.mean((before.proj_x[m] - u[m]) ** 2))
     err_after = np.sqrt(np.mean((after.proj_x[m] - u[m]) ** 2))
     assert err_after < 0.12 and err_after < err_before / 4  # measured 0.08 vs 0.6-1.3
-    rip_before = measure_ripple(before.proj_x, m, 40.0, 3)
     rip_after = measure_ripple(after.proj_x, m, 40.0, 3)
+    rip_before = measure_ripple(before.proj_x, m, 40.0, 3, window=rip_after.window)
     assert rip_after.harmonic_px < 0.05 < 0.5 < rip_before.harmonic_px
     err_y = np.sqrt(np.mean((after.proj_y[m] - v[m]) ** 2))
     assert err_y < 0.12
+
+
+@pytest.mark.parametrize("steps", [3, 4])
+def test_without_flat_frames_the_gamma_comes_from_the_phase(steps: int) -> None:
+    # SLStudio-like: 16 periods then one, on both axes; no white or black frame.
+    seq = PatternSequence("s", (640, 400), tuple(
+        PhaseBlock(axis, steps, period, gamma=2.2)
+        for axis, size in (("x", 640), ("y", 400)) for period in (40.0, float(size))))
+    images, u, _ = _capture(seq)
+    before, _ = decode_sequence_gamma(images, seq, gamma=None)
+    after, est = decode_sequence_gamma(images, seq)
+    assert est.ok and abs(est.gamma / 2.2 - 1) < 0.05, est  # measured 2.19 (3), 2.28 (4)
+    m = after.mask
+    assert m.mean() > 0.99  # 3 steps: the distorted single period unwraps 32 % only
+    assert np.sqrt(np.mean((after.proj_x[m] - u[m]) ** 2)) < 0.1  # measured 0.08, 0.05
+    if steps == 4:  # the plain decode unwraps too: its 4x ripple is small, and goes
+        ra = measure_ripple(after.proj_x, m & before.mask, 40.0, 4)
+        rb = measure_ripple(before.proj_x, m & before.mask, 40.0, 4, window=ra.window)
+        assert ra.harmonic_px < 0.04 < 0.07 < rb.harmonic_px  # measured 0.016, 0.097
+    else:
+        assert before.mask.mean() < 0.5
 
 
 def test_a_sinusoidal_capture_decodes_as_without_compensation() -> None:
@@ -211,8 +232,8 @@ def test_real_kamino410_capture_gamma_estimated_and_ripple_removed() -> None:
     m = before.mask & after.mask
     period = 200 / 3
     for axis in ("proj_x", "proj_y"):
-        rb = measure_ripple(getattr(before, axis), m, period, 3)
         ra = measure_ripple(getattr(after, axis), m, period, 3)
+        rb = measure_ripple(getattr(before, axis), m, period, 3, window=ra.window)
         # Measured at full resolution: 3.8 -> 0.08 px (x), 3.5 -> 0.10 px (y).
         assert rb.harmonic_px > 2.0 and ra.harmonic_px < 0.3, (axis, rb, ra)
         assert ra.rms_px < 0.5 * rb.rms_px

@@ -211,13 +211,13 @@ def compensate_phase(psi: np.ndarray, gamma: float, offsets_rad: np.ndarray) -> 
     psi : array of any shape
         Decoded wrapped phase, radians (any range; NaN stays NaN).
     gamma : float
-        Display exponent of the capture (1: returned unchanged, as float64).
+        Display exponent of the capture (1: returned wrapped to ``[0, 2 pi)``).
     offsets_rad : (N,) array
         The block's phase shifts, radians.
 
     Returns
     -------
-    array of the shape of ``psi``, float64
+    array of the shape of ``psi``, float32 for float32 ``psi``, else float64
         ``F^-1(psi)`` in ``[0, 2 pi)``, radians.
 
     Raises
@@ -227,19 +227,24 @@ def compensate_phase(psi: np.ndarray, gamma: float, offsets_rad: np.ndarray) -> 
         that ``F`` is not monotonic (the phase cannot be recovered).
     """
     psi = np.asarray(psi)
+    # float32 phases (whole images) stay float32: 1e-6 rad is far below any fringe noise.
+    dtype = np.float32 if psi.dtype == np.float32 else np.float64
+    two_pi = dtype(2.0 * np.pi)
     if float(gamma) == 1.0:
-        return np.mod(psi.astype(np.float64), 2.0 * np.pi)
+        return np.mod(psi.astype(dtype), two_pi)
     inverse = _inverse_table(float(gamma), tuple(float(v) for v in _offsets(offsets_rad)))
     n = inverse.size - 1
-    two_pi = 2.0 * np.pi
+    inverse = inverse.astype(dtype)
     # The table is F^-1 at n even steps of psi over one turn from psi = 0.
-    t = np.mod(psi.astype(np.float64), two_pi) * (n / two_pi)
+    t = np.mod(psi.astype(dtype), two_pi) * dtype(n / (2.0 * np.pi))
     finite = np.isfinite(t)
-    t = np.where(finite, t, 0.0)
-    i = np.minimum(t.astype(np.int64), n - 1)
-    f = t - i
-    out = np.mod(inverse[i] * (1.0 - f) + inverse[i + 1] * f, two_pi)
-    return out if finite.all() else np.where(finite, out, np.nan)
+    if not finite.all():
+        t = np.where(finite, t, dtype(0.0))
+    i = np.minimum(t.astype(np.int32), n - 1)
+    f = t - i.astype(dtype)
+    lo = inverse[i]
+    out = np.mod(lo + (inverse[i + 1] - lo) * f, two_pi)
+    return out if finite.all() else np.where(finite, out, dtype(np.nan))
 
 
 _INVERSES: dict[tuple[float, tuple[float, ...]], np.ndarray] = {}
@@ -576,10 +581,9 @@ def ripple_residuals(coord: np.ndarray, mask: np.ndarray, period_px: float, step
             raise _NotMeasured("too few valid neighbours")
         ripple_cam = (period_px / steps) / max(float(np.median(g)), 1e-6)
         window = max(15, round(2.5 * ripple_cam))
-        # Every step-th pixel still samples a ripple period 8+ times, and costs far less.
-        step = max(1, int(ripple_cam // 8))
-    else:
-        step = 1
+    # Every step-th pixel still samples a ripple period 6+ times (the window 15+ times), and
+    # costs far less.
+    step = max(1, int(window) // 15)
     if step > 1:
         sub = _subsampled(coord, valid, period_px, steps, window, step, min_share, max_pixels,
                           seed)
@@ -643,8 +647,8 @@ def measure_ripple(coord: np.ndarray, mask: np.ndarray, period_px: float, steps:
         Its number of phase steps N (the ripple is at N times the fringe frequency).
     window : int or None
         Window side, camera pixels (odd); None: 2.5 ripple periods at the map's
-        median gradient, at least 15 (and the map subsampled to 8 or more pixels
-        per ripple period, for speed).
+        median gradient, at least 15.  A window of 30+ pixels is measured on
+        every ``window // 15``-th pixel (6+ per ripple period), for speed.
     min_share : float
         Least share of valid pixels in a measured pixel's window.
     max_pixels : int

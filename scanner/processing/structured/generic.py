@@ -186,7 +186,7 @@ def _estimate(grey: list[np.ndarray], hi: np.ndarray, lo: np.ndarray,
 def _resolve_gamma(gamma: float | str | None, grey: list[np.ndarray], hi: np.ndarray,
                    lo: np.ndarray, sequence: PatternSequence, shadow_threshold: float,
                    min_modulation: float) -> GammaEstimate:
-    """The gamma to compensate (``gamma`` None: none, and why) for ``decode_sequence``."""
+    """The first gamma (``gamma`` None: none, and why) for ``decode_sequence``."""
     if gamma is None or (isinstance(gamma, str) and gamma == "none"):
         return GammaEstimate(None, "none", reason="off")
     blocks = [b for b in sequence.frames if isinstance(b, PhaseBlock)]
@@ -205,11 +205,6 @@ def _resolve_gamma(gamma: float | str | None, grey: list[np.ndarray], hi: np.nda
         if not (math.isfinite(value) and 0.1 <= value <= 10.0):
             raise InputError(f"gamma must be 0.1-10, got {gamma!r}")
         est = GammaEstimate(value, "given")
-    # Compensate only a distortion that matters (a sinusoidal capture decodes as before).
-    assert est.gamma is not None
-    if not blocks or _negligible(est.gamma, sequence):
-        return GammaEstimate(None, est.method, est.pixels, est.gamma,
-                             reason=f"gamma {est.gamma:.3f} too close to 1 to matter")
     return est
 
 
@@ -297,20 +292,29 @@ refine_gamma` (each one decode more) after the first estimate.
     est = _resolve_gamma(gamma, grey, hi, lo, sequence, shadow_threshold, min_modulation)
     args = (grey, hi, lo, sequence, shadow_threshold, contrast_threshold, min_modulation,
             max_unwrap)
-    result = _decode(*args, est.gamma)
     if est.gamma is None or est.method == "given":
-        return result, est
+        if est.gamma is not None and _negligible(est.gamma, sequence):
+            return _decode(*args, None), GammaEstimate(
+                None, "given", reason=f"gamma {est.gamma:.3f} too close to 1 to matter")
+        return _decode(*args, est.gamma), est
+    if _negligible(est.gamma, sequence):
+        # The first estimates can miss a small distortion (4+ steps): the ripple decides.
+        est = GammaEstimate(1.0, est.method, est.pixels, est.score)
     for _ in range(max(0, int(refine))):
-        better = _refine(result, grey, sequence, est.gamma)
+        better = _refine_pass(args, est.gamma)
         if better.gamma is None or abs(math.log(better.gamma / est.gamma)) < 1e-3:
             break
         est = better
-        if _negligible(est.gamma, sequence):
-            return _decode(*args, None), GammaEstimate(
-                None, est.method, est.pixels, est.gamma,
-                reason=f"gamma {est.gamma:.3f} too close to 1 to matter")
-        result = _decode(*args, est.gamma)
-    return result, est
+    if _negligible(est.gamma, sequence):
+        return _decode(*args, None), GammaEstimate(
+            None, est.method, est.pixels, est.gamma,
+            reason=f"gamma {est.gamma:.3f} too close to 1 to matter")
+    return _decode(*args, est.gamma), est
+
+
+def _refine_pass(args: tuple, gamma0: float) -> GammaEstimate:
+    """:func:`_refine` of a decode with ``gamma0``."""
+    return _refine(_decode(*args, gamma0), args[0], args[3], gamma0)
 
 
 def _negligible(gamma: float, sequence: PatternSequence) -> bool:
