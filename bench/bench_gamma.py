@@ -2,17 +2,19 @@
 
 The capture ``shared/realdata/phaseshift/object1`` (32 frames 1936x1216, 3-step
 fringes of 200/3 and 100 display pixels on both axes, written through a wrong
-gamma) is decoded by ``decode_sequence`` without compensation (``gamma=None``),
-with each first estimate alone (``"phase"``, ``"flats"`` with no refinement) and
+gamma) is decoded by ``decode_sequence_gamma`` without compensation
+(``gamma=None``), with each first estimate alone (``"phase"``, ``"flats"``, no
+refinement), with one refined gamma for all pixels (``by_contrast=False``) and
 with the default (``"auto"``: the phase-spread estimate refined once by the
-ripple it leaves).  For each: the gamma, the valid share of the frame and its
-unwrap failures, and per axis the ripple of the decoded coordinate on every
-smooth valid pixel that both the plain and the compensated decode keep
-(``measure_ripple``: residual of a local quadratic fit over about 2.5 ripple
-periods, the default decode's window for all; its amplitude at 3x the fine
-fringe frequency and its RMS), in projector pixels and as fine-fringe phase
-(radians).  Times: median of
-``--repeats`` runs, frames in memory.
+ripple it leaves, a gamma per fringe-contrast class where that fits better).
+
+For each: the gamma, the valid share of the frame, its unwrap failures, and per
+axis the ripple of the decoded coordinate on every smooth valid pixel that both
+the plain and the default decode keep (``measure_ripple``: residual of a local
+quadratic fit over about 2.5 ripple periods, the default decode's window for
+all; its amplitude at 3x the fine fringe frequency and its RMS), in projector
+pixels and as fine-fringe phase (radians); then the same split at the median
+fringe contrast.  Times: median of ``--repeats`` runs, frames in memory.
 
 Run: ``python bench/bench_gamma.py [--capture DIR] [--repeats 3]``.
 """
@@ -25,6 +27,7 @@ import time
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from scanner.processing.structured.gamma import measure_ripple
 from scanner.processing.structured.generic import decode_sequence_gamma
@@ -52,7 +55,9 @@ def main() -> None:
           f"sequence {seq.name}; fine periods "
           + ", ".join(f"{a} {b.period_px:.2f} px ({b.steps} steps)" for a, b in fine.items()))
     runs = {"none": dict(gamma=None), "phase only": dict(gamma="phase", refine=0),
-            "flats only": dict(gamma="flats", refine=0), "auto (default)": dict(gamma="auto")}
+            "flats only": dict(gamma="flats", refine=0),
+            "auto, one gamma": dict(gamma="auto", by_contrast=False),
+            "auto (default)": dict(gamma="auto")}
     results = {}
     for name, kw in runs.items():
         times = []
@@ -82,6 +87,32 @@ def main() -> None:
         print(f"{name:<16} {gamma:>16} {100 * res.mask.mean():6.1f}% "
               f"{100 * res.invalid_reasons['unwrap'].mean():6.2f}% {dt:6.2f}s  "
               + "  ".join(cells))
+    # The same, split at the median fringe contrast of the measured pixels (the sponges
+    # scatter light: low contrast).
+    grey = np.stack([im.astype(np.float32) for im in images])
+    lit = np.maximum(grey[-2] - grey[-1], 1.0) if seq.roles()[-1].kind == "black" else None
+    if lit is not None:
+        b = fine["x"]
+        k = next(i for i, blk in enumerate(seq.frames) if blk is b)
+        frames = grey[seq.frames_of(k)]
+        off = b.offsets_rad()
+        mod = (2.0 / b.steps) * np.hypot(np.tensordot(np.sin(off), frames, 1),
+                                         np.tensordot(np.cos(off), frames, 1))
+        w = windows["x"] | 1
+        contrast = cv2.boxFilter(mod, -1, (w, w)) / cv2.boxFilter(lit, -1, (w, w))
+        cut = float(np.median(contrast[both]))
+        for label, part in ((f"contrast > {cut:.2f}", contrast > cut),
+                            (f"contrast <= {cut:.2f}", contrast <= cut)):
+            cells = []
+            for name in ("none", "auto, one gamma", "auto (default)"):
+                res = results[name][0]
+                r = [measure_ripple(res.proj_x if a == "x" else res.proj_y, both & part,
+                                    fb.period_px, fb.steps, window=windows[a])
+                     for a, fb in fine.items()]
+                cells.append(f"{name}: " + ", ".join(
+                    f"{a} {q.harmonic_px:.3f}/{q.rms_px:.3f}" for a, q in zip(fine, r,
+                                                                              strict=True)))
+            print(f"{label} (ripple/RMS px): " + "; ".join(cells))
     t = []
     for _ in range(max(1, args.repeats)):
         t0 = time.perf_counter()

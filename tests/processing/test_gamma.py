@@ -153,6 +153,37 @@ def test_a_known_gamma_is_estimated_and_its_ripple_removed(gamma: float) -> None
     assert err_y < 0.12
 
 
+def test_blurred_fringes_get_their_own_gamma_by_contrast() -> None:
+    # The right half sees the fringes blurred (light scattered in a material): lower
+    # contrast and less distortion, so one gamma cannot fit both halves.
+    seq = _sequence(2.2)
+    h, w = 300, 440
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    u = 40.0 + 1.2 * x + 2e-4 * (x - w / 2) ** 2 + 0.05 * y
+    v = 30.0 + 1.1 * y + 2e-4 * (y - h / 2) ** 2 + 0.03 * x
+    rng = np.random.default_rng(0)
+    images = []
+    for p, role in zip(seq.patterns(), seq.roles(), strict=True):
+        p = p.astype(np.float32)
+        seen = cv2.remap(p, u, v, cv2.INTER_LINEAR)
+        if role.kind == "phase":
+            soft = cv2.remap(cv2.GaussianBlur(p, (0, 0), 5.0), u, v, cv2.INTER_LINEAR)
+            seen = np.where(x > w / 2, soft, seen)
+        img = 15.0 + 0.8 * seen + rng.normal(0.0, 1.0, seen.shape)
+        images.append(np.clip(np.rint(img), 0, 255).astype(np.uint8))
+    one, single = decode_sequence_gamma(images, seq, by_contrast=False)
+    two, est = decode_sequence_gamma(images, seq)
+    assert not single.by_contrast and len(est.by_contrast) >= 2
+    gammas = [g for _, g in est.by_contrast]
+    assert gammas[0] < 1.6 and gammas[-1] > 2.0  # measured 1.35 (blurred), 2.24 (sharp)
+    assert "by fringe contrast" in est.describe()
+    for half in (x < w / 2 - 20, x > w / 2 + 20):
+        m1, m2 = one.mask & half, two.mask & half
+        e1 = np.sqrt(np.mean((one.proj_x[m1] - u[m1]) ** 2))
+        e2 = np.sqrt(np.mean((two.proj_x[m2] - u[m2]) ** 2))
+        assert e2 < 0.15 and e2 < 0.5 * e1  # measured 0.09 against 0.44 on both halves
+
+
 @pytest.mark.parametrize("steps", [3, 4])
 def test_without_flat_frames_the_gamma_comes_from_the_phase(steps: int) -> None:
     # SLStudio-like: 16 periods then one, on both axes; no white or black frame.
@@ -224,9 +255,12 @@ def test_real_kamino410_capture_gamma_estimated_and_ripple_removed() -> None:
     seq = load_sequence("kamino410")
     before, _ = decode_sequence_gamma(images, seq, gamma=None)
     after, est = decode_sequence_gamma(images, seq)
-    # Measured at full resolution: 2.41 (the phase spread alone says 2.21, the flat
-    # frames 2.87: the model is not exact on a real rig, the ripple decides).
+    # Measured at full resolution: 2.41, by contrast 1.91-2.58 (the phase spread alone
+    # says 2.21, the flat frames 2.79: the model is not exact on a real rig, the ripple
+    # decides).
     assert est.ok and 2.2 < est.gamma < 2.65, est
+    # The sponges scatter light inside: low contrast, blurred fringes, a lower gamma.
+    assert est.by_contrast and est.by_contrast[0][1] < est.by_contrast[-1][1]
     assert after.mask.mean() >= before.mask.mean()  # measured 0.549 -> 0.557
     assert after.invalid_reasons["unwrap"].mean() < before.invalid_reasons["unwrap"].mean()
     m = before.mask & after.mask
@@ -234,6 +268,7 @@ def test_real_kamino410_capture_gamma_estimated_and_ripple_removed() -> None:
     for axis in ("proj_x", "proj_y"):
         ra = measure_ripple(getattr(after, axis), m, period, 3)
         rb = measure_ripple(getattr(before, axis), m, period, 3, window=ra.window)
-        # Measured at full resolution: 3.8 -> 0.08 px (x), 3.5 -> 0.10 px (y).
+        # Measured (every other pixel): 3.4 -> 0.12 px (x), 4.2 -> 0.10 px (y); RMS 3.3 -> 0.67,
+        # 3.4 -> 0.50 px.
         assert rb.harmonic_px > 2.0 and ra.harmonic_px < 0.3, (axis, rb, ra)
         assert ra.rms_px < 0.5 * rb.rms_px

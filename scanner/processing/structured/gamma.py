@@ -48,11 +48,13 @@ __all__ = [
     "GammaEstimate",
     "RippleMeasure",
     "compensate_phase",
+    "compensate_phase_map",
     "estimate_gamma_flats",
     "estimate_gamma_phase",
     "measure_ripple",
     "peak_phase_error",
     "phase_response",
+    "refine_by_contrast",
     "refine_gamma",
     "ripple_residuals",
 ]
@@ -83,6 +85,13 @@ class GammaEstimate:
         from flat (fraction of its mean) for ``"phase"``; NaN for ``"given"``.
     reason : str
         Empty when ``gamma`` is set; else what went wrong.
+    by_contrast : tuple of (float, float)
+        Where the effective gamma varies with the fringe contrast (light
+        scattered inside a material blurs the fringes, and blurred fringes are
+        less distorted): ``(contrast, gamma)`` nodes, contrast increasing, of a
+        piecewise-linear gamma per pixel (held constant beyond the ends); empty:
+        ``gamma`` everywhere.  Contrast: fringe modulation over white - black (or
+        over the frames' range), averaged over a ripple-sized window.
     """
 
     gamma: float | None
@@ -90,6 +99,7 @@ class GammaEstimate:
     pixels: int = 0
     score: float = math.nan
     reason: str = ""
+    by_contrast: tuple[tuple[float, float], ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -102,7 +112,11 @@ class GammaEstimate:
             return f"gamma not estimated ({self.reason})"
         if self.method == "given":
             return f"gamma {self.gamma:.3g} (given)"
-        return f"gamma {self.gamma:.3f} ({self.method}, {self.pixels} px)"
+        text = f"gamma {self.gamma:.3f} ({self.method}, {self.pixels} px"
+        if self.by_contrast:
+            gs = [g for _, g in self.by_contrast]
+            text += f"; {min(gs):.2f}-{max(gs):.2f} by fringe contrast"
+        return text + ")"
 
 
 @dataclass(frozen=True)
@@ -297,10 +311,6 @@ def _search(score, lo: float, hi: float) -> tuple[float, float, bool]:
     return math.exp(x), float(score(math.exp(x))), edge
 
 
-def _atan_phase(frames: np.ndarray, off: np.ndarray) -> np.ndarray:
-    return np.arctan2(np.sin(off) @ frames, np.cos(off) @ frames)
-
-
 def estimate_gamma_flats(normalised: list[np.ndarray], offsets_rad: list[np.ndarray], *,
                          gamma_range: tuple[float, float] = GAMMA_RANGE) -> GammaEstimate:
     """Fit the display gamma to fringe intensities normalised by white and black frames.
@@ -347,7 +357,8 @@ def estimate_gamma_flats(normalised: list[np.ndarray], offsets_rad: list[np.ndar
     def score(g: float) -> float:
         total, count = 0.0, 0
         for n, off in blocks:
-            phi = _atan_phase(n ** (1.0 / g), off)
+            lin = n ** (1.0 / g)
+            phi = np.arctan2(np.sin(off) @ lin, np.cos(off) @ lin)
             pred = ((1.0 + np.cos(phi[None, :] - off[:, None])) * 0.5) ** g
             total += float(np.sum((pred - n) ** 2))
             count += n.size
@@ -535,6 +546,117 @@ def refine_gamma(residual_px: list[np.ndarray], psi: list[np.ndarray],
     return GammaEstimate(g, "ripple", pixels, s)
 
 
+def compensate_phase_map(psi: np.ndarray, contrast: np.ndarray,
+                         nodes: tuple[tuple[float, float], ...],
+                         offsets_rad: np.ndarray) -> np.ndarray:
+    """:func:`compensate_phase` with a gamma per pixel, piecewise linear in a contrast.
+
+    Parameters
+    ----------
+    psi : array
+        Decoded wrapped phase, radians.
+    contrast : array of the shape of ``psi``
+        Each pixel's fringe contrast (see :attr:`GammaEstimate.by_contrast`).
+    nodes : tuple of (float, float)
+        ``(contrast, gamma)``, contrast increasing (at least one node).
+    offsets_rad : (N,) array
+        The block's phase shifts, radians.
+
+    Returns
+    -------
+    array of the shape of ``psi``
+        The phase compensated by each pixel's gamma (blended between the two
+        nearest nodes' compensations), ``[0, 2 pi)``, radians; float32 for
+        float32 ``psi``.
+
+    Raises
+    ------
+    ValueError
+        For shapes that differ, no nodes, or a node's gamma as in :func:`compensate_phase`.
+    """
+    psi = np.asarray(psi)
+    contrast = np.asarray(contrast)
+    if psi.shape != contrast.shape or not nodes:
+        raise ValueError(f"psi {psi.shape} and contrast {contrast.shape} must match, and "
+                         "nodes be given")
+    if len(nodes) == 1:
+        return compensate_phase(psi, nodes[0][1], offsets_rad)
+    xs = np.array([c for c, _ in nodes], np.float64)
+    pos = np.interp(np.nan_to_num(contrast.astype(np.float64)), xs, np.arange(xs.size))
+    first = compensate_phase(psi, nodes[0][1], offsets_rad)
+    dtype = first.dtype
+    two_pi = dtype.type(2.0 * np.pi)
+    half = dtype.type(np.pi)
+    acc = np.zeros(psi.shape, dtype)
+    for k in range(1, len(nodes)):
+        # The weight of node k: a hat function over the node positions.
+        w = np.clip(1.0 - np.abs(pos - k), 0.0, 1.0).astype(dtype)
+        d = compensate_phase(psi, nodes[k][1], offsets_rad) - first
+        acc += w * (np.mod(d + half, two_pi) - half)
+    return np.mod(first + acc, two_pi)
+
+
+def refine_by_contrast(residual_px: list[np.ndarray], psi: list[np.ndarray],
+                       contrast: list[np.ndarray], offsets_rad: list[np.ndarray],
+                       period_px: list[float], gamma0: float, estimate: GammaEstimate, *,
+                       classes: int = 4,
+                       min_gain: float = 0.05, min_pixels: int = 5000) -> GammaEstimate:
+    """Let the gamma vary with the fringe contrast where one gamma does not fit all pixels.
+
+    The smooth pixels are split into ``classes`` contrast quantiles and
+    :func:`refine_gamma` fits each from ``estimate.gamma``; the per-contrast
+    gamma is kept only when it lowers the residual sum of squares by
+    ``min_gain`` (a share) or more.
+
+    Parameters
+    ----------
+    residual_px, psi, offsets_rad, period_px, gamma0
+        As for :func:`refine_gamma` (the residuals of a map decoded with ``gamma0``).
+    contrast : list of (M_b,) arrays
+        Each sample's fringe contrast.
+    estimate : GammaEstimate
+        The single gamma :func:`refine_gamma` found from these residuals
+        (``gamma`` set, ``score`` its RMS residual).
+    classes : int
+        Contrast classes.
+    min_gain : float
+        Least share of the residual sum of squares the classes must remove.
+    min_pixels : int
+        Least samples per class.
+
+    Returns
+    -------
+    GammaEstimate
+        ``estimate`` with ``by_contrast`` set, ``score`` the classes' RMS; or
+        ``estimate`` unchanged.
+    """
+    if estimate.gamma is None or not math.isfinite(estimate.score):
+        return estimate
+    c_all = np.concatenate([np.asarray(c, np.float64).reshape(-1) for c in contrast])
+    if c_all.size < classes * min_pixels or classes < 2:
+        return estimate
+    edges = np.quantile(c_all, np.linspace(0.0, 1.0, classes + 1))
+    nodes, sse, count = [], 0.0, 0
+    for k in range(classes):
+        hi_edge = edges[k + 1] if k < classes - 1 else np.inf
+        picks = [(np.asarray(c) >= edges[k]) & (np.asarray(c) < hi_edge) for c in contrast]
+        if sum(int(p.sum()) for p in picks) < min_pixels:
+            return estimate
+        est = refine_gamma([np.asarray(r)[p] for r, p in zip(residual_px, picks, strict=True)],
+                           [np.asarray(q)[p] for q, p in zip(psi, picks, strict=True)],
+                           offsets_rad, period_px, gamma0)
+        if est.gamma is None:
+            return estimate
+        nodes.append((float(np.median(c_all[(c_all >= edges[k]) & (c_all < hi_edge)])),
+                      est.gamma))
+        sse += est.score ** 2 * est.pixels
+        count += est.pixels
+    if sse > (1.0 - min_gain) * estimate.score ** 2 * count:
+        return estimate
+    return GammaEstimate(estimate.gamma, estimate.method, estimate.pixels,
+                         math.sqrt(sse / count), by_contrast=tuple(nodes))
+
+
 class _NotMeasured(ValueError):
     def __init__(self, why: str, pixels: int = 0, window: int = 0) -> None:
         super().__init__(why)
@@ -573,21 +695,20 @@ def ripple_residuals(coord: np.ndarray, mask: np.ndarray, period_px: float, step
         raise ValueError(f"period_px >= 2 and steps >= 3 needed, got {period_px}, {steps}")
     valid = mask & np.isfinite(coord)
     if window is None:
-        gx = np.abs(np.diff(coord, axis=1))
-        gy = np.abs(np.diff(coord, axis=0))
-        g = np.hypot(gx[:-1, :], gy[:, :-1])
+        g = np.hypot(np.diff(coord, axis=1)[:-1, :], np.diff(coord, axis=0)[:, :-1])
         g = g[np.isfinite(g) & (g < 0.25 * period_px)]
         if g.size < _MIN_PIXELS:
             raise _NotMeasured("too few valid neighbours")
         ripple_cam = (period_px / steps) / max(float(np.median(g)), 1e-6)
         window = max(15, round(2.5 * ripple_cam))
-    # Every step-th pixel still samples a ripple period 6+ times (the window 15+ times), and
-    # costs far less.
-    step = max(1, int(window) // 15)
+    step = max(1, int(window) // 15)  # 6+ samples a ripple period, far less work
     if step > 1:
-        sub = _subsampled(coord, valid, period_px, steps, window, step, min_share, max_pixels,
-                          seed)
-        return sub
+        half = max(2, (int(window) // step) // 2)
+        ys, xs, r, w = ripple_residuals(np.where(valid, coord, np.nan)[::step, ::step],
+                                        valid[::step, ::step], period_px, steps,
+                                        window=2 * half + 1, min_share=min_share,
+                                        max_pixels=max_pixels, seed=seed)
+        return ys * step, xs * step, r, w * step
     half = max(2, int(window) // 2)
     window = 2 * half + 1
     weight = valid.astype(np.float64)
@@ -610,18 +731,6 @@ def ripple_residuals(coord: np.ndarray, mask: np.ndarray, period_px: float, step
     if np.count_nonzero(ok) < _MIN_PIXELS:
         raise _NotMeasured("too many outliers", int(np.count_nonzero(ok)), window)
     return ys[ok], xs[ok], resid[ok], window
-
-
-def _subsampled(coord: np.ndarray, valid: np.ndarray, period_px: float, steps: int,
-                window: int, step: int, min_share: float, max_pixels: int, seed: int
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """:func:`ripple_residuals` on every ``step``-th pixel, in full-image pixels."""
-    small = np.where(valid, coord, np.nan)[::step, ::step]
-    half = max(2, (window // step) // 2)
-    ys, xs, r, w = ripple_residuals(small, valid[::step, ::step], period_px, steps,
-                                    window=2 * half + 1, min_share=min_share,
-                                    max_pixels=max_pixels, seed=seed)
-    return ys * step, xs * step, r, w * step
 
 
 def measure_ripple(coord: np.ndarray, mask: np.ndarray, period_px: float, steps: int, *,
@@ -671,11 +780,9 @@ def measure_ripple(coord: np.ndarray, mask: np.ndarray, period_px: float, steps:
                                              min_share=min_share, max_pixels=max_pixels,
                                              seed=seed)
     except _NotMeasured as exc:
-        nan = math.nan
-        return RippleMeasure(nan, nan, nan, nan, exc.pixels, exc.window, str(exc))
+        return RippleMeasure(*(4 * [math.nan]), exc.pixels, exc.window, str(exc))
     r = r - np.mean(r)
-    coord = np.asarray(coord, np.float64)
-    psi = 2.0 * np.pi * coord[ys, xs] / period_px
+    psi = 2.0 * np.pi * np.asarray(coord, np.float64)[ys, xs] / period_px
     basis = np.stack([np.cos(steps * psi), np.sin(steps * psi), np.ones_like(psi)], -1)
     coef = np.linalg.lstsq(basis, r, rcond=None)[0]
     rms = float(np.sqrt(np.mean(r ** 2)))

@@ -16,8 +16,11 @@ Per projector axis that the sequence codes:
    estimated from the capture -- from the spread of the fine blocks' wrapped
    phases (or, without a block of 4+ periods, from the fringes against the
    white and black frames), then corrected once by the ripple it leaves in the
-   smooth parts of the decoded maps (one decode more) -- and each block's
-   phase is mapped through the inverse of the distortion it causes.  A gamma
+   smooth parts of the decoded maps (one decode more), with a gamma per
+   fringe-contrast class where that fits the ripple clearly better (fringes
+   blurred by light scattered inside a material are less distorted) -- and
+   each block's phase is mapped through the inverse of the distortion it
+   causes.  A gamma
    that moves the phase by less than 2 mrad is left alone, so a sinusoidal
    capture decodes as without compensation.
 3. **Unwrapping**, coarse to fine: the coarse coordinate comes from the Gray
@@ -38,6 +41,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import cv2
 import numpy as np
 
 from scanner.errors import InputError
@@ -50,9 +54,11 @@ from scanner.processing.structured.common import (
 from scanner.processing.structured.gamma import (
     GammaEstimate,
     compensate_phase,
+    compensate_phase_map,
     estimate_gamma_flats,
     estimate_gamma_phase,
     peak_phase_error,
+    refine_by_contrast,
     refine_gamma,
     ripple_residuals,
 )
@@ -259,8 +265,8 @@ def decode_sequence(images: Sequence[np.ndarray], sequence: PatternSequence, *,
 def decode_sequence_gamma(images: Sequence[np.ndarray], sequence: PatternSequence, *,
                           shadow_threshold: float = 10.0, contrast_threshold: float = 4.0,
                           min_modulation: float = 4.0, max_unwrap: float = 0.35,
-                          gamma: float | str | None = "auto", refine: int = 1
-                          ) -> tuple[DecodeResult, GammaEstimate]:
+                          gamma: float | str | None = "auto", refine: int = 1,
+                          by_contrast: bool = True) -> tuple[DecodeResult, GammaEstimate]:
     """:func:`decode_sequence`, and the display gamma it compensated.
 
     Parameters
@@ -270,6 +276,10 @@ def decode_sequence_gamma(images: Sequence[np.ndarray], sequence: PatternSequenc
     refine : int
         With an estimated gamma: passes of :func:`~scanner.processing.structured.gamma.\
 refine_gamma` (each one decode more) after the first estimate.
+    by_contrast : bool
+        Let the refined gamma vary with the fringe contrast
+        (:func:`~scanner.processing.structured.gamma.refine_by_contrast`) where
+        that lowers the ripple residuals by 5 % or more.
 
     Returns
     -------
@@ -300,21 +310,49 @@ refine_gamma` (each one decode more) after the first estimate.
     if _negligible(est.gamma, sequence):
         # The first estimates can miss a small distortion (4+ steps): the ripple decides.
         est = GammaEstimate(1.0, est.method, est.pixels, est.score)
+    contrast = None
     for _ in range(max(0, int(refine))):
-        better = _refine_pass(args, est.gamma)
-        if better.gamma is None or abs(math.log(better.gamma / est.gamma)) < 1e-3:
+        gamma0 = est.gamma
+        better, samples = _refine(_decode(*args, gamma0), grey, sequence, gamma0)
+        if better.gamma is None:
             break
+        if by_contrast and samples is not None:
+            contrast = _contrast(grey, hi, lo, sequence, samples[-1])
+            better = refine_by_contrast(
+                samples[0], samples[1], [contrast[ys, xs] for ys, xs in samples[4]],
+                samples[2], samples[3], gamma0, better)
+        converged = abs(math.log(better.gamma / gamma0)) < 1e-3 and not better.by_contrast
         est = better
-    if _negligible(est.gamma, sequence):
+        if converged:
+            break
+    assert est.gamma is not None
+    if not est.by_contrast and _negligible(est.gamma, sequence):
         return _decode(*args, None), GammaEstimate(
             None, est.method, est.pixels, est.gamma,
             reason=f"gamma {est.gamma:.3f} too close to 1 to matter")
+    if est.by_contrast:
+        return _decode(*args, est.gamma, (contrast, est.by_contrast)), est
     return _decode(*args, est.gamma), est
 
 
-def _refine_pass(args: tuple, gamma0: float) -> GammaEstimate:
-    """:func:`_refine` of a decode with ``gamma0``."""
-    return _refine(_decode(*args, gamma0), args[0], args[3], gamma0)
+def _contrast(grey: list[np.ndarray], hi: np.ndarray, lo: np.ndarray,
+              sequence: PatternSequence, window: int) -> np.ndarray:
+    """(H, W) float32 fringe contrast: mean modulation of the phase blocks over white - black,
+    each averaged over a ``window``-sided square (so that it does not ripple with the phase)."""
+    total = np.zeros(grey[0].shape, np.float32)
+    blocks = [i for i, b in enumerate(sequence.frames) if isinstance(b, PhaseBlock)]
+    for i in blocks:
+        b = sequence.frames[i]
+        assert isinstance(b, PhaseBlock)
+        off = b.offsets_rad()
+        frames = [grey[k] for k in sequence.frames_of(i)]
+        s = sum(f * np.float32(np.sin(d)) for f, d in zip(frames, off, strict=True))
+        c = sum(f * np.float32(np.cos(d)) for f, d in zip(frames, off, strict=True))
+        total += np.float32(2.0 / b.steps) * np.hypot(s, c)
+    k = (max(3, int(window)) // 2) * 2 + 1
+    mod = cv2.boxFilter(total / np.float32(len(blocks)), -1, (k, k))
+    span = cv2.boxFilter(np.maximum(hi - lo, np.float32(1e-3)), -1, (k, k))
+    return (mod / span).astype(np.float32)
 
 
 def _negligible(gamma: float, sequence: PatternSequence) -> bool:
@@ -324,9 +362,10 @@ def _negligible(gamma: float, sequence: PatternSequence) -> bool:
 
 
 def _refine(result: DecodeResult, grey: list[np.ndarray], sequence: PatternSequence,
-            gamma0: float) -> GammaEstimate:
-    """A better gamma from the ripple of the maps decoded with ``gamma0`` (finest blocks)."""
-    res, psis, offs, periods = [], [], [], []
+            gamma0: float) -> tuple[GammaEstimate, tuple | None]:
+    """A better gamma from the ripple of the maps decoded with ``gamma0`` (finest blocks);
+    and its samples (residuals, phases, offsets, periods, pixels, largest window)."""
+    res, psis, offs, periods, where, windows = [], [], [], [], [], []
     for axis, coord in (("x", result.proj_x), ("y", result.proj_y)):
         blocks = [i for i, b in enumerate(sequence.frames)
                   if isinstance(b, PhaseBlock) and b.axis == axis]
@@ -336,8 +375,8 @@ def _refine(result: DecodeResult, grey: list[np.ndarray], sequence: PatternSeque
         b = sequence.frames[i]
         assert isinstance(b, PhaseBlock)
         try:
-            ys, xs, r, _ = ripple_residuals(coord, result.mask, b.period_px, b.steps,
-                                            max_pixels=50_000)
+            ys, xs, r, window = ripple_residuals(coord, result.mask, b.period_px, b.steps,
+                                                 max_pixels=50_000)
         except ValueError:
             continue
         if ys.size == 0:
@@ -348,15 +387,21 @@ def _refine(result: DecodeResult, grey: list[np.ndarray], sequence: PatternSeque
         psis.append(np.arctan2(np.sin(off) @ frames, np.cos(off) @ frames))
         offs.append(off)
         periods.append(b.period_px)
+        where.append((ys, xs))
+        windows.append(window)
     if not res:
-        return GammaEstimate(None, "ripple", reason="no smooth part of the maps to measure")
-    return refine_gamma(res, psis, offs, periods, gamma0)
+        return GammaEstimate(None, "ripple", reason="no smooth part of the maps to measure"), None
+    return (refine_gamma(res, psis, offs, periods, gamma0),
+            (res, psis, offs, periods, where, max(windows)))
 
 
 def _decode(grey: list[np.ndarray], hi: np.ndarray, lo: np.ndarray, sequence: PatternSequence,
             shadow_threshold: float, contrast_threshold: float, min_modulation: float,
-            max_unwrap: float, display_gamma: float | None) -> DecodeResult:
-    """The maps of a capture in 8-bit levels, the phase compensated for ``display_gamma``."""
+            max_unwrap: float, display_gamma: float | None,
+            by_contrast: tuple[np.ndarray, tuple[tuple[float, float], ...]] | None = None
+            ) -> DecodeResult:
+    """The maps of a capture in 8-bit levels, the phase compensated for ``display_gamma``
+    (or per pixel: ``(contrast map, nodes)``, see :func:`compensate_phase_map`)."""
     shape = grey[0].shape
     flags: dict[str, np.ndarray] = {name: np.zeros(shape, bool) for name in (
         "shadow", "low_contrast", "ambiguous", "unwrap", "out_of_range")}
@@ -411,7 +456,10 @@ def _decode(grey: list[np.ndarray], hi: np.ndarray, lo: np.ndarray, sequence: Pa
             flags["low_contrast"] |= modulation < min_modulation
             confidence = np.minimum(confidence, np.clip(modulation / np.maximum(offset, 1e-3),
                                                         0, 1))
-            if display_gamma is None:
+            if by_contrast is not None:
+                frac = (compensate_phase_map(np.arctan2(s, c), by_contrast[0], by_contrast[1],
+                                             off) / (2.0 * np.pi)).astype(np.float32)
+            elif display_gamma is None:
                 frac = np.mod(np.arctan2(s, c), 2.0 * np.pi) / (2.0 * np.pi)  # [0, 1)
             else:
                 frac = (compensate_phase(np.arctan2(s, c), display_gamma, off)
