@@ -152,11 +152,14 @@ def fit_plane(
     return PlaneFit(plane, rms, residuals, inliers, "", std_normal, std_distance)
 
 
-def refine_plane(points: np.ndarray, near: Plane, threshold_mm: float) -> Plane:
-    """Least-squares plane of the points within ``threshold_mm`` of ``near``.
+def refine_plane(points: np.ndarray, near: Plane, threshold_mm: float) -> Plane | None:
+    """Least-squares plane of the points within ``threshold_mm`` of where ``near`` moved to.
 
     For refitting a plane whose points moved a little (the same stripe under a
-    slightly different camera) without a new RANSAC.
+    slightly different camera) without a new RANSAC: the points within 0.5 mm
+    (or ``threshold_mm``, if more) of ``near`` give a first plane, then those
+    within ``threshold_mm`` of it the result.  Points that moved further than
+    that get a full `fit_plane`.
 
     Parameters
     ----------
@@ -165,16 +168,25 @@ def refine_plane(points: np.ndarray, near: Plane, threshold_mm: float) -> Plane:
     near : Plane
         The plane they were fitted to before.
     threshold_mm : float
-        Distance from ``near`` within which a point is kept, mm.
+        Inlier distance of the fit before, mm.
 
     Returns
     -------
-    Plane
-        With its normal on the same side as ``near``'s.
+    Plane or None
+        With its normal on the same side as ``near``'s; None when no plane fits.
     """
     p = np.asarray(points, np.float64).reshape(-1, 3)
     p = p[np.all(np.isfinite(p), axis=1)]
-    plane, _ = _least_squares_plane(p[np.abs(near.signed_distance(p)) <= threshold_mm])
+    plane: Plane | None = near
+    for band in (max(threshold_mm, 0.5), threshold_mm):
+        sel = np.abs(plane.signed_distance(p)) <= band
+        if sel.sum() < 3:
+            fit = fit_plane(p)
+            plane = fit.plane
+            break
+        plane, _ = _least_squares_plane(p[sel])
+    if plane is None:
+        return None
     return plane if plane.normal @ near.normal >= 0 else Plane(-plane.normal, -plane.distance)
 
 

@@ -90,26 +90,40 @@ def fit_std_quality(fit: TurntableFit, planes: Mapping[str, PlaneFit], *,
             var_dir = var_point = np.inf
             var_plane = {n: (np.inf, np.inf) for n in var_plane}
         else:
-            base = _vector(fit, like, like)
             band = {n: float(np.abs(planes[n].residuals_mm[planes[n].inliers]).max())
                     for n in like}
+
+            def refitted(cam: CameraModel) -> np.ndarray | None:
+                new_fit, points = refit(cam)
+                new_planes = {n: refine_plane(points[n], like[n], band[n]) for n in like}
+                if any(p is None for p in new_planes.values()):  # no plane under that camera
+                    return None
+                return _vector(new_fit, new_planes, like)
+
+            # The base refitted the same way, so that only the camera's move differs.
+            base = refitted(camera)
             w, v = np.linalg.eigh(0.5 * (cov + cov.T))
-            carried = np.zeros((base.size, base.size))
+            carried = np.zeros((6 + 4 * len(like),) * 2)
             for k in np.flatnonzero(w > 1e-12 * max(w.max(), 1e-300)):
                 # One σ along a principal axis: its change is one column of G Σ^(1/2).
-                new_fit, points = refit(perturbed_camera(camera, np.sqrt(w[k]) * v[:, k]))
-                new_planes = {n: refine_plane(points[n], like[n], band[n]) for n in like}
-                d = _vector(new_fit, new_planes, like) - base
-                carried += np.outer(d, d)
+                moved = refitted(perturbed_camera(camera, np.sqrt(w[k]) * v[:, k]))
+                if base is None or moved is None:
+                    carried[:] = np.inf
+                    break
+                carried += np.outer(moved - base, moved - base)
             z = fit.axis_direction
             across = np.eye(3) - np.outer(z, z)
-            var_dir += np.trace(across @ carried[:3, :3] @ across)
-            var_point += np.trace(across @ carried[3:6, 3:6] @ across)
-            for i, name in enumerate(like):
-                at = 6 + 4 * i
-                nv, dv = var_plane[name]
-                var_plane[name] = (nv + np.trace(carried[at:at + 3, at:at + 3]),
-                                   dv + carried[at + 3, at + 3])
+            if not np.all(np.isfinite(carried)):
+                var_dir = var_point = np.inf
+                var_plane = {n: (np.inf, np.inf) for n in var_plane}
+            else:
+                var_dir += np.trace(across @ carried[:3, :3] @ across)
+                var_point += np.trace(across @ carried[3:6, 3:6] @ across)
+                for i, name in enumerate(like):
+                    at = 6 + 4 * i
+                    nv, dv = var_plane[name]
+                    var_plane[name] = (nv + np.trace(carried[at:at + 3, at:at + 3]),
+                                       dv + carried[at + 3, at + 3])
     out = {"std_axis_direction_deg": tangent_angle_std_deg(np.atleast_2d(var_dir)),
            "std_axis_point_mm": float(np.sqrt(var_point))}
     for name, (nv, dv) in var_plane.items():
