@@ -185,7 +185,7 @@ def test_parse_fields() -> None:
     "text",
     [
         "chessboard:9x",
-        "chessboard:9x6",
+        "chessboard:9x6:",
         "chessboard:9x6:15cm",
         "chessboard:9x6:-15mm",
         "chessboard:9x6:0mm",
@@ -214,6 +214,16 @@ def test_bad_spec_is_one_line_input_error_quoting_it(text: str) -> None:
     assert repr(text) in message
     assert "\n" not in message
     assert "expected" in message or "must" in message
+
+
+def test_board_of_unknown_size_measures_in_squares() -> None:
+    board = BoardSpec.parse("chessboard:13x9")
+    assert not board.sized and board.square_mm == 1.0 and board.units == "board squares"
+    assert str(board) == "chessboard:13x9" and BoardSpec.parse(str(board)) == board
+    assert BoardSpec.parse("chessboard:13x9:1mm") != board
+    assert BoardSpec.parse("chessboard:13x9:1mm").units == "mm"
+    np.testing.assert_allclose(board.object_points()[1] - board.object_points()[0],
+                               [1.0, 0.0, 0.0])
 
 
 def test_direct_construction_is_validated() -> None:
