@@ -58,6 +58,12 @@ determined), which must not be negative:
   ``std_axis_point_mm`` (RMS of the table-top centre across the axis);
 * each laser NAME: ``std_laser_NAME_normal_deg`` (RMS angle of the normal) and
   ``std_laser_NAME_distance_mm``.
+* projector (``triscan calibrate projector``, its joint fit):
+  ``std_projector_fx_px`` ... ``std_projector_cy_px``, ``std_projector_k1`` ...
+  ``std_projector_p2``, ``std_projector_distortion_px``,
+  ``std_projector_rotation_deg`` and ``std_projector_translation`` (the
+  camera-to-projector pose: RMS angle, and RMS over the axes in the file's
+  units); also ``stereo_rms_px``, both devices' corners together.
 
 Each is a first-order estimate from the fits' residuals; the axis and plane
 ones include the camera's uncertainty carried through them (not when the camera
