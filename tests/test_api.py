@@ -147,6 +147,15 @@ def test_rig_options_round_trip_through_the_session_record() -> None:
         scanner.SimulatorOptions(faults={"melt": 1.0})
 
 
+def _same_points(got: np.ndarray, want: np.ndarray) -> None:
+    """The same points as a cloud stored by the released code: the same pixels and steps,
+    to rounding (the stored file was written with other numpy/OpenCV builds, whose SIMD
+    paths differ in the last bits: 3e-14 mm seen).  Bit-exact resume within one build is
+    tests/pipeline/test_session.py's."""
+    assert got.shape == want.shape
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+
+
 def test_v1_session_is_migrated_to_a_plan(tmp_path: Path) -> None:
     session = scanner.read_session(V1 / "laser_v1")
     assert session.info["version"] == 1
@@ -168,7 +177,7 @@ def test_v1_session_resumes_to_the_uninterrupted_scan(tmp_path: Path) -> None:
     assert "4 of 12 steps on disk, 8 to scan" in proc.stderr
     got = scanner.read_ply(tmp_path / "resumed.ply")
     want = scanner.read_ply(V1 / "laser_v1_uninterrupted.ply")
-    assert np.array_equal(got.points, want.points)
+    _same_points(got.points, want.points)
     assert np.array_equal(got.colors, want.colors)
     # It stays a version-1 session that keeps reading (the new steps appended).
     assert sorted(scanner.read_session(tmp_path / "laser_v1").records) == list(range(12))
@@ -177,7 +186,7 @@ def test_v1_session_resumes_to_the_uninterrupted_scan(tmp_path: Path) -> None:
 def test_v1_structured_session_reconstructs_to_its_scan(tmp_path: Path) -> None:
     cloud = scanner.reconstruct(V1 / "structured_v1")
     want = scanner.read_ply(V1 / "structured_v1_scan.ply")
-    assert np.array_equal(cloud.points, want.points)
+    _same_points(cloud.points, want.points)
     fewer = scanner.reconstruct(V1 / "structured_v1", stride=2)
     assert 0 < len(fewer) < len(cloud) / 2
     with pytest.raises(scanner.InputError, match="does not apply"):
@@ -226,7 +235,7 @@ def test_v1_laser_session_reconstructs_its_steps_with_other_settings(tmp_path: P
     same = scanner.reconstruct(tmp_path / "laser_v1")
     want = scanner.read_ply(V1 / "laser_v1_uninterrupted.ply")
     recorded = np.isin(want.step, sorted(scanner.read_session(tmp_path / "laser_v1").records))
-    assert np.array_equal(same.points, want.points[recorded])
+    _same_points(same.points, want.points[recorded])
     left = scanner.reconstruct(tmp_path / "laser_v1", lasers=("left",), min_z_mm=20.0)
     assert 0 < len(left) < len(same) and left.points[:, 2].min() >= 20.0
     assert set(np.unique(left.laser).tolist()) == {0}
