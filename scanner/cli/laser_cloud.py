@@ -25,12 +25,13 @@ import argparse
 import math
 import time
 from pathlib import Path
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from scanner.cli.common import check_output, number_type, say
 from scanner.errors import InputError
-from scanner.io.thirdparty import list_frames, read_frame
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = ["add_parser", "cmd_laser_cloud"]
 
@@ -135,6 +136,7 @@ def _calibration(args: argparse.Namespace, size: tuple[int, int]):
 
 
 def _side_colours(frame: np.ndarray, pixels: np.ndarray, width: np.ndarray) -> np.ndarray:
+    import numpy as np
     """RGB (N, 3) uint8 of the surface beside each stripe point (not the laser's tint)."""
     from scanner.processing.triangulate import sample_bilinear
 
@@ -149,8 +151,11 @@ def _side_colours(frame: np.ndarray, pixels: np.ndarray, width: np.ndarray) -> n
 
 def cmd_laser_cloud(args: argparse.Namespace) -> int:
     """``triscan laser-cloud DIR --step DEG ...``: frames -> stripe -> points -> PLY."""
+    import numpy as np
+
     from scanner.io.calibration_file import Calibration, LaserCalibration
     from scanner.io.ply import write_ply
+    from scanner.io.thirdparty import list_frames, read_frame
     from scanner.models.cloud import PointCloud, estimate_normals
     from scanner.pipeline.laser_scan import ScanSettings, laser_step_points
     from scanner.processing.geometry import rotation_z
