@@ -56,7 +56,12 @@ import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from scanner.processing.stripe_fit import run_ids, smooth_along, subsurface_shift
+from scanner.processing.stripe_fit import (
+    log_parabola_offset,
+    run_ids,
+    smooth_along,
+    subsurface_shift,
+)
 
 __all__ = [
     "LaserLine",
@@ -336,13 +341,23 @@ def _empty_line() -> LaserLine:
 def _difference(
     on: np.ndarray, off: np.ndarray | None, weights: tuple[float, float, float]
 ) -> np.ndarray:
-    """Weighted, clipped on - off difference, (h, w) C-contiguous float32, 8-bit levels."""
+    """Weighted, clipped on - off difference, (h, w) C-contiguous, 8-bit levels.
+
+    uint8 where that is exact (uint8 frames, one channel of weight 1: the saturating
+    subtraction is ``clip(on - off, 0)``), float32 otherwise.
+    """
     scale = 1.0 / _U16_PER_U8 if on.dtype == np.uint16 else 1.0
     if on.ndim == 2:
         channels = [(None, scale)]
     else:
         channels = [(c, w * scale) for c, w in enumerate(weights) if w != 0.0]
 
+    if len(channels) == 1 and channels[0][1] == 1.0 and on.dtype == np.uint8:
+        # The default red laser: a quarter of float32's memory traffic and no clip pass.
+        # Subtracting all three channels first is cheaper than extracting two.
+        c = channels[0][0]
+        d = on if off is None else cv2.subtract(on, off)
+        return np.ascontiguousarray(d if c is None else cv2.extractChannel(d, c))
     if len(channels) == 1:
         c, w = channels[0]
         a = on if c is None else cv2.extractChannel(on, c)
@@ -369,7 +384,7 @@ def _difference(
 
 def _smooth_rows(d: np.ndarray, sigma: float) -> np.ndarray:
     if sigma <= 0.0:
-        return d.copy()
+        return d.astype(np.float32)
     radius = max(1, math.ceil(3.0 * sigma))
     kx = cv2.getGaussianKernel(2 * radius + 1, sigma, cv2.CV_32F)
     ky = np.ones((1, 1), np.float32)
@@ -391,47 +406,6 @@ def _saturated(
         if w > 0.0:
             sat |= on[r, c, ch] >= level
     return sat
-
-
-def _log_parabola_offset(v: np.ndarray, usable: np.ndarray, half: int) -> np.ndarray:
-    """Sub-pixel offset of a Gaussian peak from weighted LSQ on log-intensities.
-
-    Parameters
-    ----------
-    v : (n, 2 * half + 1) float64 array
-        Difference samples (levels) at offsets ``-half .. half`` from the peak pixel.
-    usable : (n, 2 * half + 1) bool array
-        Samples allowed in the fit (positive, inside the image, not saturated).
-    half : int
-        Half-width of the sample rows (which samples are fitted is ``usable``).
-
-    Returns
-    -------
-    (n,) float64 array
-        Offset ``-b / 2c`` of the parabola's vertex, pixels; NaN where the fit is
-        singular, not concave or has fewer than 3 samples.
-    """
-    x = np.arange(-half, half + 1, dtype=np.float64)
-    safe = np.where(usable, v, 1.0)
-    y = np.log(safe)
-    # var(log v) ~ sigma_noise**2 / v**2, so weight by v**2: dim tail samples, whose
-    # logarithm noise and background residue dominate, barely count.
-    wt = np.where(usable, safe * safe, 0.0)
-    xp = np.stack([np.ones_like(x), x, x * x, x**3, x**4])  # (5, k)
-    s = wt @ xp.T  # (n, 5): sum w x^k
-    t = (wt * y) @ xp[:3].T  # (n, 3): sum w y x^k
-    s0, s1, s2, s3, s4 = s.T
-    t0, t1, t2 = t.T
-    # Cramer's rule on the 3x3 normal equations [[s0 s1 s2] [s1 s2 s3] [s2 s3 s4]].
-    det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s2 * s3) + s2 * (s1 * s3 - s2 * s2)
-    det_b = s0 * (t1 * s4 - s3 * t2) - t0 * (s1 * s4 - s2 * s3) + s2 * (s1 * t2 - t1 * s2)
-    det_c = s0 * (s2 * t2 - t1 * s3) - s1 * (s1 * t2 - t1 * s2) + t0 * (s1 * s3 - s2 * s2)
-    n_ok = usable.sum(axis=1)
-    scale = s0 * s2 * s4
-    with np.errstate(divide="ignore", invalid="ignore"):
-        good = (n_ok >= 3) & (np.abs(det) > 1e-12 * np.abs(scale)) & (det_c * det < 0)
-        offset = np.where(good, -det_b / (2.0 * np.where(good, det_c, 1.0)), np.nan)
-    return offset
 
 
 def extract_line(
@@ -571,7 +545,7 @@ def extract_line(
 
     bright = (lifted > params.fit_floor * peak[:, None]) | (np.abs(offs) <= 1)[None, :]
     usable = in_fit & inside & ~sat & bright & (lifted > 0.0)
-    offset = _log_parabola_offset(lifted, usable, half_w)
+    offset = log_parabola_offset(lifted, usable, half_w)
     mid = 0.5 * (x_left + x_right)
     offset = np.where(sat_peak, mid, offset)
     # Sanity clamp: a symmetric stripe's centre lies between its half-maximum

@@ -23,7 +23,7 @@ import math
 import numpy as np
 from scipy.ndimage import correlate1d
 
-__all__ = ["run_ids", "smooth_along", "subsurface_shift"]
+__all__ = ["log_parabola_offset", "run_ids", "smooth_along", "subsurface_shift"]
 
 
 def run_ids(rows: np.ndarray, cols: np.ndarray, width: np.ndarray, max_jump: float) -> np.ndarray:
@@ -163,3 +163,44 @@ def subsurface_shift(d: np.ndarray, rows: np.ndarray, peak_cols: np.ndarray,
         start = np.concatenate([[0], np.cumsum(count)[:-1]])
         tau = tau[order][start + count // 2][runs]
     return mu, tau
+
+
+def log_parabola_offset(v: np.ndarray, usable: np.ndarray, half: int) -> np.ndarray:
+    """Sub-pixel offset of a Gaussian peak from weighted LSQ on log-intensities.
+
+    Parameters
+    ----------
+    v : (n, 2 * half + 1) float64 array
+        Difference samples (levels) at offsets ``-half .. half`` from the peak pixel.
+    usable : (n, 2 * half + 1) bool array
+        Samples allowed in the fit (positive, inside the image, not saturated).
+    half : int
+        Half-width of the sample rows (which samples are fitted is ``usable``).
+
+    Returns
+    -------
+    (n,) float64 array
+        Offset ``-b / 2c`` of the parabola's vertex, pixels; NaN where the fit is
+        singular, not concave or has fewer than 3 samples.
+    """
+    x = np.arange(-half, half + 1, dtype=np.float64)
+    safe = np.where(usable, v, 1.0)
+    y = np.log(safe)
+    # var(log v) ~ sigma_noise**2 / v**2, so weight by v**2: dim tail samples, whose
+    # logarithm noise and background residue dominate, barely count.
+    wt = np.where(usable, safe * safe, 0.0)
+    xp = np.stack([np.ones_like(x), x, x * x, x**3, x**4])  # (5, k)
+    s = wt @ xp.T  # (n, 5): sum w x^k
+    t = (wt * y) @ xp[:3].T  # (n, 3): sum w y x^k
+    s0, s1, s2, s3, s4 = s.T
+    t0, t1, t2 = t.T
+    # Cramer's rule on the 3x3 normal equations [[s0 s1 s2] [s1 s2 s3] [s2 s3 s4]].
+    det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s2 * s3) + s2 * (s1 * s3 - s2 * s2)
+    det_b = s0 * (t1 * s4 - s3 * t2) - t0 * (s1 * s4 - s2 * s3) + s2 * (s1 * t2 - t1 * s2)
+    det_c = s0 * (s2 * t2 - t1 * s3) - s1 * (s1 * t2 - t1 * s2) + t0 * (s1 * s3 - s2 * s2)
+    n_ok = usable.sum(axis=1)
+    scale = s0 * s2 * s4
+    with np.errstate(divide="ignore", invalid="ignore"):
+        good = (n_ok >= 3) & (np.abs(det) > 1e-12 * np.abs(scale)) & (det_c * det < 0)
+        offset = np.where(good, -det_b / (2.0 * np.where(good, det_c, 1.0)), np.nan)
+    return offset
