@@ -56,6 +56,7 @@ import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
+from scanner.processing import laser_kernels
 from scanner.processing.stripe_fit import (
     log_parabola_offset,
     run_ids,
@@ -382,13 +383,12 @@ def _difference(
     return d
 
 
-def _smooth_rows(d: np.ndarray, sigma: float) -> np.ndarray:
+def _blur_kernel(sigma: float) -> np.ndarray:
+    """(2r + 1,) float32 Gaussian of ``sigma`` pixels, r = ceil(3 sigma); [1] for sigma 0."""
     if sigma <= 0.0:
-        return d.astype(np.float32)
+        return np.ones(1, np.float32)
     radius = max(1, math.ceil(3.0 * sigma))
-    kx = cv2.getGaussianKernel(2 * radius + 1, sigma, cv2.CV_32F)
-    ky = np.ones((1, 1), np.float32)
-    return cv2.sepFilter2D(d, cv2.CV_32F, kx, ky, borderType=cv2.BORDER_REPLICATE)
+    return cv2.getGaussianKernel(2 * radius + 1, sigma, cv2.CV_32F).ravel()
 
 
 def _saturated(
@@ -462,11 +462,18 @@ def extract_line(
 
     weights = params.channel_weights
     d = _difference(on, off, weights)
-    s = _smooth_rows(d, params.smooth_sigma)
     h, w = d.shape
     r = np.arange(h)
-    j = s.argmax(axis=1)
-    peak_s = s[r, j]
+    g = _blur_kernel(params.smooth_sigma)
+    # The compiled kernels blur only where the blurred row can matter (laser_kernels).
+    compiled = laser_kernels.AVAILABLE and d.dtype == np.uint8
+    if compiled:
+        j, peak_s, bmax = laser_kernels.row_peaks(d, g, math.ceil(params.min_contrast))
+    else:
+        s = cv2.sepFilter2D(d, cv2.CV_32F, g[:, None], np.ones((1, 1), np.float32),
+                            borderType=cv2.BORDER_REPLICATE)
+        j = s.argmax(axis=1)
+        peak_s = s[r, j]
     # Centre on the brightest raw pixel beside the smoothed maximum, so the half-maximum
     # search starts from the top of the profile.
     nb = d[r[:, None], np.clip(j[:, None] + np.arange(-1, 2), 0, w - 1)]
@@ -563,16 +570,18 @@ def extract_line(
     excl = np.minimum(
         np.maximum(params.min_separation, np.nan_to_num(width, posinf=0.0, neginf=0.0)), half_w
     )
-    zoffs = np.where(np.abs(offs)[None, :] <= excl[:, None], offs[None, :], 0)
-    s[r[:, None], np.clip(j[:, None] + zoffs, 0, w - 1)] = 0.0
-    secondary = s.max(axis=1)
+    pre_ok = (peak >= params.min_contrast) & (width <= params.max_width) & fit_ok
+    if compiled:
+        # Rows already rejected skip the test (bound +inf).
+        bound = np.where(pre_ok, params.secondary_ratio * peak_s, np.inf)
+        secondary = laser_kernels.row_secondary(d, g, bmax, j, np.floor(excl).astype(np.int64),
+                                                bound.astype(np.float64))
+    else:
+        zoffs = np.where(np.abs(offs)[None, :] <= excl[:, None], offs[None, :], 0)
+        s[r[:, None], np.clip(j[:, None] + zoffs, 0, w - 1)] = 0.0
+        secondary = s.max(axis=1)
 
-    ok = (
-        (peak >= params.min_contrast)
-        & (width <= params.max_width)
-        & (secondary <= params.secondary_ratio * peak_s)
-        & fit_ok
-    )
+    ok = pre_ok & (secondary <= params.secondary_ratio * peak_s)
     rows = r[ok] + y0
     cols = j[ok] + offset[ok] + x0
     runs = run_ids(rows, cols, width[ok], params.max_jump)

@@ -1,0 +1,200 @@
+"""Compiled row kernels of :func:`scanner.processing.laser.extract_line` (numba).
+
+``extract_line`` needs three things of the difference image blurred along the
+rows, ``S``: each row's argmax, the maximum itself, and the largest value left
+outside an exclusion zone around the peak (the reflection test).  Blurring the
+whole image costs more than all the rest of the extraction, yet ``S`` matters
+only near bright pixels.  Since the kernel ``g`` is non-negative,
+``S(c) <= sum(g) * max(D[c - r .. c + r])``: columns with no pixel of ``D``
+within ``r`` above ``bound / sum(g)`` cannot reach ``bound``, so the kernels
+evaluate ``S`` only at the others (a few dozen per row).
+
+``S`` is evaluated exactly as OpenCV's ``sepFilter2D`` computes it for a
+``uint8`` image (a chain of fused multiply-adds over the taps, left to
+right, replicated border), emulated in float64, where each step is exact
+for uint8 data, and rounded once to float32 per tap: the results are
+bit-identical to blurring the whole image.
+
+Without numba, :data:`AVAILABLE` is False and ``extract_line`` blurs the
+whole image with OpenCV.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:
+    from numba import njit
+except ImportError:  # pragma: no cover - numba is a dependency; this keeps a fallback
+    njit = None
+
+__all__ = ["AVAILABLE", "row_peaks", "row_secondary"]
+
+#: Whether the compiled kernels can be used.
+AVAILABLE = njit is not None
+
+# Columns per block whose maximum is kept, so that a row scan skips dark blocks.
+_BLOCK = 32
+# Relative slack on the bound, far above float32 rounding of a 2r + 1 tap sum (~1e-6).
+_SLACK = 1.0 + 1e-5
+
+
+def _blur_at(row: np.ndarray, c: int, g: np.ndarray, r: int, w: int) -> np.float32:
+    # OpenCV's FMA chain: acc = fl32(acc + g[t] * x); exact in float64 for uint8 x.
+    acc = np.float32(0.0)
+    for t in range(2 * r + 1):
+        cc = min(max(c + t - r, 0), w - 1)
+        acc = np.float32(np.float64(acc) + np.float64(g[t]) * np.float64(row[cc]))
+    return acc
+
+
+def _block_max(row: np.ndarray, c0: int, c1: int) -> int:
+    m = 0
+    for c in range(c0, c1):  # an integer max: vectorised by the compiler
+        m = max(m, int(row[c]))
+    return m
+
+
+def _best_outside(row: np.ndarray, bmax: np.ndarray, thr: int, lo: int, hi: int,
+                  g: np.ndarray, r: int, w: int) -> tuple[np.float32, int]:
+    # Largest blurred value (first of equal ones) over the columns within r of a pixel
+    # >= thr, except those in [lo, hi]; only blocks whose maximum reaches thr are read.
+    best = np.float32(-1.0)
+    bj = 0
+    last = -1
+    for b in range(bmax.shape[0]):
+        if bmax[b] < thr:
+            continue
+        for c in range(b * _BLOCK, min((b + 1) * _BLOCK, w)):
+            if row[c] >= thr:
+                for cc in range(max(c - r, last + 1), min(c + r, w - 1) + 1):
+                    last = cc
+                    if lo <= cc <= hi:
+                        continue
+                    v = _blur_at(row, cc, g, r, w)
+                    if v > best:  # strict: the first of equal maxima, as argmax
+                        best = v
+                        bj = cc
+    return best, bj
+
+
+def _gsum(g: np.ndarray) -> float:
+    total = 0.0
+    for t in range(g.shape[0]):
+        total += np.float64(g[t])
+    return total * _SLACK
+
+
+def _row_peaks(d: np.ndarray, g: np.ndarray, floor: int
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    h, w = d.shape
+    r = (g.shape[0] - 1) // 2
+    gsum = _gsum(g)
+    nb = (w + _BLOCK - 1) // _BLOCK
+    j = np.zeros(h, np.int64)
+    peak = np.zeros(h, np.float32)
+    bmax = np.zeros((h, nb), np.int64)
+    for i in range(h):
+        row = d[i]
+        m = 0
+        for b in range(nb):
+            bmax[i, b] = _block_max(row, b * _BLOCK, min((b + 1) * _BLOCK, w))
+            m = max(m, bmax[i, b])
+        if m < floor:
+            continue  # no pixel reaches the contrast threshold: the row is dropped anyway
+        cm = 0
+        for b in range(nb):
+            if bmax[i, b] == m:
+                cm = b * _BLOCK
+                while row[cm] != m:
+                    cm += 1
+                break
+        # S at the brightest pixel is a lower bound on the row's maximum of S.
+        thr = math.ceil(np.float64(_blur_at(row, cm, g, r, w)) / gsum)
+        best, bj = _best_outside(row, bmax[i], max(thr, 0), 0, -1, g, r, w)
+        j[i] = bj
+        peak[i] = best
+    return j, peak, bmax
+
+
+def _row_secondary(d: np.ndarray, g: np.ndarray, bmax: np.ndarray, j: np.ndarray,
+                   excl: np.ndarray, bound: np.ndarray) -> np.ndarray:
+    h, w = d.shape
+    r = (g.shape[0] - 1) // 2
+    gsum = _gsum(g)
+    out = np.zeros(h, np.float32)
+    for i in range(h):
+        if not bound[i] <= 255.0 * gsum:
+            continue  # out of reach (or a row already rejected: +inf)
+        thr = math.ceil(bound[i] / gsum)
+        best, _ = _best_outside(d[i], bmax[i], max(thr, 0), j[i] - excl[i], j[i] + excl[i],
+                                g, r, w)
+        out[i] = max(best, np.float32(0.0))  # the blanked zone counts as 0
+    return out
+
+
+if njit is not None:
+    _blur_at = njit(cache=True, nogil=True, inline="always")(_blur_at)
+    _block_max = njit(cache=True, nogil=True, inline="always")(_block_max)
+    _best_outside = njit(cache=True, nogil=True)(_best_outside)
+    _gsum = njit(cache=True, nogil=True)(_gsum)
+    _row_peaks = njit(cache=True, nogil=True)(_row_peaks)
+    _row_secondary = njit(cache=True, nogil=True)(_row_secondary)
+
+
+def row_peaks(d: np.ndarray, g: np.ndarray, floor: int
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Argmax and maximum of each row of ``d`` blurred along the rows by ``g``.
+
+    Parameters
+    ----------
+    d : (h, w) uint8 array, C-contiguous
+        The clipped on - off difference, 8-bit levels.
+    g : (2r + 1,) float32 array
+        Non-negative blur kernel (OpenCV's Gaussian kernel), replicated border.
+    floor : int
+        Rows whose brightest pixel is below this (8-bit levels) are skipped:
+        ``j`` 0 and ``peak`` 0 there.
+
+    Returns
+    -------
+    j : (h,) int64 array
+        Column of each row's maximum of the blurred row, the first of equal ones.
+    peak : (h,) float32 array
+        That maximum, 8-bit levels.
+    bmax : (h, ceil(w / 32)) int64 array
+        Maximum of each 32-column block, for :func:`row_secondary`.
+    """
+    return _row_peaks(d, g, int(floor))
+
+
+def row_secondary(d: np.ndarray, g: np.ndarray, bmax: np.ndarray, j: np.ndarray,
+                  excl: np.ndarray, bound: np.ndarray) -> np.ndarray:
+    """Largest blurred value of each row outside ``[j - excl, j + excl]``, where it matters.
+
+    Parameters
+    ----------
+    d : (h, w) uint8 array, C-contiguous
+        The clipped on - off difference, 8-bit levels.
+    g : (2r + 1,) float32 array
+        The blur kernel of :func:`row_peaks`.
+    bmax : (h, nb) int64 array
+        Block maxima from :func:`row_peaks`.
+    j : (h,) int64 array
+        Centre column of each row's exclusion zone.
+    excl : (h,) int64 array
+        Half-width of the zone, pixels (the zone counts as 0).
+    bound : (h,) float64 array
+        The value each row is tested against, 8-bit levels; +inf skips a row.
+
+    Returns
+    -------
+    (h,) float32 array
+        The row's largest blurred value outside the zone (at least 0), exact
+        wherever it is at or above ``bound``; below ``bound`` it may be
+        smaller than the true value (columns that cannot reach ``bound`` are
+        not evaluated).
+    """
+    return _row_secondary(d, g, bmax, j, excl, bound)
