@@ -9,9 +9,12 @@ exposed for tests and benchmarks.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import replace
+from typing import Any
 
 from calibration.board import BoardSpec
+from scanner.devices.clock import MONOTONIC, Clock
 from scanner.devices.controller import Controller
 from scanner.devices.rig import Rig, SimulatorOptions
 from scanner.errors import InputError
@@ -19,6 +22,7 @@ from scanner.io.calibration_file import Calibration, ProjectorCalibration
 from scanner.processing.geometry import Plane, rotation_z
 from sim.board import SimBoardPlacer
 from sim.camera import SimCamera
+from sim.clock import SimClock
 from sim.firmware import VirtualFirmware
 from sim.materials import material as material_preset
 from sim.objects import SimObject, load_object, parse_pose, turn_object
@@ -28,6 +32,8 @@ from sim.render import Renderer
 from sim.rig import Rig as SimGeometry
 from sim.rig import default_rig
 from sim.simavr import SimavrBoard
+from sim.timed_camera import TimedCamera
+from sim.timing import TimingModel, timing_model
 from sim.transport import VirtualSerial
 
 __all__ = ["SimRig", "create_rig", "open_simulator"]
@@ -50,13 +56,17 @@ class SimRig(Rig):
         The exact object mesh (turntable frame at angle 0).
     renderer : Renderer
         The renderer behind the camera.
+    timing : TimingModel or None
+        The timed simulator's device timing (its clock is :attr:`clock`); None: untimed.
     """
 
     def __init__(self, port: VirtualSerial | str, camera: SimCamera,
                  firmware: VirtualFirmware | SimavrBoard, rig: SimGeometry, obj: SimObject,
                  renderer: Renderer, projector: SimProjector | None = None,
-                 options: SimulatorOptions | None = None) -> None:
+                 options: SimulatorOptions | None = None,
+                 timing: TimingModel | None = None) -> None:
         self.port = port
+        self.timing = timing
         self._camera = camera
         self.firmware = firmware
         self.rig = rig
@@ -70,6 +80,12 @@ class SimRig(Rig):
     def camera(self) -> SimCamera:
         """The simulated camera."""
         return self._camera
+
+    @property
+    def clock(self) -> Clock:
+        """The clock every device and the scan loop share: simulated with a timing model,
+        else real time."""
+        return self._camera.clock
 
     @property
     def projector(self) -> SimProjector | None:
@@ -120,6 +136,9 @@ class SimRig(Rig):
         if self._projector is not None:
             pw, ph = self._projector.size
             text += f", {pw}x{ph} projector"
+        if self.timing is not None:
+            text += (f", timed ({self.timing.fps:g} frames/s, "
+                     f"{self.timing.latency_s * 1e3:.0f} ms latency)")
         return text
 
     def board_placer(self, spec: BoardSpec, *, views: int = 16,
@@ -179,7 +198,7 @@ def open_simulator(options: SimulatorOptions) -> SimRig:
                      firmware=options.firmware, light=options.light,
                      laser_turn_deg=options.laser_turn_deg, projector=options.projector,
                      realism=options.realism, material=options.material,
-                     **camera_faults, **faults)
+                     timing=options.timing, **camera_faults, **faults)
     rig.options = options
     if options.camera_lag_s is not None:
         rig.camera.timestamp_lag_s = options.camera_lag_s
@@ -204,6 +223,7 @@ def create_rig(
     projector_latency_s: float = 0.0,
     realism: str = "ideal",
     material: str = "matte",
+    timing: TimingModel | str | Mapping[str, Any] | None = None,
     **firmware_faults: float,
 ) -> SimRig:
     """Build a simulated scanner.
@@ -248,6 +268,12 @@ def create_rig(
     material : str
         The object's material (:data:`sim.materials.MATERIALS`): ``"matte"``,
         ``"dark"``, ``"glossy"`` or ``"translucent"``.
+    timing : TimingModel, str, mapping or None
+        None: untimed (real time, frames rendered when asked for).  Else the timed
+        simulator (:mod:`sim.timing`): a model, a name from
+        :data:`sim.timing.TIMINGS` or its parameters; camera, board, projector
+        and the scan loop then share one :class:`~sim.clock.SimClock`
+        (``rig.clock``).  Needs the virtual firmware.
     **firmware_faults
         Passed to :class:`VirtualFirmware` (``drop_reply``, ``garbage``, ``stall_after``).
 
@@ -281,23 +307,45 @@ def create_rig(
             raise InputError(f"projector latency {projector_latency_s} s must be >= 0")
         if rig.projector is None:
             rig = replace(rig, projector=default_projector(rig.table_to_camera))
+    model = timing_model(timing)
+    clock: Clock = MONOTONIC if model is None else SimClock()
     if firmware == "virtual":
-        board: VirtualFirmware | SimavrBoard = VirtualFirmware(lasers=2, seed=seed,
+        timed: dict[str, Any] = {} if model is None else {
+            "clock": clock, "serial_delay_s": model.serial_delay_s,
+            "factory": model.board_settings()}
+        board: VirtualFirmware | SimavrBoard = VirtualFirmware(lasers=2, seed=seed, **timed,
                                                                **firmware_faults)
         port: VirtualSerial | str = VirtualSerial(board, port_name="sim://")
     elif firmware == "simavr":
         if firmware_faults:
             raise InputError("fault injection needs the virtual firmware, not simavr")
+        if model is not None:
+            raise InputError("the timed simulator needs the virtual firmware, not simavr "
+                             "(simavr runs on real time)")
         board = SimavrBoard()
         port = board.port
     else:
         raise InputError(f"unknown simulated firmware {firmware!r} (use virtual or simavr)")
     renderer = Renderer(rig, obj, seed=seed)
-    sim_projector = (SimProjector(rig.projector, latency_s=projector_latency_s)
-                     if projector and rig.projector is not None else None)
-    camera = SimCamera(renderer, board, latency_s=latency_s + stamp_lag_s,
-                       stamp_lag_s=stamp_lag_s,
-                       projector=sim_projector)
+    sim_projector = None
+    if projector and rig.projector is not None:
+        if model is None:
+            sim_projector = SimProjector(rig.projector, latency_s=projector_latency_s)
+        else:
+            # The host's latency covers the wait for the next refresh (what measuring gives).
+            sim_projector = SimProjector(
+                rig.projector, latency_s=projector_latency_s,
+                host_latency_s=projector_latency_s + 1.0 / model.projector_hz,
+                clock=clock, refresh_hz=model.projector_hz)
+    camera: SimCamera
+    if model is None:
+        camera = SimCamera(renderer, board, latency_s=latency_s + stamp_lag_s,
+                           stamp_lag_s=stamp_lag_s,
+                           projector=sim_projector)
+    else:
+        camera = TimedCamera(renderer, board, clock, model, seed=seed,
+                             extra_latency_s=latency_s, stamp_lag_s=stamp_lag_s,
+                             projector=sim_projector)
     faults = dict(firmware_faults)
     for key, value in (("latency_s", latency_s), ("stamp_lag_s", stamp_lag_s)):
         if value:
@@ -305,5 +353,6 @@ def create_rig(
     options = SimulatorOptions(object=object, pose=pose, seed=seed, width=width, height=height,
                                noise=noise, firmware=firmware, projector=projector, light=light,
                                laser_turn_deg=laser_turn_deg, faults=faults, realism=realism,
-                               material=material)
-    return SimRig(port, camera, board, rig, obj, renderer, sim_projector, options)
+                               material=material,
+                               timing=None if model is None else model.to_dict())
+    return SimRig(port, camera, board, rig, obj, renderer, sim_projector, options, model)

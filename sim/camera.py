@@ -121,6 +121,11 @@ class SimCamera(Camera):
             time.sleep(wait)
             now = time.monotonic()
         exposed = now - self.latency_s
+        return self.render_at(exposed), exposed + self.stamp_lag_s
+
+    def render_at(self, exposed: float) -> np.ndarray:
+        """Render the scene as it is at time ``exposed`` (s, on the board's clock): table
+        angle, lasers and the projector's pattern then, with the camera's controls applied."""
         state = self.firmware.state_at(exposed)
         pattern = None if self.projector is None else self.projector.pattern_at(exposed)
         t0 = time.perf_counter()
@@ -128,7 +133,7 @@ class SimCamera(Camera):
         image = self._apply_controls(image)
         self.render_seconds += time.perf_counter() - t0
         self.frames_rendered += 1
-        return image, exposed + self.stamp_lag_s
+        return image
 
     def _apply_controls(self, image: np.ndarray) -> np.ndarray:
         """Exposure and gain scale the signal, brightness offsets it (on the encoded image)."""

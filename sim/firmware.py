@@ -28,9 +28,10 @@ import logging
 import random
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
+from scanner.devices.clock import Clock
 from sim.motion import MotionProfile, plan_move, round_half_away
 from sim.protocol import (
     MAX_LASERS,
@@ -105,11 +106,22 @@ class VirtualFirmware:
     stall_after : int or None, optional
         After this many non-blank lines the firmware hangs: it reads and
         ignores everything and never replies (motion and watchdog go on).
-    clock : callable, optional
+    clock : callable or Clock, optional
         Time source in seconds; motion, the watchdog and `state_at` use it.
-        Pass a fake clock to make tests independent of real time.
+        Pass a fake clock to make tests independent of real time.  A
+        :class:`~scanner.devices.clock.Clock` (the timed simulator's
+        ``SimClock``) is also slept on: ``WAIT`` lets the move's time pass on it
+        and each line takes ``serial_delay_s`` there, so the host's exchanges
+        take their device time on that clock.
     protocol : int, optional
         Protocol version reported by ``ID`` (to test a host's version check).
+    serial_delay_s : float, optional
+        With a :class:`~scanner.devices.clock.Clock`: seconds a line takes on the
+        wire, each way (a command acts this long after it was sent, its reply
+        arrives this long after that).
+    factory : mapping, optional
+        Factory settings replacing :data:`DEFAULT_SETTINGS` ones (``speed``,
+        ``accel``, ...), as a board flashed with other defaults.
 
     Attributes
     ----------
@@ -152,8 +164,10 @@ class VirtualFirmware:
         drop_reply: float = 0.0,
         garbage: float = 0.0,
         stall_after: int | None = None,
-        clock: Callable[[], float] = time.monotonic,
+        clock: Callable[[], float] | Clock = time.monotonic,
         protocol: int = PROTOCOL,
+        serial_delay_s: float = 0.0,
+        factory: Mapping[str, float | int] | None = None,
     ) -> None:
         if not isinstance(lasers, int) or not 1 <= lasers <= MAX_LASERS:
             raise ValueError(f"lasers must be an integer from 1 to {MAX_LASERS}, got {lasers!r}")
@@ -165,8 +179,16 @@ class VirtualFirmware:
         self.drop_reply = drop_reply
         self.garbage = garbage
         self.stall_after = stall_after
+        if not 0.0 <= serial_delay_s <= 1.0:
+            raise ValueError(f"serial_delay_s must be 0 to 1 s, got {serial_delay_s!r}")
+        unknown = set(factory or {}) - set(DEFAULT_SETTINGS)
+        if unknown:
+            raise ValueError(f"unknown factory setting {sorted(unknown)[0]!r}")
         self.drop_next = 0
-        self._clock = clock
+        # A Clock is slept on (time passes by waiting on it); a plain callable is only read.
+        self._sleeper: Clock | None = clock if isinstance(clock, Clock) else None
+        self._clock: Callable[[], float] = clock.now if isinstance(clock, Clock) else clock
+        self.serial_delay_s = float(serial_delay_s)
         self._rng = random.Random(seed)
         self._protocol = protocol
 
@@ -177,7 +199,8 @@ class VirtualFirmware:
         self._rx = bytearray()
         self._closed = False
         self._output: Callable[[bytes], None] | None = None
-        self._eeprom: dict[str, float | int] = dict(DEFAULT_SETTINGS, lasers=lasers)
+        self._eeprom: dict[str, float | int] = dict(DEFAULT_SETTINGS, **dict(factory or {}))
+        self._eeprom["lasers"] = lasers
         self._lines = 0
         self._held: list[object] = []  # lines received during WAIT, processed after it
         self._restart_pending = False
@@ -343,7 +366,13 @@ class VirtualFirmware:
     def _comment(self, text: str) -> None:
         self._send(f"# {text}\n".encode("ascii"))
 
+    def _on_the_wire(self) -> None:
+        """Let one line's time on the serial line pass on a sleeping clock."""
+        if self._sleeper is not None and self.serial_delay_s > 0.0:
+            self._sleeper.sleep(self.serial_delay_s)
+
     def _reply(self, text: str) -> None:
+        self._on_the_wire()
         if self.drop_next > 0:
             self.drop_next -= 1
             log.debug("dropping reply %r (drop_next)", text)
@@ -407,6 +436,7 @@ class VirtualFirmware:
                 log.exception("virtual firmware failed on %r", event)
 
     def _handle(self, event: object) -> None:
+        self._on_the_wire()  # the command acts once its line has arrived
         now = self._clock()
         if self._expire_watchdog(now):
             self._comment("watchdog: lasers off")
@@ -500,16 +530,26 @@ class VirtualFirmware:
         try:
             while not self._closed:
                 with self._lock:
-                    remaining = self._profile.end - self._clock()
+                    end = self._profile.end
+                now = self._clock()
+                remaining = end - now
                 if remaining <= 0.0:
                     break
                 # poll in small real-time slices so a fake clock may be advanced meanwhile
                 slice_s = min(remaining, 0.01)
-                if self._held:  # like the C firmware, look at one line only
+                if self._sleeper is not None:
+                    # Time passes by sleeping on the clock (simulated: at once), in slices
+                    # so that a STOP sent meanwhile is still seen.
+                    self._sleeper.sleep_until(min(end, now + 0.01))
+                    if self._held:
+                        continue
+                    event = self._next_event(0.0)
+                elif self._held:  # like the C firmware, look at one line only
                     with self._input:
                         self._input.wait(slice_s)
                     continue
-                event = self._next_event(slice_s)
+                else:
+                    event = self._next_event(slice_s)
                 if event is None or not self._count(event):
                     continue
                 verdict = self._examine_during_wait(event)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-__all__ = ["MotionProfile", "Segment", "plan_move", "round_half_away"]
+__all__ = ["MotionProfile", "Segment", "move_time", "plan_move", "round_half_away"]
 
 
 @dataclass(frozen=True)
@@ -123,6 +123,19 @@ def plan_move(p0: float, v0: float, target: int, vmax: float, amax: float) -> li
         push(0.0, cruise / peak)
     push(-s * amax, peak / amax)
     return segments
+
+
+def move_time(steps: float, vmax: float, amax: float) -> float:
+    """Seconds a move of ``steps`` (micro)steps takes from rest to rest (trapezoid or triangle).
+
+    Parameters
+    ----------
+    steps : float
+        Distance, steps (the sign does not matter).
+    vmax, amax : float
+        Cruise speed (steps/s) and acceleration (steps/s²), both > 0.
+    """
+    return sum(s.dur for s in plan_move(0.0, 0.0, round_half_away(abs(steps)), vmax, amax))
 
 
 def round_half_away(x: float) -> int:

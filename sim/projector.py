@@ -10,12 +10,13 @@ renders the one on screen at each exposure.
 
 from __future__ import annotations
 
+import math
 import threading
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from scanner.devices.clock import MONOTONIC, Clock
 from scanner.devices.projector import Projector
 from scanner.errors import ProjectorGone
 from scanner.processing.geometry import CameraModel, RigidTransform
@@ -136,9 +137,10 @@ def default_projector(
 class SimProjector(Projector):
     """The simulated projector: remembers what is on screen when.
 
-    A pattern shown at ``t`` is on screen from ``t + latency_s`` until the next
-    one is; :meth:`pattern_at` answers for any recent time, so a camera with its
-    own latency renders the pattern that was there at its exposure.
+    A pattern shown at ``t`` is on screen from ``t + latency_s`` (with a refresh
+    rate: from the first refresh after that) until the next one is;
+    :meth:`pattern_at` answers for any recent time, so a camera with its own
+    latency renders the pattern that was there at its exposure.
 
     Parameters
     ----------
@@ -156,12 +158,24 @@ class SimProjector(Projector):
         Name in messages.
     history_s : float
         Patterns replaced longer ago than this are forgotten.
+    clock : Clock or None
+        The clock patterns are timed on (the timed simulator's); None: real time.
+        :meth:`show` returns a time on it.
+    refresh_hz : float or None
+        Refresh rate, Hz: a pattern goes on screen at the first refresh (the
+        multiples of ``1 / refresh_hz`` on the clock) after ``latency_s``; None:
+        at once.
     """
 
     def __init__(self, spec: ProjectorSpec, *, latency_s: float = 0.0,
                  host_latency_s: float | None = None, name: str = "sim",
-                 history_s: float = 10.0) -> None:
+                 history_s: float = 10.0, clock: Clock | None = None,
+                 refresh_hz: float | None = None) -> None:
         super().__init__(name, spec.size, latency_s if host_latency_s is None else host_latency_s)
+        if refresh_hz is not None and not (math.isfinite(refresh_hz) and refresh_hz > 0):
+            raise ValueError(f"projector refresh rate must be > 0 Hz, got {refresh_hz}")
+        self.clock = MONOTONIC if clock is None else clock
+        self.refresh_hz = refresh_hz
         self.physical_latency_s = float(latency_s)
         self.spec = spec
         self.history_s = float(history_s)
@@ -177,17 +191,40 @@ class SimProjector(Projector):
         if self._gone:  # as a real display whose cable is pulled: the error, not a dark screen
             raise ProjectorGone(f"projector {self.name}: the display is gone")
         # Stamped before show() reads the clock, so its returned time is never earlier.
-        on = time.monotonic() + self.physical_latency_s
+        now = self.clock.now()
+        on = self.on_screen_from(now)
         pattern = np.array(image, dtype=np.uint8, copy=True)  # the caller may reuse its buffer
         pattern.flags.writeable = False
         with self._lock:
             self._history.append((on, pattern))
             # Keep the pattern on screen at now - history_s and everything after it.
-            horizon = on - self.physical_latency_s - self.history_s
+            horizon = now - self.history_s
             first = 0
             while first + 1 < len(self._history) and self._history[first + 1][0] <= horizon:
                 first += 1
             del self._history[:first]
+
+    def on_screen_from(self, t: float) -> float:
+        """When a pattern shown at ``t`` (s, on :attr:`clock`) is on screen: after the
+        latency, at the next refresh (strictly later: one submitted on a refresh misses it)."""
+        on = t + self.physical_latency_s
+        if self.refresh_hz is None:
+            return on
+        return (math.floor(on * self.refresh_hz) + 1) / self.refresh_hz
+
+    def show(self, image: np.ndarray) -> float:
+        """Put ``image`` on screen (see :meth:`scanner.devices.projector.Projector.show`).
+
+        Returns
+        -------
+        float
+            Time on :attr:`clock` from which the host may take the pattern to be on
+            screen: now plus the host's ``latency_s``.
+        """
+        shown = super().show(image)
+        if self.clock is MONOTONIC:
+            return shown  # real time: what every projector returns
+        return self.clock.now() + self.latency_s
 
     def pattern_at(self, t: float | None = None) -> np.ndarray | None:
         """The pattern on screen at a time.
@@ -195,7 +232,7 @@ class SimProjector(Projector):
         Parameters
         ----------
         t : float or None
-            ``time.monotonic`` time, seconds (None: now).
+            Time on :attr:`clock`, seconds (None: now).
 
         Returns
         -------
@@ -203,7 +240,7 @@ class SimProjector(Projector):
             The pattern as shown (grey, or BGR), read-only; None before the first
             pattern is on screen.
         """
-        t = time.monotonic() if t is None else t
+        t = self.clock.now() if t is None else t
         with self._lock:
             for on, pattern in reversed(self._history):
                 if on <= t:

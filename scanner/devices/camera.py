@@ -4,7 +4,8 @@ Public methods check and log; backends implement small hooks (``_capture``,
 ``_controls``, ``_set_control``).  Two rules hold for every backend:
 
 * **Fresh frames by timestamp.**  A frame's ``timestamp`` is the start of its
-  exposure on the ``time.monotonic`` clock.  :meth:`Camera.capture` drops every
+  exposure on the camera's :attr:`Camera.clock` (``time.monotonic`` on
+  hardware; a simulated clock in the timed simulator).  :meth:`Camera.capture` drops every
   frame exposed before ``not_before`` (a laser, pattern or table change) and
   before the last control change, so no stale frame is ever used; a backend
   whose clock lags the true exposure start says so with ``timestamp_lag_s``
@@ -20,12 +21,12 @@ from __future__ import annotations
 import abc
 import logging
 import math
-import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from scanner.devices.clock import MONOTONIC, Clock
 from scanner.errors import (
     CameraControlMissing,
     CameraError,
@@ -67,7 +68,7 @@ class Frame:
     image : (H, W, 3) uint8 array
         BGR pixels.
     timestamp : float
-        Start of exposure, seconds on the ``time.monotonic`` clock.
+        Start of exposure, seconds on the camera's clock (``time.monotonic`` on hardware).
     index : int
         Sequence number of the frame from this camera.
     """
@@ -163,15 +164,24 @@ class Camera(abc.ABC):
         Seconds by which the backend's frame times are later than the true
         start of exposure (a driver that stamps frames when they arrive);
         subtracted from every timestamp.  Measured by ``triscan devices latency``.
+    clock : Clock or None
+        The clock frame times, ``not_before`` and capture deadlines are on;
+        None: :data:`~scanner.devices.clock.MONOTONIC` (real time, what V4L2 stamps on).
     """
 
+    #: The clock the frame times are on (a class default, so a backend that skips
+    #: ``__init__`` is on real time too).
+    clock: Clock = MONOTONIC
     #: The device's own name (V4L2's card, "HD Pro Webcam C920"); empty when it has none.
     card: str = ""
     #: The pixel format delivered (``"MJPG"``, ``"YUYV"``, ...), or ``"auto"``.
     pixel_format: str = "auto"
 
-    def __init__(self, name: str, size: tuple[int, int], *, timestamp_lag_s: float = 0.0) -> None:
+    def __init__(self, name: str, size: tuple[int, int], *, timestamp_lag_s: float = 0.0,
+                 clock: Clock | None = None) -> None:
         self.name = name
+        if clock is not None:
+            self.clock = clock
         self.size = (int(size[0]), int(size[1]))
         if not math.isfinite(timestamp_lag_s) or not 0.0 <= timestamp_lag_s <= 10.0:
             raise ValueError(f"timestamp lag must be 0 to 10 s, got {timestamp_lag_s}")
@@ -190,7 +200,7 @@ class Camera(abc.ABC):
         timeout : float
             Seconds to wait for a frame before raising :class:`CameraFrameTimeout`.
         not_before : float or None
-            A ``time.monotonic`` time; frames whose exposure started earlier are
+            A time on :attr:`clock`; frames whose exposure started earlier are
             stale (they may predate a laser or table change) and are dropped.
             Frames exposed before the last :meth:`set_controls` are dropped too.
 
@@ -215,15 +225,16 @@ class Camera(abc.ABC):
         wanted = self._settled_after if not_before is None else max(not_before,
                                                                       self._settled_after)
         hint = None if wanted == -math.inf else wanted + self.timestamp_lag_s
-        start = time.monotonic()
+        clock = self.clock
+        start = clock.now()
         deadline = start + timeout
         dropped = 0
         while True:
-            remaining = deadline - time.monotonic()
+            remaining = deadline - clock.now()
             if remaining <= 0:
                 stale = f" ({dropped} stale frames dropped)" if dropped else ""
                 raise CameraFrameTimeout(f"camera {self.name} delivered no fresh frame within "
-                                         f"{time.monotonic() - start:.1f} s{stale}")
+                                         f"{clock.now() - start:.1f} s{stale}")
             image, raw_stamp = self._capture(remaining, hint)
             stamp = raw_stamp - self.timestamp_lag_s
             if hint is not None and stamp < wanted:
@@ -307,7 +318,7 @@ class Camera(abc.ABC):
         for name, value in order.items():
             log.debug("camera %s: %s = %d", self.name, name, value)
             self._set_control(name, value)
-        self._settled_after = time.monotonic()
+        self._settled_after = self.clock.now()
         after = self._controls()
         got = {name: after[name].value for name in order}
         for name, value in order.items():

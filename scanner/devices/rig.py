@@ -94,6 +94,18 @@ class SimulatorOptions:
         MJPG, vignetting, depth of field, a semi-glossy table).
     material : str
         The object's material: ``"matte"``, ``"dark"``, ``"glossy"`` or ``"translucent"``.
+    timing : str, mapping or None
+        None (default): untimed, on real time, frames rendered on demand.  A timed
+        simulator on a simulated clock that the camera, board, projector and the
+        scan loop share (``rig.camera.clock``), so a scan's device time is exact
+        whatever the rendering takes: a model name (``"webcam30"``: 30 frames/s,
+        100 ms from exposure end to delivery, 1 ms jitter, 1 frame in 1000 lost,
+        a Ciclop table at 200 deg/s and 200 deg/s², 2 ms a serial line, a 60 Hz
+        projector) or its parameters by name (``{"preset": "webcam30", "fps":
+        60}``; see ``sim.timing.TimingModel``: ``fps``, ``exposure_s``,
+        ``latency_s``, ``jitter_s``, ``drop_rate``, ``buffers``, ``phase_s``,
+        ``serial_delay_s``, ``table_speed_deg_s``, ``table_accel_deg_s2``,
+        ``projector_hz``).
     """
 
     object: str = "vase"
@@ -111,6 +123,7 @@ class SimulatorOptions:
     timeout_s: float = 2.0
     realism: str = "ideal"
     material: str = "matte"
+    timing: str | Mapping[str, Any] | None = None
 
     kind = "simulator"
 
@@ -129,6 +142,11 @@ class SimulatorOptions:
                              "glossy or translucent)")
         if not (16 <= self.width <= 8192 and 16 <= self.height <= 8192):
             raise InputError(f"simulator: resolution {self.width}x{self.height} out of range")
+        timing = self.timing
+        if not (timing is None or (isinstance(timing, str) and timing)
+                or (isinstance(timing, Mapping) and all(isinstance(k, str) for k in timing))):
+            raise InputError(f"simulator: timing must be a model name or its parameters by "
+                             f"name, got {timing!r}")
 
     def without_board_faults(self) -> SimulatorOptions:
         """The same simulator with the board's faults removed (resuming after a pulled cable:
@@ -140,6 +158,10 @@ class SimulatorOptions:
         """JSON-ready, with ``"kind": "simulator"``."""
         doc = dataclasses.asdict(self)
         doc["faults"] = dict(self.faults)
+        if self.timing is None:
+            del doc["timing"]  # an untimed simulator's description is as it always was
+        elif isinstance(self.timing, Mapping):
+            doc["timing"] = dict(self.timing)
         return {"kind": self.kind, **doc}
 
 

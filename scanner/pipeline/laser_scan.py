@@ -337,6 +337,9 @@ def run_scan(
     done = 0
     stopped_by: str | None = None
     texture = dict(settings.texture_controls)
+    # Freshness times are on the camera's clock (real time on hardware, simulated time in
+    # the timed simulator); perf_counter below only measures this host's own work.
+    clock = camera.clock
     try:
         controller.lasers_off()
         if settings.laser_controls:
@@ -355,15 +358,15 @@ def run_scan(
                 # set_controls makes frames exposed before the change stale, like a move does.
                 changed = camera.set_controls(texture)  # with any automatic mode it switched
                 colour = camera.capture(timeout=settings.capture_timeout_s,
-                                        not_before=time.monotonic()).image
+                                        not_before=clock.now()).image
                 camera.set_controls({k: laser_values[k] for k in changed
                                      if laser_values.get(k) is not None})
             # Frames exposed before the table stopped may show it moving: never use them.
-            off = camera.capture(timeout=settings.capture_timeout_s, not_before=time.monotonic())
+            off = camera.capture(timeout=settings.capture_timeout_s, not_before=clock.now())
             frames = []
             for las in lasers:
                 controller.set_laser(las.output, True)
-                switched = time.monotonic()
+                switched = clock.now()
                 try:
                     frames.append(camera.capture(timeout=settings.capture_timeout_s,
                                                  not_before=switched))
