@@ -48,12 +48,16 @@ from scanner.processing.structured.common import (
 from scanner.processing.structured.sequence import FlatBlock, GrayBlock, PatternSequence
 
 __all__ = [
+    "AxisBits",
     "AxisCode",
     "GrayCodeSpec",
     "LightModel",
+    "assemble_gray",
     "decode_axis",
     "decode_gray",
+    "light_from_extremes",
     "light_model",
+    "separation_images",
 ]
 
 
@@ -186,7 +190,7 @@ class LightModel:
     sure_lo: np.ndarray            # (M,) float32: a value below this is certainly unlit
 
 
-def _separation_pairs(spec: GrayCodeSpec, levels: tuple[int, int]) -> list[int]:
+def separation_images(spec: GrayCodeSpec, levels: tuple[int, int]) -> list[int]:
     """Capture indices of the pattern images used for the direct/global estimate."""
     lo, hi = levels
     idx: list[int] = []
@@ -227,15 +231,39 @@ def light_model(planes: list[np.ndarray], spec: GrayCodeSpec, black_ratio: float
     LightModel
         (H, W) float32 maps, native units.
     """
-    # In-place arithmetic throughout: fresh full-image temporaries cost more than the sums.
-    white = planes[spec.white_index].astype(np.float32)
-    black = planes[spec.black_index].astype(np.float32)
-    idx = _separation_pairs(spec, levels)
+    idx = separation_images(spec, levels)
     lmax = planes[idx[0]].copy()
     lmin = planes[idx[0]].copy()
     for i in idx[1:]:
         np.maximum(lmax, planes[i], out=lmax)
         np.minimum(lmin, planes[i], out=lmin)
+    return light_from_extremes(planes[spec.white_index], planes[spec.black_index], lmax, lmin,
+                               black_ratio, threshold, shadow_threshold, robust)
+
+
+def light_from_extremes(white: np.ndarray, black: np.ndarray, lmax: np.ndarray,
+                        lmin: np.ndarray, black_ratio: float, threshold: float,
+                        shadow_threshold: float, robust: bool) -> LightModel:
+    """:func:`light_model` from the white and black planes and the separation extremes.
+
+    Parameters
+    ----------
+    white, black : (H, W) arrays
+        The all-white and all-black captures, grey planes.
+    lmax, lmin : (H, W) arrays
+        Per-pixel maximum and minimum over the patterns of
+        :func:`separation_images` (``lmax`` and ``lmin`` are not modified).
+    black_ratio, threshold, shadow_threshold, robust
+        As for :func:`light_model`.
+
+    Returns
+    -------
+    LightModel
+        (H, W) float32 maps, native units.
+    """
+    # In-place arithmetic throughout: fresh full-image temporaries cost more than the sums.
+    white = white.astype(np.float32)
+    black = black.astype(np.float32)
     b = float(black_ratio)
     if b:
         ambient = white * np.float32(-b)
@@ -308,34 +336,61 @@ def decode_axis(planes: list[np.ndarray], start: int, n_bits: int, threshold: fl
         ``code`` is the binary value of the ``n_bits`` bits (uint16 up to 16
         bits, else int64).
     """
-    shape = planes[0].shape
-    code = np.zeros(shape, np.uint16 if n_bits <= 16 else np.int64)
-    binary = np.zeros(shape, bool)
-    gt = np.empty(shape, bool)
-    dtype = planes[0].dtype
-    top = np.iinfo(dtype).max if dtype.kind == "u" else np.inf
-    margin = np.full(shape, top, dtype)
-    diff = np.empty(shape, dtype)
-    tests = light is not None and light.doubtful.size > 0
-    undecided = np.zeros(light.doubtful.size if tests else 0, bool)
+    bits = AxisBits(planes[0].shape, planes[0].dtype, n_bits)
     for k in range(n_bits):
-        p, q = planes[start + 2 * k], planes[start + 2 * k + 1]
-        np.greater(p, q, out=gt)
+        bits.add(planes[start + 2 * k], planes[start + 2 * k + 1])
+    return bits.finish(threshold, light)
+
+
+class AxisBits:
+    """The bits of one axis added one pattern pair at a time (:func:`decode_axis`'s loop).
+
+    Parameters
+    ----------
+    shape : (int, int)
+        ``(H, W)`` of the planes.
+    dtype : numpy dtype
+        The planes' dtype.
+    n_bits : int
+        Bits that will be added, most significant first.
+    """
+
+    def __init__(self, shape: tuple[int, ...], dtype: np.dtype, n_bits: int) -> None:
+        self.n_bits = n_bits
+        self.code = np.zeros(shape, np.uint16 if n_bits <= 16 else np.int64)
+        self._binary = np.zeros(shape, bool)
+        self._gt = np.empty(shape, bool)
+        top = np.iinfo(dtype).max if dtype.kind == "u" else np.inf
+        self.margin = np.full(shape, top, dtype)
+        self._diff = np.empty(shape, dtype)
+        self.pairs: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def add(self, p: np.ndarray, q: np.ndarray) -> None:
+        """Add the next bit: its pattern ``p`` and inverse ``q``, (H, W) planes."""
+        if len(self.pairs) >= self.n_bits:
+            raise ValueError(f"all {self.n_bits} bits were added already")
+        np.greater(p, q, out=self._gt)
         # Gray to binary: each binary bit is the XOR of the Gray bits down to it.
-        np.bitwise_xor(binary, gt, out=binary)
-        np.add(code, code, out=code)
-        np.add(code, binary.view(np.uint8), out=code, casting="unsafe")
-        cv2.absdiff(p, q, dst=diff)
-        np.minimum(margin, diff, out=margin)
-        if tests:
-            ps, qs = p.ravel()[light.doubtful], q.ravel()[light.doubtful]
-            sure = np.maximum(ps, qs) >= light.sure_hi
-            sure |= np.minimum(ps, qs) <= light.sure_lo
-            undecided |= ~sure
-    indirect = np.zeros(shape, bool)
-    if tests:
-        indirect.ravel()[light.doubtful[undecided]] = True
-    return AxisCode(code, margin < threshold, indirect, margin)
+        np.bitwise_xor(self._binary, self._gt, out=self._binary)
+        np.add(self.code, self.code, out=self.code)
+        np.add(self.code, self._binary.view(np.uint8), out=self.code, casting="unsafe")
+        cv2.absdiff(p, q, dst=self._diff)
+        np.minimum(self.margin, self._diff, out=self.margin)
+        self.pairs.append((p, q))
+
+    def finish(self, threshold: float, light: LightModel | None) -> AxisCode:
+        """The :class:`AxisCode` of the bits added (see :func:`decode_axis`); repeatable."""
+        shape = self.code.shape
+        indirect = np.zeros(shape, bool)
+        if light is not None and light.doubtful.size > 0:
+            undecided = np.zeros(light.doubtful.size, bool)
+            for p, q in self.pairs:
+                ps, qs = p.ravel()[light.doubtful], q.ravel()[light.doubtful]
+                sure = np.maximum(ps, qs) >= light.sure_hi
+                sure |= np.minimum(ps, qs) <= light.sure_lo
+                undecided |= ~sure
+            indirect.ravel()[light.doubtful[undecided]] = True
+        return AxisCode(self.code, self.margin < threshold, indirect, self.margin)
 
 
 def decode_gray(
@@ -399,6 +454,18 @@ def decode_gray(
                          float(shadow_threshold) * scale, robust)
     ax = decode_axis(planes, 0, spec.col_bits, t, light)
     ay = decode_axis(planes, 2 * spec.col_bits, spec.row_bits, t, light)
+    return assemble_gray(spec, light, ax, ay, t, scale, black_ratio)
+
+
+def assemble_gray(spec: GrayCodeSpec, light: LightModel, ax: AxisCode, ay: AxisCode,
+                  threshold: float, scale: float, black_ratio: float) -> DecodeResult:
+    """:func:`decode_gray`'s result from the light model and both axes' codes.
+
+    ``threshold`` is the contrast threshold in native units, ``scale`` the native
+    units per 8-bit level (:func:`~scanner.processing.structured.common.grey_planes`);
+    ``light``'s direct and global maps are scaled to 8-bit levels in place.
+    """
+    t = threshold
     bad_x = _outside(ax.code, spec.col_offset, spec.width)
     bad_y = _outside(ay.code, spec.row_offset, spec.height)
     flags = {

@@ -1,0 +1,155 @@
+"""Gray-code decoding as the frames arrive.
+
+:func:`~scanner.processing.structured.gray.decode_gray` waits for the whole
+capture.  :class:`IncrementalGrayDecoder` does the per-bit work (the code, the
+contrast margin) and the running extremes of the light model as each frame
+comes in, so that after the last frame only what needs the white and black
+captures is left: the light model, the value tests of the doubtful pixels and
+the result maps.  The result is identical to ``decode_gray`` on the same frames.
+
+Frames may come in any order; a bit is added once its pattern, its inverse and
+all more significant bits of its axis are in.  The decoder keeps references to
+the frames it is given (as ``decode_gray`` does), so the caller must not write
+into them before :meth:`IncrementalGrayDecoder.result`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from scanner.errors import InputError
+from scanner.processing.structured.common import (
+    DecodeResult,
+    check_black_ratio,
+    check_thresholds,
+    grey_planes,
+)
+from scanner.processing.structured.gray import (
+    AxisBits,
+    GrayCodeSpec,
+    assemble_gray,
+    light_from_extremes,
+    separation_images,
+)
+
+__all__ = ["IncrementalGrayDecoder"]
+
+
+class IncrementalGrayDecoder:
+    """Decode a Gray-code capture frame by frame; ``result()`` equals ``decode_gray``'s.
+
+    Parameters
+    ----------
+    spec : GrayCodeSpec
+        What is projected; frames are indexed in the order of ``spec.patterns()``.
+    shadow_threshold, contrast_threshold, robust, black_ratio, separation_levels
+        As for :func:`~scanner.processing.structured.gray.decode_gray`.
+
+    Raises
+    ------
+    InputError
+        A bad parameter.
+    """
+
+    def __init__(self, spec: GrayCodeSpec, *, shadow_threshold: float = 4.0,
+                 contrast_threshold: float = 2.0, robust: bool = True,
+                 black_ratio: float = 0.0,
+                 separation_levels: tuple[int, int] = (1, 5)) -> None:
+        check_thresholds(shadow_threshold=shadow_threshold,
+                         contrast_threshold=contrast_threshold)
+        check_black_ratio(black_ratio)
+        self.spec = spec
+        self._shadow_threshold = float(shadow_threshold)
+        self._contrast_threshold = float(contrast_threshold)
+        self._robust = bool(robust)
+        self._black_ratio = float(black_ratio)
+        self._separation = set(separation_images(spec, separation_levels))
+        self._planes: dict[int, np.ndarray] = {}
+        self._lmax: np.ndarray | None = None
+        self._lmin: np.ndarray | None = None
+        self._axes: list[AxisBits] = []
+        self._scale = 1.0
+        # First pattern index and bit count of each axis.
+        self._layout = ((0, spec.col_bits), (2 * spec.col_bits, spec.row_bits))
+
+    @property
+    def missing(self) -> list[int]:
+        """Indices of the frames not added yet."""
+        return [i for i in range(self.spec.n_images) if i not in self._planes]
+
+    def add(self, index: int, image: np.ndarray) -> None:
+        """Take frame ``index`` of the capture and do the work it allows.
+
+        Parameters
+        ----------
+        index : int
+            Position of the frame in ``spec.patterns()``, 0 to ``n_images - 1``.
+        image : (H, W), (H, W, 1) or (H, W, 3|4) array
+            uint8, uint16 or float, as for ``decode_gray``; every frame of one
+            capture of one size and dtype.
+
+        Raises
+        ------
+        InputError
+            An index out of range or given twice, or a frame unlike the first.
+        """
+        n = self.spec.n_images
+        if isinstance(index, bool) or not isinstance(index, int | np.integer) \
+                or not 0 <= index < n:
+            raise InputError(f"frame index must be an integer 0 to {n - 1}, got {index!r}")
+        index = int(index)
+        if index in self._planes:
+            raise InputError(f"frame {index} was added already")
+        (plane,), scale = grey_planes([image], 1, "one frame")
+        if self._planes:
+            first = next(iter(self._planes.values()))
+            if plane.shape != first.shape:
+                raise InputError(f"frame {index} is {plane.shape[1]}x{plane.shape[0]} but the "
+                                 f"first frame is {first.shape[1]}x{first.shape[0]}")
+            if plane.dtype != first.dtype:
+                raise InputError(f"frame {index} is {plane.dtype} but the first frame is "
+                                 f"{first.dtype}")
+        else:
+            self._scale = scale
+            self._axes = [AxisBits(plane.shape, plane.dtype, bits) for _, bits in self._layout]
+        self._planes[index] = plane
+        if index in self._separation:
+            if self._lmax is None:
+                self._lmax, self._lmin = plane.copy(), plane.copy()
+            else:
+                np.maximum(self._lmax, plane, out=self._lmax)
+                np.minimum(self._lmin, plane, out=self._lmin)
+        for (start, bits), axis in zip(self._layout, self._axes, strict=True):
+            # Bits go in most significant first (the Gray-to-binary chain needs them so).
+            while len(axis.pairs) < bits:
+                k = start + 2 * len(axis.pairs)
+                if k not in self._planes or k + 1 not in self._planes:
+                    break
+                axis.add(self._planes[k], self._planes[k + 1])
+
+    def result(self) -> DecodeResult:
+        """The decoded maps, as :func:`~scanner.processing.structured.gray.decode_gray`.
+
+        Returns
+        -------
+        DecodeResult
+            Integer-valued ``proj_x``, ``proj_y``; identical to ``decode_gray``'s.
+
+        Raises
+        ------
+        InputError
+            Frames are missing.
+        """
+        missing = self.missing
+        if missing:
+            raise InputError(f"frames {missing} of {self.spec.n_images} are missing; "
+                             f"{self.spec.describe_capture()}")
+        spec, scale = self.spec, self._scale
+        t = self._contrast_threshold * scale
+        assert self._lmax is not None and self._lmin is not None
+        light = light_from_extremes(self._planes[spec.white_index],
+                                    self._planes[spec.black_index], self._lmax, self._lmin,
+                                    self._black_ratio, t, self._shadow_threshold * scale,
+                                    self._robust)
+        ax, ay = (axis.finish(t, light) for axis in self._axes)
+        return assemble_gray(spec, light, ax, ay, t, scale, self._black_ratio)
