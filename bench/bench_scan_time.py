@@ -39,10 +39,11 @@ import sys
 import time
 
 import scanner
-from scanner.devices.camera import Camera, Frame
+from scanner.devices.camera import Frame
 from scanner.devices.controller import Controller
 from scanner.pipeline.laser_scan import run_scan
 from sim.motion import move_time
+from sim.timed_camera import TimedCamera
 from sim.timing import timing_model
 
 LASER_SETS = {1: ("left",), 2: ("left", "right")}
@@ -83,10 +84,10 @@ def bench_run_scan(args: argparse.Namespace, lasers: int) -> dict[str, float]:
                 "lost": rig.camera.lost, "stale": 0}
 
 
-def flushed(camera: Camera, flush: int) -> Frame:
-    """Horus' capture: read and throw away ``flush`` frames, return the next one."""
-    for _ in range(flush):
-        camera.capture()
+def flushed(camera: TimedCamera, flush: int) -> Frame:
+    """Horus' capture: read and throw away ``flush`` frames, return the next one (the
+    thrown-away ones are not rendered: the same device time, less wall time)."""
+    camera.discard(flush)
     return camera.capture()
 
 

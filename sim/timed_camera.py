@@ -185,6 +185,31 @@ class TimedCamera(SimCamera):
 
     # ------------------------------------------------------------------ capture
 
+    def discard(self, count: int, *, timeout: float = 5.0) -> None:
+        """Read and throw away the next ``count`` frames without rendering them.
+
+        What a host that reads frames it does not decode (a fixed "flush") gets
+        in device time, at no rendering cost.
+
+        Raises
+        ------
+        CameraFrameTimeout
+            When no frame comes within ``timeout`` s on the clock.
+        """
+        for _ in range(count):
+            deadline = self.clock.now() + timeout
+            while True:
+                self._deliver_until(self.clock.now())
+                if self._queue:
+                    self._queue.popleft()
+                    break
+                arrives = self._next_delivery()
+                if arrives > deadline:
+                    self.clock.sleep_until(deadline)
+                    raise CameraFrameTimeout(f"camera {self.name} delivered no frame within "
+                                             f"{timeout:.1f} s")
+                self.clock.sleep_until(arrives)
+
     def _capture(self, timeout: float, not_before: float | None) -> tuple[np.ndarray, float]:
         self._attempts += 1
         self._check_connected()

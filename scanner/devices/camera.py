@@ -198,7 +198,8 @@ class Camera(abc.ABC):
         Parameters
         ----------
         timeout : float
-            Seconds to wait for a frame before raising :class:`CameraFrameTimeout`.
+            Seconds (on :attr:`clock`) to wait for a frame before raising
+            :class:`CameraFrameTimeout`.
         not_before : float or None
             A time on :attr:`clock`; frames whose exposure started earlier are
             stale (they may predate a laser or table change) and are dropped.

@@ -344,3 +344,17 @@ def test_open_simulator_with_a_named_timing() -> None:
         assert frame.timestamp >= 0.0
     with pytest.raises(InputError, match="simavr"):
         create_rig(width=64, height=48, timing="webcam30", firmware="simavr")
+
+
+def test_discarded_frames_cost_device_time_but_no_rendering() -> None:
+    renderer = StubRenderer()
+    a = timed_camera(TimingModel(drop_rate=0.1), renderer=renderer)
+    b = timed_camera(TimingModel(drop_rate=0.1))
+    a.capture()
+    a.discard(3)
+    a.capture()
+    for _ in range(5):
+        b.capture()
+    assert len(renderer.calls) == 2
+    assert a.clock.now() == b.clock.now()
+    assert a.timings[-1].sequence == b.timings[-1].sequence
