@@ -41,10 +41,12 @@ class StubRenderer:
         self.rig = SimpleNamespace(camera=SimpleNamespace(size=SIZE))
         self.delay_s = delay_s
         self.calls: list[tuple[float, tuple[bool, ...]]] = []
+        self.patterns: list[object] = []
 
     def render(self, angle: float, lasers: tuple[bool, ...], pattern: object = None
                ) -> np.ndarray:
         self.calls.append((angle, lasers))
+        self.patterns.append(pattern)
         if self.delay_s:
             time.sleep(self.delay_s)  # real time only: the simulated clock must not see it
         return np.zeros((SIZE[1], SIZE[0], 3), np.uint8)
@@ -62,10 +64,10 @@ class StubBoard:
 
 
 def timed_camera(model: TimingModel, *, clock: SimClock | None = None, seed: int = 1,
-                 renderer: StubRenderer | None = None,
-                 board: StubBoard | None = None) -> TimedCamera:
+                 renderer: StubRenderer | None = None, board: StubBoard | None = None,
+                 projector: SimProjector | None = None) -> TimedCamera:
     return TimedCamera(renderer or StubRenderer(), board or StubBoard(), clock or SimClock(),
-                       model, seed=seed)
+                       model, seed=seed, projector=projector)
 
 
 # ---------------------------------------------------------------------- clocks
@@ -358,3 +360,16 @@ def test_discarded_frames_cost_device_time_but_no_rendering() -> None:
     assert len(renderer.calls) == 2
     assert a.clock.now() == b.clock.now()
     assert a.timings[-1].sequence == b.timings[-1].sequence
+
+
+def test_each_pattern_frame_shows_its_pattern() -> None:
+    clock = SimClock()
+    proj = SimProjector(ProjectorSpec(), clock=clock, refresh_hz=60.0, host_latency_s=1 / 60.0)
+    renderer = StubRenderer()
+    cam = timed_camera(TimingModel(jitter_s=0.001), clock=clock, renderer=renderer,
+                       projector=proj)
+    w, h = proj.size
+    for value in range(1, 12):
+        usable = proj.show(np.full((h, w), value, np.uint8))
+        cam.capture(not_before=usable)
+        assert renderer.patterns[-1].max() == value
