@@ -67,11 +67,35 @@ def camera_bound(rig: scanner.Rig, steps: int, lasers: int) -> float:
     return frames / model.fps + steps * move + rig.camera.frame_exposure_s + model.latency_s
 
 
+def split_device_time(rig: scanner.Rig, ctl: Controller, *,
+                      captures: bool = True) -> dict[str, float]:
+    """Add up the device time spent in moves, laser switches and (with ``captures``)
+    captures, wrapping the instances' methods (the classes are untouched)."""
+    spent = {"move": 0.0, "capture": 0.0, "laser": 0.0}
+    clock = rig.clock
+
+    def timed(kind: str, fn):
+        def call(*args, **kwargs):
+            t = clock.now()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                spent[kind] += clock.now() - t
+        return call
+
+    ctl.move_to = timed("move", ctl.move_to)  # type: ignore[method-assign]
+    ctl.set_laser = timed("laser", ctl.set_laser)  # type: ignore[method-assign]
+    if captures:
+        rig.camera.capture = timed("capture", rig.camera.capture)  # type: ignore[method-assign]
+    return spent
+
+
 def bench_run_scan(args: argparse.Namespace, lasers: int) -> dict[str, float]:
     with open_timed(args) as rig:
         ctl = rig.controller
         settings = scanner.ScanSettings(steps=args.steps, lasers=LASER_SETS[lasers])
         clock = rig.clock
+        spent = split_device_time(rig, ctl)
         render0 = rig.simulation_seconds
         t0, w0 = clock.now(), time.perf_counter()
         result = run_scan(ctl, rig.camera, rig.exact_calibration(), settings)
@@ -81,7 +105,7 @@ def bench_run_scan(args: argparse.Namespace, lasers: int) -> dict[str, float]:
         return {"device": device, "wall": wall, "render": rig.simulation_seconds - render0,
                 "limit": camera_bound(rig, args.steps, lasers),
                 "frames": args.steps * (1 + lasers), "points": len(result.cloud.points),
-                "lost": rig.camera.lost, "stale": 0}
+                "lost": rig.camera.lost, "stale": 0, **spent}
 
 
 def flushed(camera: TimedCamera, flush: int) -> Frame:
@@ -95,6 +119,7 @@ def bench_horus(args: argparse.Namespace, lasers: int) -> dict[str, float]:
     with open_timed(args) as rig:
         ctl: Controller = rig.controller
         cam, clock = rig.camera, rig.clock
+        spent = split_device_time(rig, ctl, captures=False)  # flushed() adds them up
         outputs = [rig.exact_calibration().laser(n).output for n in LASER_SETS[lasers]]
         render0 = rig.simulation_seconds
         t0, w0 = clock.now(), time.perf_counter()
@@ -103,18 +128,21 @@ def bench_horus(args: argparse.Namespace, lasers: int) -> dict[str, float]:
         for step in range(args.steps):
             ctl.move_to(step * 360.0 / args.steps)
             changed = clock.now()
+            t = clock.now()
             stale += flushed(cam, args.flush).timestamp < changed
+            spent["capture"] += clock.now() - t
             for out in outputs:
                 ctl.set_laser(out, True)
                 changed = clock.now()
                 stale += flushed(cam, args.flush).timestamp < changed
+                spent["capture"] += clock.now() - changed
                 ctl.set_laser(out, False)
         ctl.lasers_off()
         device, wall = clock.now() - t0, time.perf_counter() - w0
         return {"device": device, "wall": wall, "render": rig.simulation_seconds - render0,
                 "limit": camera_bound(rig, args.steps, lasers),
                 "frames": args.steps * (1 + lasers), "points": 0, "lost": cam.lost,
-                "stale": stale}
+                "stale": stale, **spent}
 
 
 def size(text: str) -> tuple[int, int]:
@@ -144,15 +172,19 @@ def main(argv: list[str] | None = None) -> int:
           f"drop rate {model.drop_rate:g}, {model.buffers} buffers, serial "
           f"{model.serial_delay_s * 1e3:g} ms a line; table {model.table_speed_deg_s:g} deg/s, "
           f"{model.table_accel_deg_s2:g} deg/s²; {w}x{h}, {args.steps} steps")
-    print(f"{'loop':<16}{'lasers':>7}{'frames':>8}{'device s':>10}{'limit s':>9}{'ratio':>7}"
-          f"{'wall s':>9}{'render s':>10}{'points':>9}{'lost':>6}{'stale':>7}")
+    print("device s: simulated seconds of the whole scan (of which: moving, waiting for "
+          "frames, switching lasers); limit s: the camera-bound limit; wall s: this machine")
+    print(f"{'loop':<16}{'lasers':>7}{'frames':>8}{'device s':>10}{'move':>7}{'frames':>8}"
+          f"{'laser':>7}{'limit s':>9}{'ratio':>7}{'wall s':>9}{'render s':>10}{'points':>9}"
+          f"{'lost':>6}{'stale':>7}")
     runs = [("run_scan", bench_run_scan)]
     if args.horus:
         runs.append((f"horus flush={args.flush}", bench_horus))
     for name, fn in runs:
         for n in counts:
             r = fn(args, n)
-            print(f"{name:<16}{n:>7}{r['frames']:>8}{r['device']:>10.2f}{r['limit']:>9.2f}"
+            print(f"{name:<16}{n:>7}{r['frames']:>8}{r['device']:>10.2f}{r['move']:>7.2f}"
+                  f"{r['capture']:>8.2f}{r['laser']:>7.2f}{r['limit']:>9.2f}"
                   f"{r['device'] / r['limit']:>7.2f}{r['wall']:>9.1f}{r['render']:>10.1f}"
                   f"{r['points']:>9}{r['lost']:>6}{r['stale']:>7}", flush=True)
     return 0
