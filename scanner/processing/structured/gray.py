@@ -57,6 +57,7 @@ __all__ = [
     "decode_gray",
     "light_from_extremes",
     "light_model",
+    "outside",
     "separation_images",
 ]
 
@@ -466,8 +467,8 @@ def assemble_gray(spec: GrayCodeSpec, light: LightModel, ax: AxisCode, ay: AxisC
     ``light``'s direct and global maps are scaled to 8-bit levels in place.
     """
     t = threshold
-    bad_x = _outside(ax.code, spec.col_offset, spec.width)
-    bad_y = _outside(ay.code, spec.row_offset, spec.height)
+    bad_x = outside(ax.code, spec.col_offset, spec.width)
+    bad_y = outside(ay.code, spec.row_offset, spec.height)
     flags = {
         "shadow": light.shadow,
         "low_contrast": light.low,
@@ -501,7 +502,7 @@ def assemble_gray(spec: GrayCodeSpec, light: LightModel, ax: AxisCode, ay: AxisC
     )
 
 
-def _outside(code: np.ndarray, offset: int, size: int) -> np.ndarray:
+def outside(code: np.ndarray, offset: int, size: int) -> np.ndarray:
     """Codes whose index ``code - offset`` is outside ``[0, size)``."""
     out = code >= offset + size
     if offset:

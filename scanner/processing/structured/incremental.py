@@ -17,8 +17,14 @@ from __future__ import annotations
 
 import numpy as np
 
+try:
+    from numba import njit
+except ImportError:  # pragma: no cover - numba is a dependency; this keeps a fallback
+    njit = None
+
 from scanner.errors import InputError
 from scanner.processing.structured.common import (
+    REASONS,
     DecodeResult,
     check_black_ratio,
     check_thresholds,
@@ -29,10 +35,110 @@ from scanner.processing.structured.gray import (
     GrayCodeSpec,
     assemble_gray,
     light_from_extremes,
+    outside,
     separation_images,
 )
 
 __all__ = ["IncrementalGrayDecoder"]
+
+
+def _finish_kernel(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y,
+                   pats_x, pats_y, b, t, shadow_t, robust, proj_x, proj_y, mask, conf,
+                   direct_o, glob_o, reasons, scale):
+    # decode_gray's float32 arithmetic pixel by pixel, in the same order (float32
+    # operands give float32 operations; a float64 one is rounded at once, which is
+    # exactly float32's result).  On entry proj_x, proj_y hold the codes (NaN where
+    # ambiguous or out of range), conf the smaller margin, flags 1 ambiguous, 2 out of range.
+    f32 = np.float32
+    fb, neg_b = f32(b), f32(-b)
+    inv_1b, two_g = f32(1.0 / (1.0 - b)), f32(2.0 / (1.0 - b * b))
+    t32, sh32, low32 = f32(t), f32(shadow_t), f32(t / (1.0 - b))
+    full0, one_b, sc = f32(max(t, 1e-6) / (1.0 - b)), f32(1.0 - b), f32(scale)
+    zero, nan = f32(0.0), f32(np.nan)
+    nx, ny = len(pats_x) // 2, len(pats_y) // 2
+    for i in range(white.shape[0]):
+        w, k = f32(white[i]), f32(black[i])
+        a = k
+        if b != 0.0:
+            a = f32(f32(w * neg_b) + k) * inv_1b
+        hi = max(f32(lmax[i]) - a, zero)
+        g = max(f32(lmin[i]) - a, zero)
+        d = hi - g
+        if b != 0.0:
+            d = d * inv_1b
+            g = max(g - hi * fb, zero)
+        g = g * two_g
+        shadow = (w - k) < sh32
+        low = robust and d < low32
+        ind_x = ind_y = False
+        if robust and not (shadow or low) and d <= g:
+            s_hi = a + fb * d + g + t32
+            s_lo = a + d + fb * g - t32
+            # The extremes over the bits settle some pixels without reading the patterns;
+            # the finest bits are the most often undecided: they go first.
+            if gmin_x[i] < s_hi and gmax_x[i] > s_lo:
+                for j in range(nx - 1, -1, -1):
+                    p, q = pats_x[2 * j][i], pats_x[2 * j + 1][i]
+                    if max(p, q) < s_hi and min(p, q) > s_lo:
+                        ind_x = True
+                        break
+            if gmin_y[i] < s_hi and gmax_y[i] > s_lo:
+                for j in range(ny - 1, -1, -1):
+                    p, q = pats_y[2 * j][i], pats_y[2 * j + 1][i]
+                    if max(p, q) < s_hi and min(p, q) > s_lo:
+                        ind_y = True
+                        break
+        fl = flags[i]
+        # REASONS order: shadow, low_contrast, ambiguous, indirect, unwrap, out_of_range.
+        ok = False
+        if shadow:
+            reasons[0, i] = True
+        elif low:
+            reasons[1, i] = True
+        elif fl & 1:
+            reasons[2, i] = True
+        elif ind_x or ind_y:
+            reasons[3, i] = True
+        elif fl & 2:
+            reasons[5, i] = True
+        else:
+            ok = True
+        mask[i] = ok
+        if shadow or low or ind_x:
+            proj_x[i] = nan
+        if shadow or low or ind_y:
+            proj_y[i] = nan
+        if ok:
+            conf[i] = min(conf[i] / (max(d, full0) * one_b), f32(1.0))
+        else:
+            conf[i] = zero
+        if scale != 1.0:
+            d, g = d / sc, g / sc
+        direct_o[i], glob_o[i] = d, g
+
+
+def _result_buffers(n: int) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Written-to (so mapped) output arrays of the compiled finish for ``n`` pixels.
+
+    Returns
+    -------
+    maps : list of 5 (n,) float32 arrays
+        For proj_x, proj_y, confidence, direct and global light.
+    mask : (n,) bool array
+    reasons : (len(REASONS), n) bool array, all False
+    """
+    maps = [np.empty(n, np.float32) for _ in range(5)]
+    for m in maps:
+        m.fill(0.0)
+    mask = np.empty(n, bool)
+    mask.fill(False)
+    reasons = np.empty((len(REASONS), n), bool)
+    reasons.fill(False)
+    return maps, mask, reasons
+
+
+if njit is not None:
+    _finish_kernel = njit(cache=True, nogil=True)(_finish_kernel)
 
 
 class IncrementalGrayDecoder:
@@ -69,6 +175,9 @@ class IncrementalGrayDecoder:
         self._lmin: np.ndarray | None = None
         self._axes: list[AxisBits] = []
         self._scale = 1.0
+        self._compiled = False
+        self._flags: np.ndarray | None = None
+        self._outputs: tuple[list[np.ndarray], np.ndarray, np.ndarray] | None = None
         # First pattern index and bit count of each axis.
         self._layout = ((0, spec.col_bits), (2 * spec.col_bits, spec.row_bits))
 
@@ -112,6 +221,15 @@ class IncrementalGrayDecoder:
         else:
             self._scale = scale
             self._axes = [AxisBits(plane.shape, plane.dtype, bits) for _, bits in self._layout]
+            # Integer frames go through the compiled finish, which needs each axis's
+            # smallest max(p, q) and largest min(p, q) over its bits.
+            self._compiled = njit is not None and plane.dtype.kind == "u"
+            top = np.iinfo(plane.dtype).max if self._compiled else 0
+            self._extremes = [(np.full(plane.shape, top, plane.dtype),
+                               np.zeros(plane.shape, plane.dtype)) for _ in self._layout]
+            # Fresh result maps cost a page fault per 4 KiB on first write, more than the
+            # whole compiled pass: take them now, while the frames come in.
+            self._outputs = _result_buffers(plane.size) if self._compiled else None
         self._planes[index] = plane
         if index in self._separation:
             if self._lmax is None:
@@ -125,7 +243,16 @@ class IncrementalGrayDecoder:
                 k = start + 2 * len(axis.pairs)
                 if k not in self._planes or k + 1 not in self._planes:
                     break
-                axis.add(self._planes[k], self._planes[k + 1])
+                p, q = self._planes[k], self._planes[k + 1]
+                axis.add(p, q)
+                if self._compiled:
+                    lo, hi = self._extremes[self._axes.index(axis)]
+                    np.minimum(lo, np.maximum(p, q), out=lo)
+                    np.maximum(hi, np.minimum(p, q), out=hi)
+        if self._compiled and self._flags is None \
+                and all(len(a.pairs) == bits for a, (_, bits) in zip(self._axes, self._layout,
+                                                                        strict=True)):
+            self._prepare(self._contrast_threshold * self._scale)
 
     def result(self) -> DecodeResult:
         """The decoded maps, as :func:`~scanner.processing.structured.gray.decode_gray`.
@@ -146,6 +273,8 @@ class IncrementalGrayDecoder:
                              f"{self.spec.describe_capture()}")
         spec, scale = self.spec, self._scale
         t = self._contrast_threshold * scale
+        if self._compiled:
+            return self._compiled_result(t)
         assert self._lmax is not None and self._lmin is not None
         light = light_from_extremes(self._planes[spec.white_index],
                                     self._planes[spec.black_index], self._lmax, self._lmin,
@@ -153,3 +282,52 @@ class IncrementalGrayDecoder:
                                     self._robust)
         ax, ay = (axis.finish(t, light) for axis in self._axes)
         return assemble_gray(spec, light, ax, ay, t, scale, self._black_ratio)
+
+    def _prepare(self, t: float) -> None:
+        """What the result needs of the codes alone, once both axes are complete."""
+        spec = self.spec
+        if self._outputs is None:
+            self._outputs = _result_buffers(self._axes[0].code.size)
+        (px, py, conf, _, _), _, _ = self._outputs
+        flags = np.zeros(self._axes[0].code.shape, np.uint8)
+        for axis, v, (offset, size) in zip(self._axes, (px, py),
+                                           ((spec.col_offset, spec.width),
+                                            (spec.row_offset, spec.height)), strict=True):
+            v = v.reshape(axis.code.shape)
+            np.copyto(v, axis.code, casting="unsafe")
+            if offset:
+                v -= offset
+            amb = axis.margin < t
+            bad = outside(axis.code, offset, size)
+            v[amb | bad] = np.nan
+            flags |= amb
+            flags |= bad.view(np.uint8) << 1
+        np.copyto(conf.reshape(flags.shape), np.minimum(*(a.margin for a in self._axes)),
+                  casting="unsafe")
+        self._flags = flags
+
+    def _compiled_result(self, t: float) -> DecodeResult:
+        """:meth:`result` in one compiled pass over the pixels (integer frames)."""
+        spec, planes = self.spec, self._planes
+        shape = planes[0].shape
+        if self._flags is None:
+            self._prepare(t)
+        assert self._outputs is not None and self._flags is not None
+        maps, mask, reasons = self._outputs
+        flags = self._flags
+        self._outputs = self._flags = None  # the result owns the maps
+        (sx, bx), (sy, by) = self._extremes
+        pats = [tuple(planes[i].ravel() for i in range(start, start + 2 * bits))
+                for start, bits in self._layout]
+        assert self._lmax is not None and self._lmin is not None
+        _finish_kernel(
+            planes[spec.white_index].ravel(), planes[spec.black_index].ravel(),
+            self._lmax.ravel(), self._lmin.ravel(), flags.ravel(), sx.ravel(), bx.ravel(),
+            sy.ravel(), by.ravel(), pats[0], pats[1], self._black_ratio, t,
+            self._shadow_threshold * self._scale, self._robust, *maps[:2], mask, *maps[2:],
+            reasons, self._scale)
+        px, py, conf, direct, glob = (a.reshape(shape) for a in maps)
+        return DecodeResult(
+            proj_x=px, proj_y=py, mask=mask.reshape(shape), confidence=conf,
+            invalid_reasons={name: reasons[k].reshape(shape) for k, name in enumerate(REASONS)},
+            projector_size=(spec.width, spec.height), direct=direct, global_light=glob)
