@@ -9,7 +9,7 @@ import pytest
 
 from scanner.errors import InputError
 from scanner.io.capture import read_capture
-from scanner.processing.structured import GrayCodeSpec, decode_gray
+from scanner.processing.structured import GrayCodeSpec, decode_gray, gray_kernels
 from scanner.processing.structured.common import DecodeResult
 from scanner.processing.structured.incremental import IncrementalGrayDecoder
 
@@ -103,3 +103,16 @@ def test_real_capture() -> None:
     for i, img in enumerate(imgs):
         dec.add(i, img)
     assert_same(dec.result(), decode_gray(imgs, spec))
+
+
+@pytest.mark.parametrize(("dtype", "kwargs"), [
+    (np.uint8, {}), (np.uint8, {"robust": False}), (np.uint16, {"black_ratio": 0.05}),
+    (np.uint8, {"separation_levels": (0, 3), "contrast_threshold": 4.0}),
+])
+def test_compiled_decode_gray_is_the_numpy_one(dtype: type, kwargs: dict,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    spec = GrayCodeSpec(64, 40, centred=True)
+    imgs = capture(spec, dtype, seed=2)
+    fast = decode_gray(imgs, spec, **kwargs)
+    monkeypatch.setattr(gray_kernels, "AVAILABLE", False)
+    assert_same(fast, decode_gray(imgs, spec, **kwargs))

@@ -37,7 +37,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from scanner.processing.structured import gray_kernels
 from scanner.processing.structured.common import (
+    REASONS,
     DecodeResult,
     attribute_reasons,
     check_black_ratio,
@@ -451,6 +453,9 @@ def decode_gray(
     check_thresholds(shadow_threshold=shadow_threshold, contrast_threshold=contrast_threshold)
     check_black_ratio(black_ratio)
     t = float(contrast_threshold) * scale
+    if gray_kernels.AVAILABLE and planes[0].dtype.kind == "u":
+        return _decode_compiled(planes, spec, t, float(shadow_threshold) * scale, robust,
+                                float(black_ratio), separation_levels, scale)
     light = light_model(planes, spec, black_ratio, separation_levels, t,
                          float(shadow_threshold) * scale, robust)
     ax = decode_axis(planes, 0, spec.col_bits, t, light)
@@ -500,6 +505,35 @@ def assemble_gray(spec: GrayCodeSpec, light: LightModel, ax: AxisCode, ay: AxisC
         projector_size=(spec.width, spec.height),
         direct=light.direct, global_light=light.global_light,
     )
+
+
+def _decode_compiled(planes: list[np.ndarray], spec: GrayCodeSpec, t: float,
+                     shadow_t: float, robust: bool, b: float, levels: tuple[int, int],
+                     scale: float) -> DecodeResult:
+    """:func:`decode_gray` of integer planes in two compiled passes (identical maps)."""
+    shape, n, dtype = planes[0].shape, planes[0].size, planes[0].dtype
+    # Written in full by the passes, so never zeroed first; reasons only where set.
+    maps = [np.empty(n, np.float32) for _ in range(5)]
+    mask = np.empty(n, bool)
+    reasons = np.zeros((len(REASONS), n), bool)
+    lmax, lmin, *extremes = (np.empty(n, dtype) for _ in range(6))
+    flags = np.empty(n, np.uint8)
+    cb, rb = spec.col_bits, spec.row_bits
+    pats_x = gray_kernels.plane_list(planes[:2 * cb])
+    pats_y = gray_kernels.plane_list(planes[2 * cb:2 * (cb + rb)])
+    sep = gray_kernels.plane_list([planes[i] for i in separation_images(spec, levels)])
+    px, py, conf, direct, glob = maps
+    gray_kernels.codes(pats_x, pats_y, sep, t, spec.col_offset, spec.width, spec.row_offset,
+                       spec.height, lmax, lmin, flags, *extremes, px, py, conf)
+    gray_kernels.finish(planes[spec.white_index].ravel(), planes[spec.black_index].ravel(),
+                        lmax, lmin, flags, *extremes, pats_x, pats_y, b, t, shadow_t, robust,
+                        px, py, mask, conf, direct, glob, reasons, scale)
+    return DecodeResult(
+        proj_x=px.reshape(shape), proj_y=py.reshape(shape), mask=mask.reshape(shape),
+        confidence=conf.reshape(shape),
+        invalid_reasons={name: reasons[k].reshape(shape) for k, name in enumerate(REASONS)},
+        projector_size=(spec.width, spec.height), direct=direct.reshape(shape),
+        global_light=glob.reshape(shape))
 
 
 def outside(code: np.ndarray, offset: int, size: int) -> np.ndarray:

@@ -17,12 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
-try:
-    from numba import njit
-except ImportError:  # pragma: no cover - numba is a dependency; this keeps a fallback
-    njit = None
-
 from scanner.errors import InputError
+from scanner.processing.structured import gray_kernels
 from scanner.processing.structured.common import (
     REASONS,
     DecodeResult,
@@ -40,105 +36,6 @@ from scanner.processing.structured.gray import (
 )
 
 __all__ = ["IncrementalGrayDecoder"]
-
-
-def _finish_kernel(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y,
-                   pats_x, pats_y, b, t, shadow_t, robust, proj_x, proj_y, mask, conf,
-                   direct_o, glob_o, reasons, scale):
-    # decode_gray's float32 arithmetic pixel by pixel, in the same order (float32
-    # operands give float32 operations; a float64 one is rounded at once, which is
-    # exactly float32's result).  On entry proj_x, proj_y hold the codes (NaN where
-    # ambiguous or out of range), conf the smaller margin, flags 1 ambiguous, 2 out of range.
-    f32 = np.float32
-    fb, neg_b = f32(b), f32(-b)
-    inv_1b, two_g = f32(1.0 / (1.0 - b)), f32(2.0 / (1.0 - b * b))
-    t32, sh32, low32 = f32(t), f32(shadow_t), f32(t / (1.0 - b))
-    full0, one_b, sc = f32(max(t, 1e-6) / (1.0 - b)), f32(1.0 - b), f32(scale)
-    zero, nan = f32(0.0), f32(np.nan)
-    nx, ny = len(pats_x) // 2, len(pats_y) // 2
-    for i in range(white.shape[0]):
-        w, k = f32(white[i]), f32(black[i])
-        a = k
-        if b != 0.0:
-            a = f32(f32(w * neg_b) + k) * inv_1b
-        hi = max(f32(lmax[i]) - a, zero)
-        g = max(f32(lmin[i]) - a, zero)
-        d = hi - g
-        if b != 0.0:
-            d = d * inv_1b
-            g = max(g - hi * fb, zero)
-        g = g * two_g
-        shadow = (w - k) < sh32
-        low = robust and d < low32
-        ind_x = ind_y = False
-        if robust and not (shadow or low) and d <= g:
-            s_hi = a + fb * d + g + t32
-            s_lo = a + d + fb * g - t32
-            # The extremes over the bits settle some pixels without reading the patterns;
-            # the finest bits are the most often undecided: they go first.
-            if gmin_x[i] < s_hi and gmax_x[i] > s_lo:
-                for j in range(nx - 1, -1, -1):
-                    p, q = pats_x[2 * j][i], pats_x[2 * j + 1][i]
-                    if max(p, q) < s_hi and min(p, q) > s_lo:
-                        ind_x = True
-                        break
-            if gmin_y[i] < s_hi and gmax_y[i] > s_lo:
-                for j in range(ny - 1, -1, -1):
-                    p, q = pats_y[2 * j][i], pats_y[2 * j + 1][i]
-                    if max(p, q) < s_hi and min(p, q) > s_lo:
-                        ind_y = True
-                        break
-        fl = flags[i]
-        # REASONS order: shadow, low_contrast, ambiguous, indirect, unwrap, out_of_range.
-        ok = False
-        if shadow:
-            reasons[0, i] = True
-        elif low:
-            reasons[1, i] = True
-        elif fl & 1:
-            reasons[2, i] = True
-        elif ind_x or ind_y:
-            reasons[3, i] = True
-        elif fl & 2:
-            reasons[5, i] = True
-        else:
-            ok = True
-        mask[i] = ok
-        if shadow or low or ind_x:
-            proj_x[i] = nan
-        if shadow or low or ind_y:
-            proj_y[i] = nan
-        if ok:
-            conf[i] = min(conf[i] / (max(d, full0) * one_b), f32(1.0))
-        else:
-            conf[i] = zero
-        if scale != 1.0:
-            d, g = d / sc, g / sc
-        direct_o[i], glob_o[i] = d, g
-
-
-def _result_buffers(n: int) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
-    """Written-to (so mapped) output arrays of the compiled finish for ``n`` pixels.
-
-    Returns
-    -------
-    maps : list of 5 (n,) float32 arrays
-        For proj_x, proj_y, confidence, direct and global light.
-    mask : (n,) bool array
-    reasons : (len(REASONS), n) bool array, all False
-    """
-    maps = [np.empty(n, np.float32) for _ in range(5)]
-    for m in maps:
-        m.fill(0.0)
-    mask = np.empty(n, bool)
-    mask.fill(False)
-    reasons = np.empty((len(REASONS), n), bool)
-    reasons.fill(False)
-    return maps, mask, reasons
-
-
-if njit is not None:
-    _finish_kernel = njit(cache=True, nogil=True)(_finish_kernel)
 
 
 class IncrementalGrayDecoder:
@@ -223,13 +120,13 @@ class IncrementalGrayDecoder:
             self._axes = [AxisBits(plane.shape, plane.dtype, bits) for _, bits in self._layout]
             # Integer frames go through the compiled finish, which needs each axis's
             # smallest max(p, q) and largest min(p, q) over its bits.
-            self._compiled = njit is not None and plane.dtype.kind == "u"
+            self._compiled = gray_kernels.AVAILABLE and plane.dtype.kind == "u"
             top = np.iinfo(plane.dtype).max if self._compiled else 0
             self._extremes = [(np.full(plane.shape, top, plane.dtype),
                                np.zeros(plane.shape, plane.dtype)) for _ in self._layout]
             # Fresh result maps cost a page fault per 4 KiB on first write, more than the
             # whole compiled pass: take them now, while the frames come in.
-            self._outputs = _result_buffers(plane.size) if self._compiled else None
+            self._outputs = gray_kernels.result_buffers(plane.size) if self._compiled else None
         self._planes[index] = plane
         if index in self._separation:
             if self._lmax is None:
@@ -287,7 +184,7 @@ class IncrementalGrayDecoder:
         """What the result needs of the codes alone, once both axes are complete."""
         spec = self.spec
         if self._outputs is None:
-            self._outputs = _result_buffers(self._axes[0].code.size)
+            self._outputs = gray_kernels.result_buffers(self._axes[0].code.size)
         (px, py, conf, _, _), _, _ = self._outputs
         flags = np.zeros(self._axes[0].code.shape, np.uint8)
         for axis, v, (offset, size) in zip(self._axes, (px, py),
@@ -317,10 +214,10 @@ class IncrementalGrayDecoder:
         flags = self._flags
         self._outputs = self._flags = None  # the result owns the maps
         (sx, bx), (sy, by) = self._extremes
-        pats = [tuple(planes[i].ravel() for i in range(start, start + 2 * bits))
+        pats = [gray_kernels.plane_list([planes[i] for i in range(start, start + 2 * bits)])
                 for start, bits in self._layout]
         assert self._lmax is not None and self._lmin is not None
-        _finish_kernel(
+        gray_kernels.finish(
             planes[spec.white_index].ravel(), planes[spec.black_index].ravel(),
             self._lmax.ravel(), self._lmin.ravel(), flags.ravel(), sx.ravel(), bx.ravel(),
             sy.ravel(), by.ravel(), pats[0], pats[1], self._black_ratio, t,

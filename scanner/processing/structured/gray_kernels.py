@@ -1,0 +1,297 @@
+"""Compiled (numba) per-pixel passes of Gray-code decoding, identical to the numpy path.
+
+:func:`~scanner.processing.structured.gray.decode_gray` in numpy makes a dozen
+full-image temporaries per bit and as many for the light model; here each pixel
+is decoded in registers: :func:`codes` reads every pattern once per pixel (the
+Gray-to-binary chain, the margins, the separation extremes), :func:`finish`
+adds the white and black captures (the light model, the value tests of doubtful
+pixels, the result maps).  :class:`~scanner.processing.structured.incremental.
+IncrementalGrayDecoder` runs :func:`codes`' work frame by frame instead and
+only :func:`finish` after the last frame.
+
+The float32 arithmetic is numpy's, operation by operation in the same order
+(float32 operands give float32 operations; the few float64 constants are
+rounded to float32 first, as numpy does with Python floats), so the maps are
+bit-identical.  Integer (uint8, uint16) planes only; without numba,
+:data:`AVAILABLE` is False and the numpy path runs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from scanner.processing.structured.common import REASONS
+
+try:
+    from numba import njit
+except ImportError:  # pragma: no cover - numba is a dependency; this keeps a fallback
+    njit = None
+
+__all__ = ["AVAILABLE", "codes", "finish", "plane_list", "result_buffers"]
+
+#: Whether the compiled passes can be used.
+AVAILABLE = njit is not None
+
+
+# Pixels per block: the passes go plane by plane over a block, so that each tuple item
+# is fetched once per block (numba copies a whole tuple to index it at run time) and the
+# per-pixel state stays in the L1 cache.
+_BLOCK = 2048
+
+
+def _codes(pats_x, pats_y, sep, t, off_x, size_x, off_y, size_y, lmax, lmin, flags,
+           gmin_x, gmax_x, gmin_y, gmax_y, proj_x, proj_y, conf):
+    f32 = np.float32
+    nan = f32(np.nan)
+    n = lmax.shape[0]
+    top = np.iinfo(lmax.dtype).max
+    code = np.empty(_BLOCK, np.uint32)
+    binary = np.empty(_BLOCK, np.uint8)
+    margin = np.empty(_BLOCK, lmax.dtype)
+    for c0 in range(0, n, _BLOCK):
+        c1 = min(c0 + _BLOCK, n)
+        m = c1 - c0
+        # Block views indexed from 0: simple loops the compiler vectorises.
+        bmax, bmin, bfl, bconf = lmax[c0:c1], lmin[c0:c1], flags[c0:c1], conf[c0:c1]
+        first = sep[0][c0:c1]
+        for k in range(m):
+            bmax[k] = bmin[k] = first[k]
+        for s in range(1, len(sep)):
+            plane = sep[s][c0:c1]
+            for k in range(m):
+                bmax[k] = max(bmax[k], plane[k])
+                bmin[k] = min(bmin[k], plane[k])
+        for k in range(m):
+            bfl[k] = 0
+            bconf[k] = top
+        for ax in range(2):
+            pats = pats_x if ax == 0 else pats_y
+            lo = (gmin_x if ax == 0 else gmin_y)[c0:c1]
+            hi = (gmax_x if ax == 0 else gmax_y)[c0:c1]
+            proj = (proj_x if ax == 0 else proj_y)[c0:c1]
+            off, size = (off_x, size_x) if ax == 0 else (off_y, size_y)
+            for k in range(m):
+                code[k] = 0
+                binary[k] = 0
+                margin[k] = top
+                lo[k] = top
+                hi[k] = 0
+            for j in range(len(pats) // 2):
+                pp, qq = pats[2 * j][c0:c1], pats[2 * j + 1][c0:c1]
+                for k in range(m):
+                    p, q = pp[k], qq[k]
+                    big, small = max(p, q), min(p, q)
+                    binary[k] ^= np.uint8(p > q)  # Gray to binary: XOR of the bits down to it
+                    code[k] = code[k] + code[k] + binary[k]
+                    margin[k] = min(margin[k], big - small)
+                    lo[k] = min(lo[k], big)
+                    hi[k] = max(hi[k], small)
+            for k in range(m):
+                amb = margin[k] < t
+                bad = code[k] >= off + size or (off != 0 and code[k] < off)
+                proj[k] = nan if amb or bad else f32(code[k]) - f32(off)
+                bfl[k] |= (1 if amb else 0) | (2 if bad else 0)
+                bconf[k] = min(bconf[k], f32(margin[k]))
+
+
+def _undecided(pats, c0, cand, count, s_hi, s_lo, ind):
+    # The value tests of the candidates of one block, one bit at a time (finest first:
+    # most often undecided), dropping each pixel from the list once a bit is undecided.
+    for j in range(len(pats) // 2 - 1, -1, -1):
+        if count == 0:
+            break
+        pp, qq = pats[2 * j], pats[2 * j + 1]
+        kept = 0
+        for c in range(count):
+            k = cand[c]
+            p, q = pp[c0 + k], qq[c0 + k]
+            if max(p, q) < s_hi[k] and min(p, q) > s_lo[k]:
+                ind[k] = True
+            else:
+                cand[kept] = k
+                kept += 1
+        count = kept
+
+
+def _finish(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y,
+            pats_x, pats_y, b, t, shadow_t, robust, proj_x, proj_y, mask, conf,
+            direct_o, glob_o, reasons, scale):
+    # decode_gray's float32 arithmetic pixel by pixel, in the same order (float32
+    # operands give float32 operations; a float64 one is rounded at once, which is
+    # exactly float32's result).  On entry proj_x, proj_y hold the codes (NaN where
+    # ambiguous or out of range), conf the smaller margin, flags 1 ambiguous, 2 out of range.
+    f32 = np.float32
+    fb, neg_b = f32(b), f32(-b)
+    inv_1b, two_g = f32(1.0 / (1.0 - b)), f32(2.0 / (1.0 - b * b))
+    t32, sh32, low32 = f32(t), f32(shadow_t), f32(t / (1.0 - b))
+    full0, one_b, sc = f32(max(t, 1e-6) / (1.0 - b)), f32(1.0 - b), f32(scale)
+    zero, nan = f32(0.0), f32(np.nan)
+    n = white.shape[0]
+    dd, gg = np.empty(_BLOCK, np.float32), np.empty(_BLOCK, np.float32)
+    s_hi, s_lo = np.empty(_BLOCK, np.float32), np.empty(_BLOCK, np.float32)
+    state = np.empty(_BLOCK, np.uint8)  # 1 shadow, 2 low contrast
+    ind_x, ind_y = np.empty(_BLOCK, np.bool_), np.empty(_BLOCK, np.bool_)
+    cand_x, cand_y = np.empty(_BLOCK, np.int64), np.empty(_BLOCK, np.int64)
+    for c0 in range(0, n, _BLOCK):
+        m = min(c0 + _BLOCK, n) - c0
+        nx = ny = 0
+        for k in range(m):
+            i = c0 + k
+            w, kb = f32(white[i]), f32(black[i])
+            a = kb
+            if b != 0.0:
+                a = f32(f32(w * neg_b) + kb) * inv_1b
+            hi = max(f32(lmax[i]) - a, zero)
+            g = max(f32(lmin[i]) - a, zero)
+            d = hi - g
+            if b != 0.0:
+                d = d * inv_1b
+                g = max(g - hi * fb, zero)
+            g = g * two_g
+            shadow = (w - kb) < sh32
+            low = robust and d < low32
+            dd[k], gg[k] = d, g
+            state[k] = 1 if shadow else (2 if low else 0)
+            ind_x[k] = ind_y[k] = False
+            if robust and not (shadow or low) and d <= g:
+                s_hi[k] = a + fb * d + g + t32
+                s_lo[k] = a + d + fb * g - t32
+                # The extremes over the bits settle some pixels without the patterns.
+                if gmin_x[i] < s_hi[k] and gmax_x[i] > s_lo[k]:
+                    cand_x[nx] = k
+                    nx += 1
+                if gmin_y[i] < s_hi[k] and gmax_y[i] > s_lo[k]:
+                    cand_y[ny] = k
+                    ny += 1
+        _undecided(pats_x, c0, cand_x, nx, s_hi, s_lo, ind_x)
+        _undecided(pats_y, c0, cand_y, ny, s_hi, s_lo, ind_y)
+        for k in range(m):
+            i = c0 + k
+            fl = flags[i]
+            st = state[k]
+            # REASONS order: shadow, low_contrast, ambiguous, indirect, unwrap, out_of_range.
+            ok = False
+            if st == 1:
+                reasons[0, i] = True
+            elif st == 2:
+                reasons[1, i] = True
+            elif fl & 1:
+                reasons[2, i] = True
+            elif ind_x[k] or ind_y[k]:
+                reasons[3, i] = True
+            elif fl & 2:
+                reasons[5, i] = True
+            else:
+                ok = True
+            mask[i] = ok
+            if st != 0 or ind_x[k]:
+                proj_x[i] = nan
+            if st != 0 or ind_y[k]:
+                proj_y[i] = nan
+            d, g = dd[k], gg[k]
+            if ok:
+                conf[i] = min(conf[i] / (max(d, full0) * one_b), f32(1.0))
+            else:
+                conf[i] = zero
+            if scale != 1.0:
+                d, g = d / sc, g / sc
+            direct_o[i], glob_o[i] = d, g
+
+
+if njit is not None:
+    _codes = njit(cache=True, nogil=True)(_codes)
+    _undecided = njit(cache=True, nogil=True)(_undecided)
+    _finish = njit(cache=True, nogil=True)(_finish)
+
+
+def plane_list(planes: list[np.ndarray]) -> tuple[np.ndarray, ...]:
+    """The planes flattened, as the tuple the compiled passes take (no copies).
+
+    A tuple, not a numba typed list: its items are read without reference counting,
+    which per pixel costs 50 times the decoding (one compilation per tuple length,
+    cached on disk).
+    """
+    return tuple(p.ravel() for p in planes)
+
+
+def result_buffers(n: int) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Written-to (so mapped) output arrays of :func:`finish` for ``n`` pixels.
+
+    Returns
+    -------
+    maps : list of 5 (n,) float32 arrays
+        For proj_x, proj_y, confidence, direct and global light.
+    mask : (n,) bool array
+    reasons : (len(REASONS), n) bool array, all False
+    """
+    maps = [np.empty(n, np.float32) for _ in range(5)]
+    for m in maps:
+        m.fill(0.0)
+    mask = np.empty(n, bool)
+    mask.fill(False)
+    reasons = np.empty((len(REASONS), n), bool)
+    reasons.fill(False)
+    return maps, mask, reasons
+
+
+def codes(pats_x, pats_y, sep, t: float, off_x: int, size_x: int, off_y: int, size_y: int,
+          lmax: np.ndarray, lmin: np.ndarray, flags: np.ndarray, gmin_x: np.ndarray,
+          gmax_x: np.ndarray, gmin_y: np.ndarray, gmax_y: np.ndarray, proj_x: np.ndarray,
+          proj_y: np.ndarray, conf: np.ndarray) -> None:
+    """Per pixel, everything the patterns alone give; all arrays (n,), written in place.
+
+    Parameters
+    ----------
+    pats_x, pats_y : tuples of (n,) planes (:func:`plane_list`)
+        Each axis's pattern and inverse, most significant bit first.
+    sep : tuple of (n,) planes
+        The patterns of the light model's separation levels.
+    t : float
+        Contrast threshold, native units: a smaller margin is ambiguous.
+    off_x, size_x, off_y, size_y : int
+        Code of projector column / row 0 and the projector's width / height.
+    lmax, lmin : planes' dtype
+        Out: maximum and minimum over ``sep``.
+    flags : uint8
+        Out: 1 ambiguous (either axis), 2 out of range (either axis).
+    gmin_x, gmax_x, gmin_y, gmax_y : planes' dtype
+        Out: each axis's smallest ``max(p, q)`` and largest ``min(p, q)``.
+    proj_x, proj_y : float32
+        Out: projector column and row, NaN where ambiguous or out of range.
+    conf : float32
+        Out: the smaller margin of the two axes.
+    """
+    _codes(pats_x, pats_y, sep, float(t), off_x, size_x, off_y, size_y, lmax, lmin, flags,
+           gmin_x, gmax_x, gmin_y, gmax_y, proj_x, proj_y, conf)
+
+
+def finish(white: np.ndarray, black: np.ndarray, lmax: np.ndarray, lmin: np.ndarray,
+           flags: np.ndarray, gmin_x: np.ndarray, gmax_x: np.ndarray, gmin_y: np.ndarray,
+           gmax_y: np.ndarray, pats_x, pats_y, b: float, t: float, shadow_t: float,
+           robust: bool, proj_x: np.ndarray, proj_y: np.ndarray, mask: np.ndarray,
+           conf: np.ndarray, direct: np.ndarray, glob: np.ndarray, reasons: np.ndarray,
+           scale: float) -> None:
+    """The light model and the result maps, per pixel; all arrays (n,) but ``reasons``.
+
+    Parameters
+    ----------
+    white, black : (n,) planes
+        The all-white and all-black captures.
+    lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y, pats_x, pats_y
+        As from :func:`codes`.
+    b, t, shadow_t, robust
+        Black ratio; contrast and shadow thresholds, native units; robust mode.
+    proj_x, proj_y, conf : float32
+        In: as from :func:`codes`; out: the result's maps.
+    mask : bool
+        Out: valid pixels.
+    direct, glob : float32
+        Out: direct and global light, 8-bit levels.
+    reasons : (len(REASONS), n) bool, all False on entry
+        Out: each invalid pixel under its first reason.
+    scale : float
+        Native units per 8-bit level.
+    """
+    _finish(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y, pats_x, pats_y,
+            float(b), float(t), float(shadow_t), bool(robust), proj_x, proj_y, mask, conf,
+            direct, glob, reasons, float(scale))
