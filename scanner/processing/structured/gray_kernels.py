@@ -41,8 +41,6 @@ _BLOCK = 2048
 
 def _codes(pats_x, pats_y, sep, t, off_x, size_x, off_y, size_y, lmax, lmin, flags,
            gmin_x, gmax_x, gmin_y, gmax_y, proj_x, proj_y, conf):
-    f32 = np.float32
-    nan = f32(np.nan)
     n = lmax.shape[0]
     top = np.iinfo(lmax.dtype).max
     code = np.empty(_BLOCK, np.uint32)
@@ -64,34 +62,42 @@ def _codes(pats_x, pats_y, sep, t, off_x, size_x, off_y, size_y, lmax, lmin, fla
         for k in range(m):
             bfl[k] = 0
             bconf[k] = top
-        for ax in range(2):
-            pats = pats_x if ax == 0 else pats_y
-            lo = (gmin_x if ax == 0 else gmin_y)[c0:c1]
-            hi = (gmax_x if ax == 0 else gmax_y)[c0:c1]
-            proj = (proj_x if ax == 0 else proj_y)[c0:c1]
-            off, size = (off_x, size_x) if ax == 0 else (off_y, size_y)
-            for k in range(m):
-                code[k] = 0
-                binary[k] = 0
-                margin[k] = top
-                lo[k] = top
-                hi[k] = 0
-            for j in range(len(pats) // 2):
-                pp, qq = pats[2 * j][c0:c1], pats[2 * j + 1][c0:c1]
-                for k in range(m):
-                    p, q = pp[k], qq[k]
-                    big, small = max(p, q), min(p, q)
-                    binary[k] ^= np.uint8(p > q)  # Gray to binary: XOR of the bits down to it
-                    code[k] = code[k] + code[k] + binary[k]
-                    margin[k] = min(margin[k], big - small)
-                    lo[k] = min(lo[k], big)
-                    hi[k] = max(hi[k], small)
-            for k in range(m):
-                amb = margin[k] < t
-                bad = code[k] >= off + size or (off != 0 and code[k] < off)
-                proj[k] = nan if amb or bad else f32(code[k]) - f32(off)
-                bfl[k] |= (1 if amb else 0) | (2 if bad else 0)
-                bconf[k] = min(bconf[k], f32(margin[k]))
+        _axis_codes(pats_x, c0, m, t, off_x, size_x, code, binary, margin, gmin_x, gmax_x,
+                    proj_x, bfl, bconf)
+        _axis_codes(pats_y, c0, m, t, off_y, size_y, code, binary, margin, gmin_y, gmax_y,
+                    proj_y, bfl, bconf)
+
+
+def _axis_codes(pats, c0, m, t, off, size, code, binary, margin, gmin, gmax, proj_all,
+                bfl, bconf):
+    # One axis of one block of _codes (a function of its own: the two axes' tuples may
+    # differ in length, hence in type).
+    f32 = np.float32
+    nan = f32(np.nan)
+    top = np.iinfo(gmin.dtype).max
+    lo, hi, proj = gmin[c0:c0 + m], gmax[c0:c0 + m], proj_all[c0:c0 + m]
+    for k in range(m):
+        code[k] = 0
+        binary[k] = 0
+        margin[k] = top
+        lo[k] = top
+        hi[k] = 0
+    for j in range(len(pats) // 2):
+        pp, qq = pats[2 * j][c0:c0 + m], pats[2 * j + 1][c0:c0 + m]
+        for k in range(m):
+            p, q = pp[k], qq[k]
+            big, small = max(p, q), min(p, q)
+            binary[k] ^= np.uint8(p > q)  # Gray to binary: XOR of the bits down to it
+            code[k] = code[k] + code[k] + binary[k]
+            margin[k] = min(margin[k], big - small)
+            lo[k] = min(lo[k], big)
+            hi[k] = max(hi[k], small)
+    for k in range(m):
+        amb = margin[k] < t
+        bad = code[k] >= off + size or (off != 0 and code[k] < off)
+        proj[k] = nan if amb or bad else f32(code[k]) - f32(off)
+        bfl[k] |= (1 if amb else 0) | (2 if bad else 0)
+        bconf[k] = min(bconf[k], f32(margin[k]))
 
 
 def _undecided(pats, c0, cand, count, s_hi, s_lo, ind):
@@ -201,6 +207,7 @@ def _finish(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y,
 if njit is not None:
     _codes = njit(cache=True, nogil=True)(_codes)
     _undecided = njit(cache=True, nogil=True)(_undecided)
+    _axis_codes = njit(cache=True, nogil=True)(_axis_codes)
     _finish = njit(cache=True, nogil=True)(_finish)
 
 
