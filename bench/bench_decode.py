@@ -5,7 +5,10 @@ Run ``python bench/bench_decode.py`` from the repository root.  On one core
 memory, it prints:
 
 * the time of :func:`scanner.processing.structured.decode_gray` (robust and
-  sign-only), median and best of several runs;
+  sign-only), median and best of several runs; the same with the numpy path
+  (what runs without numba, the decoder before its compiled passes);
+* :class:`~scanner.processing.structured.incremental.IncrementalGrayDecoder`:
+  the time of ``result()`` after the last frame, and of ``add()`` per frame;
 * the anchor: OpenCV's whole-image C++ decoder
   ``cv2.structured_light.GrayCodePattern.decode()``, in the same process.  It
   only decodes stereo pairs (it returns a disparity map, not projector
@@ -48,7 +51,8 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from scanner.io.capture import read_capture  # noqa: E402
-from scanner.processing.structured import GrayCodeSpec, decode_gray  # noqa: E402
+from scanner.processing.structured import GrayCodeSpec, decode_gray, gray_kernels  # noqa: E402
+from scanner.processing.structured.incremental import IncrementalGrayDecoder  # noqa: E402
 
 DEFAULT_CAPTURE = (Path(__file__).resolve().parents[1] / ".." / "shared" / "realdata"
                    / "procam-graycode" / "capture_0")
@@ -66,6 +70,23 @@ def time_ours(images: list[np.ndarray], spec: GrayCodeSpec, robust: bool, runs: 
         res = decode_gray(images, spec, robust=robust)
         times.append(time.perf_counter() - t0)
     return statistics.median(times), min(times), res.mask, res.proj_x, res.proj_y
+
+
+def time_incremental(images: list[np.ndarray], spec: GrayCodeSpec, runs: int
+                     ) -> tuple[float, float, float]:
+    """IncrementalGrayDecoder: median ``result()`` seconds after the last frame, median and
+    largest ``add()`` seconds over the frames."""
+    results, adds = [], []
+    for _ in range(runs + 1):  # the first warms the compiled code
+        dec = IncrementalGrayDecoder(spec)
+        for i, img in enumerate(images):
+            t0 = time.perf_counter()
+            dec.add(i, img)
+            adds.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        dec.result()
+        results.append(time.perf_counter() - t0)
+    return statistics.median(results[1:]), statistics.median(adds), max(adds[len(images):])
 
 
 def _opencv(white_threshold: int, black_threshold: int):
@@ -171,6 +192,18 @@ def main() -> int:
         print(f"  triscan decode_gray ({name:9s}): median {1e3 * med:7.1f} ms, best "
               f"{1e3 * best:7.1f} ms over {args.runs} runs; {mask.sum()} valid pixels")
     ours, ours_sign = rows[True][0], rows[False][0]
+    if gray_kernels.AVAILABLE:
+        # The numpy path (what runs without numba, and before the compiled passes).
+        gray_kernels.AVAILABLE = False
+        try:
+            np_med, _, _, _, _ = time_ours(images, spec, True, args.runs)
+        finally:
+            gray_kernels.AVAILABLE = True
+        print(f"  triscan decode_gray, numpy path (robust): median {1e3 * np_med:7.1f} ms "
+              f"(compiled {np_med / ours:.1f}x faster)")
+    res, add_med, add_max = time_incremental(images, spec, args.runs)
+    print(f"  IncrementalGrayDecoder: result() after the last frame median {1e3 * res:5.1f} ms; "
+          f"add() median {1e3 * add_med:4.1f} ms, largest {1e3 * add_max:4.1f} ms per frame")
 
     thresholds = f"white threshold {WHITE_THRESHOLD}, black threshold {BLACK_THRESHOLD}"
     med2, best2, one, nonzero = time_opencv_decode(images, args.opencv_runs, WHITE_THRESHOLD,

@@ -205,10 +205,10 @@ def _finish(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y,
 
 
 if njit is not None:
-    _codes = njit(cache=True, nogil=True)(_codes)
-    _undecided = njit(cache=True, nogil=True)(_undecided)
-    _axis_codes = njit(cache=True, nogil=True)(_axis_codes)
-    _finish = njit(cache=True, nogil=True)(_finish)
+    _codes = njit(cache=True, nogil=True, error_model="numpy")(_codes)
+    _undecided = njit(cache=True, nogil=True, error_model="numpy")(_undecided)
+    _axis_codes = njit(cache=True, nogil=True, error_model="numpy")(_axis_codes)
+    _finish = njit(cache=True, nogil=True, error_model="numpy")(_finish)
 
 
 def plane_list(planes: list[np.ndarray]) -> tuple[np.ndarray, ...]:
