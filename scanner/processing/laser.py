@@ -21,7 +21,9 @@ Method of :func:`extract_line`
    difference, channels combined with ``LineParams.channel_weights``, float32.
 2. A small Gaussian blur along the rows (``smooth_sigma``) gives a copy ``S``
    used only to *find* the peak and judge reflections; it is robust to single
-   noisy pixels.
+   noisy pixels.  With numba, :mod:`scanner.processing.laser_kernels` evaluates
+   ``S`` only where it can reach the row's maximum or the reflection bound
+   (bit-identical to blurring the whole image, at a fraction of the cost).
 3. Per row: ``j = argmax(S)`` (moved to the brightest neighbour in ``D``), then
    only a few columns around ``j`` are read from the unblurred ``D``: contrast
    test, half-maximum crossings (width test), and a reflection test (the row

@@ -14,6 +14,8 @@ stripe is then the beam's Gaussian convolved with an exponential tail, whose
 mean ``tau`` is ``cbrt(m3 / 2)`` (``m3`` the third central moment).
 
 Both work on arrays of accepted stripe points, never loop over image rows.
+:func:`log_parabola_offset` is the sub-pixel Gaussian fit across the stripe
+(moved here from ``laser.py``, which is near its size limit).
 """
 
 from __future__ import annotations

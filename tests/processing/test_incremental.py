@@ -116,3 +116,14 @@ def test_compiled_decode_gray_is_the_numpy_one(dtype: type, kwargs: dict,
     fast = decode_gray(imgs, spec, **kwargs)
     monkeypatch.setattr(gray_kernels, "AVAILABLE", False)
     assert_same(fast, decode_gray(imgs, spec, **kwargs))
+
+
+def test_numpy_path_of_the_incremental_decoder(monkeypatch: pytest.MonkeyPatch) -> None:
+    spec = GrayCodeSpec(64, 40)
+    imgs = capture(spec, seed=3)
+    ref = decode_gray(imgs, spec)
+    monkeypatch.setattr(gray_kernels, "AVAILABLE", False)
+    dec = IncrementalGrayDecoder(spec)
+    for i in np.random.default_rng(4).permutation(spec.n_images):
+        dec.add(int(i), imgs[i])
+    assert_same(dec.result(), ref)
