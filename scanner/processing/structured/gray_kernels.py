@@ -33,7 +33,7 @@ __all__ = ["AVAILABLE", "codes", "finish", "plane_list", "result_buffers"]
 AVAILABLE = njit is not None
 
 
-# Pixels per block: the passes go plane by plane over a block, so that each tuple item
+# Pixels per block: _codes goes plane by plane over a block, so that each tuple item
 # is fetched once per block (numba copies a whole tuple to index it at run time) and the
 # per-pixel state stays in the L1 cache.
 _BLOCK = 2048
@@ -100,25 +100,6 @@ def _axis_codes(pats, c0, m, t, off, size, code, binary, margin, gmin, gmax, pro
         bconf[k] = min(bconf[k], f32(margin[k]))
 
 
-def _undecided(pats, c0, cand, count, s_hi, s_lo, ind):
-    # The value tests of the candidates of one block, one bit at a time (finest first:
-    # most often undecided), dropping each pixel from the list once a bit is undecided.
-    for j in range(len(pats) // 2 - 1, -1, -1):
-        if count == 0:
-            break
-        pp, qq = pats[2 * j], pats[2 * j + 1]
-        kept = 0
-        for c in range(count):
-            k = cand[c]
-            p, q = pp[c0 + k], qq[c0 + k]
-            if max(p, q) < s_hi[k] and min(p, q) > s_lo[k]:
-                ind[k] = True
-            else:
-                cand[kept] = k
-                kept += 1
-        count = kept
-
-
 def _finish(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y,
             pats_x, pats_y, b, t, shadow_t, robust, proj_x, proj_y, mask, conf,
             direct_o, glob_o, reasons, scale):
@@ -132,81 +113,73 @@ def _finish(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y,
     t32, sh32, low32 = f32(t), f32(shadow_t), f32(t / (1.0 - b))
     full0, one_b, sc = f32(max(t, 1e-6) / (1.0 - b)), f32(1.0 - b), f32(scale)
     zero, nan = f32(0.0), f32(np.nan)
-    n = white.shape[0]
-    dd, gg = np.empty(_BLOCK, np.float32), np.empty(_BLOCK, np.float32)
-    s_hi, s_lo = np.empty(_BLOCK, np.float32), np.empty(_BLOCK, np.float32)
-    state = np.empty(_BLOCK, np.uint8)  # 1 shadow, 2 low contrast
-    ind_x, ind_y = np.empty(_BLOCK, np.bool_), np.empty(_BLOCK, np.bool_)
-    cand_x, cand_y = np.empty(_BLOCK, np.int64), np.empty(_BLOCK, np.int64)
-    for c0 in range(0, n, _BLOCK):
-        m = min(c0 + _BLOCK, n) - c0
-        nx = ny = 0
-        for k in range(m):
-            i = c0 + k
-            w, kb = f32(white[i]), f32(black[i])
-            a = kb
-            if b != 0.0:
-                a = f32(f32(w * neg_b) + kb) * inv_1b
-            hi = max(f32(lmax[i]) - a, zero)
-            g = max(f32(lmin[i]) - a, zero)
-            d = hi - g
-            if b != 0.0:
-                d = d * inv_1b
-                g = max(g - hi * fb, zero)
-            g = g * two_g
-            shadow = (w - kb) < sh32
-            low = robust and d < low32
-            dd[k], gg[k] = d, g
-            state[k] = 1 if shadow else (2 if low else 0)
-            ind_x[k] = ind_y[k] = False
-            if robust and not (shadow or low) and d <= g:
-                s_hi[k] = a + fb * d + g + t32
-                s_lo[k] = a + d + fb * g - t32
-                # The extremes over the bits settle some pixels without the patterns.
-                if gmin_x[i] < s_hi[k] and gmax_x[i] > s_lo[k]:
-                    cand_x[nx] = k
-                    nx += 1
-                if gmin_y[i] < s_hi[k] and gmax_y[i] > s_lo[k]:
-                    cand_y[ny] = k
-                    ny += 1
-        _undecided(pats_x, c0, cand_x, nx, s_hi, s_lo, ind_x)
-        _undecided(pats_y, c0, cand_y, ny, s_hi, s_lo, ind_y)
-        for k in range(m):
-            i = c0 + k
-            fl = flags[i]
-            st = state[k]
-            # REASONS order: shadow, low_contrast, ambiguous, indirect, unwrap, out_of_range.
-            ok = False
-            if st == 1:
-                reasons[0, i] = True
-            elif st == 2:
-                reasons[1, i] = True
-            elif fl & 1:
-                reasons[2, i] = True
-            elif ind_x[k] or ind_y[k]:
-                reasons[3, i] = True
-            elif fl & 2:
-                reasons[5, i] = True
-            else:
-                ok = True
-            mask[i] = ok
-            if st != 0 or ind_x[k]:
-                proj_x[i] = nan
-            if st != 0 or ind_y[k]:
-                proj_y[i] = nan
-            d, g = dd[k], gg[k]
-            if ok:
-                conf[i] = min(conf[i] / (max(d, full0) * one_b), f32(1.0))
-            else:
-                conf[i] = zero
-            if scale != 1.0:
-                d, g = d / sc, g / sc
-            direct_o[i], glob_o[i] = d, g
+    # Pixel by pixel: faster here than blocks (measured 13 against 20 ms at 1280x1024),
+    # since few pixels read the patterns (the value tests stop at the first undecided
+    # bit, the finest first).
+    nx, ny = len(pats_x) // 2, len(pats_y) // 2
+    for i in range(white.shape[0]):
+        w, k = f32(white[i]), f32(black[i])
+        a = k
+        if b != 0.0:
+            a = f32(f32(w * neg_b) + k) * inv_1b
+        hi = max(f32(lmax[i]) - a, zero)
+        g = max(f32(lmin[i]) - a, zero)
+        d = hi - g
+        if b != 0.0:
+            d = d * inv_1b
+            g = max(g - hi * fb, zero)
+        g = g * two_g
+        shadow = (w - k) < sh32
+        low = robust and d < low32
+        ind_x = ind_y = False
+        if robust and not (shadow or low) and d <= g:
+            s_hi = a + fb * d + g + t32
+            s_lo = a + d + fb * g - t32
+            # The extremes over the bits settle some pixels without reading the patterns;
+            # the finest bits are the most often undecided: they go first.
+            if gmin_x[i] < s_hi and gmax_x[i] > s_lo:
+                for j in range(nx - 1, -1, -1):
+                    p, q = pats_x[2 * j][i], pats_x[2 * j + 1][i]
+                    if max(p, q) < s_hi and min(p, q) > s_lo:
+                        ind_x = True
+                        break
+            if gmin_y[i] < s_hi and gmax_y[i] > s_lo:
+                for j in range(ny - 1, -1, -1):
+                    p, q = pats_y[2 * j][i], pats_y[2 * j + 1][i]
+                    if max(p, q) < s_hi and min(p, q) > s_lo:
+                        ind_y = True
+                        break
+        fl = flags[i]
+        # REASONS order: shadow, low_contrast, ambiguous, indirect, unwrap, out_of_range.
+        ok = False
+        if shadow:
+            reasons[0, i] = True
+        elif low:
+            reasons[1, i] = True
+        elif fl & 1:
+            reasons[2, i] = True
+        elif ind_x or ind_y:
+            reasons[3, i] = True
+        elif fl & 2:
+            reasons[5, i] = True
+        else:
+            ok = True
+        mask[i] = ok
+        if shadow or low or ind_x:
+            proj_x[i] = nan
+        if shadow or low or ind_y:
+            proj_y[i] = nan
+        if ok:
+            conf[i] = min(conf[i] / (max(d, full0) * one_b), f32(1.0))
+        else:
+            conf[i] = zero
+        if scale != 1.0:
+            d, g = d / sc, g / sc
+        direct_o[i], glob_o[i] = d, g
 
 
 if njit is not None:
     _codes = njit(cache=True, nogil=True, error_model="numpy")(_codes)
-    _undecided = njit(cache=True, nogil=True, error_model="numpy")(_undecided)
     _axis_codes = njit(cache=True, nogil=True, error_model="numpy")(_axis_codes)
     _finish = njit(cache=True, nogil=True, error_model="numpy")(_finish)
 
