@@ -27,6 +27,14 @@ a fixed number of frames read and thrown away after every change ("flush",
 ``--flush``) instead of frame timestamps, and counts the frames it used that
 were exposed before the change (stale: the wrong laser or table angle).
 
+Figures (2026-12-22, ``webcam30``, 200 steps, 1280x960; device time does not depend on
+the machine): today's ``run_scan`` 93.2 s with 1 laser (limit 51.4 s, 1.81x) and
+119.9 s with 2 (limit 58.1 s, 2.06x), no stale frame; each capture waits about
+half a frame for the next exposure start, then exposure and latency (130 ms).  The
+Horus-style loop with ``--flush 2`` takes 52.9 s and 72.6 s but 399 of 400 and 599
+of 600 frames it uses are stale (4 buffers and 100 ms of frames in flight); it needs
+``--flush 8`` for none: 132.9 s and 192.8 s (2.59x, 3.32x).
+
 Run: ``python bench/bench_scan_time.py [--steps 200] [--resolution 1280x960]
 [--lasers 1,2] [--flush 2] [--no-horus]``; ``--resolution 320x240 --steps 20``
 for a quick run.
