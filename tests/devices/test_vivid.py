@@ -209,6 +209,9 @@ def test_camera_contract_passes_on_vivid_in_a_guest(tmp_path: Path) -> None:
     result = run_in_guest(
         [".venv/bin/python", "-m", "pytest", *GUEST_TESTS, "-p", "no:cacheprovider", "-q",
          f"--junitxml={GUEST_OUT}/junit.xml"],
-        env={"TRISCAN_V4L2_DEVICE": "/dev/video0"}, out_dir=tmp_path / "guest",
+        # No JIT in the emulated guest: compiling there costs minutes and the guest tests
+        # the V4L2 path, not the kernels (their fallback gives the same results).
+        env={"TRISCAN_V4L2_DEVICE": "/dev/video0", "TRISCAN_JIT": "0"},
+        out_dir=tmp_path / "guest",
         timeout_s=GUEST_TIMEOUT_S)
     check_contract_run(result, result.out_dir / "junit.xml")
