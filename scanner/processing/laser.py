@@ -62,6 +62,7 @@ from scanner.processing import laser_kernels
 from scanner.processing.stripe_fit import (
     log_parabola_offset,
     run_ids,
+    shoulder_pedestal,
     smooth_along,
     subsurface_shift,
 )
@@ -541,15 +542,7 @@ def extract_line(
     # the lower of the two shoulder levels just outside the half-maximum crossings,
     # where a Gaussian is below 1 % of its peak; the lower one, so that something
     # bright on one side cannot eat into the stripe.
-    sh = np.ceil(np.nan_to_num(width, posinf=0.0, neginf=0.0)).astype(np.int64) + 1
-    sh_cols = j[:, None] + np.stack([-sh - 1, -sh, sh, sh + 1], axis=1)
-    sh_in = (sh_cols >= 0) & (sh_cols < w)
-    sh_val = np.where(sh_in, d[r[:, None], np.clip(sh_cols, 0, w - 1)], 0.0)
-    n_l, n_r = sh_in[:, :2].sum(axis=1), sh_in[:, 2:].sum(axis=1)
-    ped_l = np.where(n_l > 0, sh_val[:, :2].sum(axis=1) / np.maximum(n_l, 1), np.inf)
-    ped_r = np.where(n_r > 0, sh_val[:, 2:].sum(axis=1) / np.maximum(n_r, 1), np.inf)
-    pedestal = np.minimum(np.minimum(ped_l, ped_r), 0.5 * peak)
-    pedestal = np.where(np.isfinite(pedestal), pedestal, 0.0)
+    pedestal = shoulder_pedestal(d, r, j, width, peak)
     lifted = np.nan_to_num(win) - pedestal[:, None]
 
     bright = (lifted > params.fit_floor * peak[:, None]) | (np.abs(offs) <= 1)[None, :]

@@ -60,7 +60,7 @@ import cv2
 import numpy as np
 
 from scanner.processing.laser import LaserLine
-from scanner.processing.stripe_fit import run_ids, smooth_along
+from scanner.processing.stripe_fit import run_ids, shoulder_pedestal, smooth_along
 
 __all__ = ["COLOURS", "ColourLine", "ColourParams", "extract_line_colour", "laser_contrast"]
 
@@ -420,15 +420,7 @@ def extract_line_colour(
     sat = sat_raw[r[:, None], cols_c] & inside
     sat_peak = sat[:, k - 1:k + 2].any(axis=1)
     # Pedestal: the lower of the two shoulders just outside the half-maximum crossings.
-    sh = np.ceil(wfin).astype(np.int64) + 1
-    sh_cols = j[:, None] + np.stack([-sh - 1, -sh, sh, sh + 1], axis=1)
-    sh_in = (sh_cols >= 0) & (sh_cols < w)
-    sh_val = np.where(sh_in, d[r[:, None], np.clip(sh_cols, 0, w - 1)], 0.0)
-    n_l, n_r = sh_in[:, :2].sum(axis=1), sh_in[:, 2:].sum(axis=1)
-    ped_l = np.where(n_l > 0, sh_val[:, :2].sum(axis=1) / np.maximum(n_l, 1), np.inf)
-    ped_r = np.where(n_r > 0, sh_val[:, 2:].sum(axis=1) / np.maximum(n_r, 1), np.inf)
-    ped = np.minimum(np.minimum(ped_l, ped_r), 0.5 * peak)
-    ped = np.where(np.isfinite(ped), ped, 0.0)
+    ped = shoulder_pedestal(d, r, j, width, peak)
     lifted = np.nan_to_num(win) - ped[:, None]
     bright = (lifted > params.fit_floor * peak[:, None]) | (np.abs(offs) <= 1)[None, :]
     usable = in_fit & inside & ~sat & bright & (lifted > 0.0)

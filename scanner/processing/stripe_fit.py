@@ -25,7 +25,8 @@ import math
 import numpy as np
 from scipy.ndimage import correlate1d
 
-__all__ = ["log_parabola_offset", "run_ids", "smooth_along", "subsurface_shift"]
+__all__ = ["log_parabola_offset", "run_ids", "shoulder_pedestal", "smooth_along",
+           "subsurface_shift"]
 
 
 def run_ids(rows: np.ndarray, cols: np.ndarray, width: np.ndarray, max_jump: float) -> np.ndarray:
@@ -165,6 +166,42 @@ def subsurface_shift(d: np.ndarray, rows: np.ndarray, peak_cols: np.ndarray,
         start = np.concatenate([[0], np.cumsum(count)[:-1]])
         tau = tau[order][start + count // 2][runs]
     return mu, tau
+
+
+def shoulder_pedestal(d: np.ndarray, rows: np.ndarray, peak_cols: np.ndarray,
+                      width: np.ndarray, peak: np.ndarray) -> np.ndarray:
+    """Each stripe's pedestal: the lower of its two shoulder levels.
+
+    The shoulders are the two pixels just outside each half-maximum crossing
+    (where a Gaussian is below 1 % of its peak); the lower one, so that something
+    bright on one side cannot eat into the stripe; at most half the peak.
+
+    Parameters
+    ----------
+    d : (H, W) float array
+        The stripe signal.
+    rows, peak_cols : (N,) int arrays
+        Each stripe's row and peak column, pixels.
+    width : (N,) float array
+        Half-maximum width, pixels (inf or NaN where unknown: shoulders at 1-2 px).
+    peak : (N,) float array
+        Peak level.
+
+    Returns
+    -------
+    (N,) float array
+        The pedestal, ``d``'s units (0 where no shoulder is inside the image).
+    """
+    w = d.shape[1]
+    sh = np.ceil(np.nan_to_num(width, posinf=0.0, neginf=0.0)).astype(np.int64) + 1
+    sh_cols = peak_cols[:, None] + np.stack([-sh - 1, -sh, sh, sh + 1], axis=1)
+    sh_in = (sh_cols >= 0) & (sh_cols < w)
+    sh_val = np.where(sh_in, d[rows[:, None], np.clip(sh_cols, 0, w - 1)], 0.0)
+    n_l, n_r = sh_in[:, :2].sum(axis=1), sh_in[:, 2:].sum(axis=1)
+    ped_l = np.where(n_l > 0, sh_val[:, :2].sum(axis=1) / np.maximum(n_l, 1), np.inf)
+    ped_r = np.where(n_r > 0, sh_val[:, 2:].sum(axis=1) / np.maximum(n_r, 1), np.inf)
+    ped = np.minimum(np.minimum(ped_l, ped_r), 0.5 * peak)
+    return np.where(np.isfinite(ped), ped, 0.0)
 
 
 def log_parabola_offset(v: np.ndarray, usable: np.ndarray, half: int) -> np.ndarray:
