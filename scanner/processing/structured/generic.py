@@ -335,6 +335,18 @@ refine_gamma` (each one decode more) after the first estimate.
     return _decode(*args, est.gamma), est
 
 
+def _phase_sums(grey: list[np.ndarray], sequence: PatternSequence,
+                block: int) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """A phase block's frames and ``sum I_k sin d_k``, ``sum I_k cos d_k`` ((H, W) float32)."""
+    b = sequence.frames[block]
+    assert isinstance(b, PhaseBlock)
+    frames = [grey[k] for k in sequence.frames_of(block)]
+    off = b.offsets_rad()
+    s = sum(f * np.float32(np.sin(d)) for f, d in zip(frames, off, strict=True))
+    c = sum(f * np.float32(np.cos(d)) for f, d in zip(frames, off, strict=True))
+    return frames, s, c
+
+
 def _contrast(grey: list[np.ndarray], hi: np.ndarray, lo: np.ndarray,
               sequence: PatternSequence, window: int) -> np.ndarray:
     """(H, W) float32 fringe contrast: mean modulation of the phase blocks over white - black,
@@ -344,10 +356,7 @@ def _contrast(grey: list[np.ndarray], hi: np.ndarray, lo: np.ndarray,
     for i in blocks:
         b = sequence.frames[i]
         assert isinstance(b, PhaseBlock)
-        off = b.offsets_rad()
-        frames = [grey[k] for k in sequence.frames_of(i)]
-        s = sum(f * np.float32(np.sin(d)) for f, d in zip(frames, off, strict=True))
-        c = sum(f * np.float32(np.cos(d)) for f, d in zip(frames, off, strict=True))
+        _, s, c = _phase_sums(grey, sequence, i)
         total += np.float32(2.0 / b.steps) * np.hypot(s, c)
     k = (max(3, int(window)) // 2) * 2 + 1
     mod = cv2.boxFilter(total / np.float32(len(blocks)), -1, (k, k))
@@ -447,10 +456,8 @@ def _decode(grey: list[np.ndarray], hi: np.ndarray, lo: np.ndarray, sequence: Pa
         for i in phases:
             b = sequence.frames[i]
             assert isinstance(b, PhaseBlock)
+            frames, s, c = _phase_sums(grey, sequence, i)
             off = b.offsets_rad()
-            frames = [grey[k] for k in sequence.frames_of(i)]
-            s = sum(f * np.float32(np.sin(d)) for f, d in zip(frames, off, strict=True))
-            c = sum(f * np.float32(np.cos(d)) for f, d in zip(frames, off, strict=True))
             modulation = (2.0 / b.steps) * np.hypot(s, c)
             offset = sum(frames) / np.float32(b.steps)
             flags["low_contrast"] |= modulation < min_modulation
