@@ -43,77 +43,63 @@ for a quick run.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 
+import numpy as np
+
 import scanner
 from scanner.devices.camera import Frame
-from scanner.devices.controller import Controller
 from scanner.pipeline.laser_scan import run_scan
+from sim.backend import SimRig, create_rig
 from sim.motion import move_time
 from sim.timed_camera import TimedCamera
 from sim.timing import timing_model
+from sim.truth import surface_distances
 
 LASER_SETS = {1: ("left",), 2: ("left", "right")}
 
 
-def open_timed(args: argparse.Namespace) -> scanner.Rig:
-    width, height = args.size
-    return scanner.open_rig(scanner.SimulatorOptions(width=width, height=height,
-                                                     timing=args.timing, seed=args.seed))
+TEXTURE = {"exposure": 250}  # a 25 ms colour frame (the laser frames: 10 ms)
 
 
-def camera_bound(rig: scanner.Rig, steps: int, lasers: int) -> float:
+def open_timed(args: argparse.Namespace, size: tuple[int, int] | None = None) -> SimRig:
+    width, height = size or args.size
+    return create_rig(width=width, height=height, timing=args.timing, seed=args.seed,
+                      object=args.object)
+
+
+def camera_bound(rig: SimRig, steps: int, frames_per_step: int) -> float:
     """The limit above, seconds of device time."""
-    model = rig.timing
+    model = rig.camera.timing
     fw = rig.firmware.settings
     spd = float(fw["steps_per_deg"])
     # One step of a full turn, in whole microsteps (as the firmware rounds targets).
     move = move_time(round(360.0 / steps * spd), float(fw["speed"]) * spd,
                      float(fw["accel"]) * spd)
-    frames = steps * (1 + lasers)
-    return frames / model.fps + steps * move + rig.camera.frame_exposure_s + model.latency_s
+    return steps * frames_per_step / model.fps + steps * move + rig.camera.frame_exposure_s \
+        + model.latency_s
 
 
-def split_device_time(rig: scanner.Rig, ctl: Controller, *,
-                      captures: bool = True) -> dict[str, float]:
-    """Add up the device time spent in moves, laser switches and (with ``captures``)
-    captures, wrapping the instances' methods (the classes are untouched)."""
-    spent = {"move": 0.0, "capture": 0.0, "laser": 0.0}
-    clock = rig.clock
-
-    def timed(kind: str, fn):
-        def call(*args, **kwargs):
-            t = clock.now()
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                spent[kind] += clock.now() - t
-        return call
-
-    ctl.move_to = timed("move", ctl.move_to)  # type: ignore[method-assign]
-    ctl.set_laser = timed("laser", ctl.set_laser)  # type: ignore[method-assign]
-    if captures:
-        rig.camera.capture = timed("capture", rig.camera.capture)  # type: ignore[method-assign]
-    return spent
-
-
-def bench_run_scan(args: argparse.Namespace, lasers: int) -> dict[str, float]:
-    with open_timed(args) as rig:
-        ctl = rig.controller
-        settings = scanner.ScanSettings(steps=args.steps, lasers=LASER_SETS[lasers])
+def bench_run_scan(args: argparse.Namespace, steps: int, lasers: int, texture: bool,
+                   pacing: str, size: tuple[int, int] | None = None) -> dict[str, float]:
+    with open_timed(args, size) as rig:
+        settings = scanner.ScanSettings(steps=steps, lasers=LASER_SETS[lasers], pacing=pacing,
+                                        texture_controls=TEXTURE if texture else {})
         clock = rig.clock
-        spent = split_device_time(rig, ctl)
-        render0 = rig.simulation_seconds
+        render0 = rig.camera.render_seconds
         t0, w0 = clock.now(), time.perf_counter()
-        result = run_scan(ctl, rig.camera, rig.exact_calibration(), settings)
+        result = run_scan(rig.controller, rig.camera, rig.ground_truth, settings)
         device, wall = clock.now() - t0, time.perf_counter() - w0
         if not result.complete:
             raise SystemExit(f"the scan stopped: {result.stopped_by}")
-        return {"device": device, "wall": wall, "render": rig.simulation_seconds - render0,
-                "limit": camera_bound(rig, args.steps, lasers),
-                "frames": args.steps * (1 + lasers), "points": len(result.cloud.points),
-                "lost": rig.camera.lost, "stale": 0, **spent}
+        d = surface_distances(rig.obj, result.cloud.points)
+        per_step = 1 + lasers + int(texture)
+        return {"device": device, "wall": wall, "render": rig.camera.render_seconds - render0,
+                "limit": camera_bound(rig, steps, per_step), "frames": steps * per_step,
+                "points": len(d), "rms": float(np.sqrt(np.mean(d ** 2))),
+                "lost": rig.camera.lost, "stale": 0}
 
 
 def flushed(camera: TimedCamera, flush: int) -> Frame:
@@ -123,34 +109,36 @@ def flushed(camera: TimedCamera, flush: int) -> Frame:
     return camera.capture()
 
 
-def bench_horus(args: argparse.Namespace, lasers: int) -> dict[str, float]:
+def bench_horus(args: argparse.Namespace, steps: int, lasers: int,
+                texture: bool) -> dict[str, float]:
     with open_timed(args) as rig:
-        ctl: Controller = rig.controller
+        ctl = rig.controller
         cam, clock = rig.camera, rig.clock
-        spent = split_device_time(rig, ctl, captures=False)  # flushed() adds them up
-        outputs = [rig.exact_calibration().laser(n).output for n in LASER_SETS[lasers]]
-        render0 = rig.simulation_seconds
+        outputs = [rig.ground_truth.laser(n).output for n in LASER_SETS[lasers]]
+        render0 = cam.render_seconds
         t0, w0 = clock.now(), time.perf_counter()
         stale = 0
         ctl.lasers_off()
-        for step in range(args.steps):
-            ctl.move_to(step * 360.0 / args.steps)
+        for step in range(steps):
+            ctl.move_to(step * 360.0 / steps)
+            if texture:
+                cam.set_controls(TEXTURE)
+                changed = clock.now()
+                stale += flushed(cam, args.flush).timestamp < changed
+                cam.set_controls({"exposure": 100})
             changed = clock.now()
-            t = clock.now()
             stale += flushed(cam, args.flush).timestamp < changed
-            spent["capture"] += clock.now() - t
             for out in outputs:
                 ctl.set_laser(out, True)
                 changed = clock.now()
                 stale += flushed(cam, args.flush).timestamp < changed
-                spent["capture"] += clock.now() - changed
                 ctl.set_laser(out, False)
         ctl.lasers_off()
         device, wall = clock.now() - t0, time.perf_counter() - w0
-        return {"device": device, "wall": wall, "render": rig.simulation_seconds - render0,
-                "limit": camera_bound(rig, args.steps, lasers),
-                "frames": args.steps * (1 + lasers), "points": 0, "lost": cam.lost,
-                "stale": stale, **spent}
+        per_step = 1 + lasers + int(texture)
+        return {"device": device, "wall": wall, "render": cam.render_seconds - render0,
+                "limit": camera_bound(rig, steps, per_step), "frames": steps * per_step,
+                "points": 0, "rms": math.nan, "lost": cam.lost, "stale": stale}
 
 
 def size(text: str) -> tuple[int, int]:
@@ -158,20 +146,38 @@ def size(text: str) -> tuple[int, int]:
     return int(w), int(h)
 
 
+def row(name: str, steps: int, lasers: int, texture: bool, r: dict[str, float]) -> str:
+    rms = "" if math.isnan(r["rms"]) else f"{r['rms'] * 1e3:.1f}"
+    return (f"{name:<16}{steps:>6}{lasers:>7}{'yes' if texture else 'no':>8}{r['frames']:>7}"
+            f"{r['device']:>10.2f}{r['limit']:>9.2f}{r['device'] / r['limit']:>7.2f}"
+            f"{r['wall']:>8.1f}{r['render']:>8.1f}{r['points']:>9}{rms:>8}{r['lost']:>6}"
+            f"{r['stale']:>7}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--steps", type=int, default=200, help="table steps a turn (200)")
-    parser.add_argument("--resolution", type=size, default=(1280, 960), dest="size",
-                        help="camera WxH (1280x960)")
+    parser.add_argument("--steps", default="200,400,800", help="table steps a turn (200,400,800)")
+    parser.add_argument("--resolution", type=size, default=(320, 240), dest="size",
+                        help="camera WxH of the timing table (320x240: device time does not "
+                             "depend on it)")
+    parser.add_argument("--accuracy", type=size, default=(1280, 960),
+                        help="camera WxH of the accuracy comparison (1280x960)")
+    parser.add_argument("--accuracy-steps", type=int, default=200)
     parser.add_argument("--lasers", default="1,2", help="laser counts to run (1,2)")
+    parser.add_argument("--no-texture", action="store_false", dest="texture",
+                        help="skip the rows with a colour frame a step")
     parser.add_argument("--timing", default="webcam30", help="timing model (webcam30)")
+    parser.add_argument("--object", default="vase")
     parser.add_argument("--flush", type=int, default=2,
                         help="frames the Horus-style loop throws away after a change (2)")
     parser.add_argument("--no-horus", action="store_false", dest="horus",
                         help="skip the Horus-style loop")
+    parser.add_argument("--no-wait", action="store_false", dest="wait",
+                        help="skip the wait-for-each-frame loop in the table")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     counts = [int(n) for n in args.lasers.split(",") if n.strip()]
+    step_counts = [int(n) for n in args.steps.split(",") if n.strip()]
     model = timing_model(args.timing)
     assert model is not None
     w, h = args.size
@@ -179,22 +185,33 @@ def main(argv: list[str] | None = None) -> int:
           f"{model.latency_s * 1e3:.0f} ms after exposure, jitter {model.jitter_s * 1e3:g} ms, "
           f"drop rate {model.drop_rate:g}, {model.buffers} buffers, serial "
           f"{model.serial_delay_s * 1e3:g} ms a line; table {model.table_speed_deg_s:g} deg/s, "
-          f"{model.table_accel_deg_s2:g} deg/s²; {w}x{h}, {args.steps} steps")
-    print("device s: simulated seconds of the whole scan (of which: moving, waiting for "
-          "frames, switching lasers); limit s: the camera-bound limit; wall s: this machine")
-    print(f"{'loop':<16}{'lasers':>7}{'frames':>8}{'device s':>10}{'move':>7}{'frames':>8}"
-          f"{'laser':>7}{'limit s':>9}{'ratio':>7}{'wall s':>9}{'render s':>10}{'points':>9}"
-          f"{'lost':>6}{'stale':>7}")
-    runs = [("run_scan", bench_run_scan)]
-    if args.horus:
-        runs.append((f"horus flush={args.flush}", bench_horus))
-    for name, fn in runs:
+          f"{model.table_accel_deg_s2:g} deg/s²; {w}x{h}; object {args.object}")
+    print("device s: simulated seconds of the whole scan; limit s: the camera-bound limit; "
+          "wall/render s: this machine; rms µm: against the object's true surface")
+    header = (f"{'loop':<16}{'steps':>6}{'lasers':>7}{'texture':>8}{'frames':>7}"
+              f"{'device s':>10}{'limit s':>9}{'ratio':>7}{'wall s':>8}{'render':>8}"
+              f"{'points':>9}{'rms µm':>8}{'lost':>6}{'stale':>7}")
+    print(header)
+    textures = [False, True] if args.texture else [False]
+    for steps in step_counts:
         for n in counts:
-            r = fn(args, n)
-            print(f"{name:<16}{n:>7}{r['frames']:>8}{r['device']:>10.2f}{r['move']:>7.2f}"
-                  f"{r['capture']:>8.2f}{r['laser']:>7.2f}{r['limit']:>9.2f}"
-                  f"{r['device'] / r['limit']:>7.2f}{r['wall']:>9.1f}{r['render']:>10.1f}"
-                  f"{r['points']:>9}{r['lost']:>6}{r['stale']:>7}", flush=True)
+            for tex in textures:
+                runs = [("paced", lambda s, n, t: bench_run_scan(args, s, n, t, "stream"))]
+                if args.wait:
+                    runs.append(("wait", lambda s, n, t: bench_run_scan(args, s, n, t, "wait")))
+                if args.horus:
+                    runs.append((f"horus flush={args.flush}",
+                                 lambda s, n, t: bench_horus(args, s, n, t)))
+                for name, fn in runs:
+                    print(row(name, steps, n, tex, fn(steps, n, tex)), flush=True)
+    if args.accuracy_steps:
+        aw, ah = args.accuracy
+        print(f"\naccuracy at {aw}x{ah}, {args.accuracy_steps} steps, 2 lasers, webcam "
+              f"realism off (the default simulator):")
+        print(header)
+        for pacing, name in (("stream", "paced"), ("wait", "wait")):
+            r = bench_run_scan(args, args.accuracy_steps, 2, False, pacing, args.accuracy)
+            print(row(name, args.accuracy_steps, 2, False, r), flush=True)
     return 0
 
 

@@ -205,6 +205,12 @@ class VirtualFirmware:
         self._held: list[object] = []  # lines received during WAIT, processed after it
         self._restart_pending = False
         self._assembler = LineAssembler()
+        #: What the hardware did, in order: ``(kind, start, end, value)`` with kind
+        #: ``"lasers"`` (value: every output after the switch), ``"move"`` (end: when the
+        #: table stops; value: target, degrees), ``"halt"`` or ``"reset"``; times in
+        #: seconds on the firmware's clock.  The freshness tests check frames against it.
+        self.events: collections.deque[tuple[str, float, float, object]] = \
+            collections.deque(maxlen=200_000)
         self._restart()
         self._thread = threading.Thread(target=self._run, name="VirtualFirmware", daemon=True)
         self._thread.start()
@@ -309,6 +315,7 @@ class VirtualFirmware:
     def _restart(self) -> None:
         with self._lock:
             now = self._clock()
+            self.events.append(("reset", now, now, None))
             self._settings = dict(self._eeprom)
             self._laser_on = [False] * MAX_LASERS
             # (time of a laser switch, outputs before it): what state_at(t) shows for past t
@@ -344,11 +351,13 @@ class VirtualFirmware:
             if deadline is None or now < deadline or not any(self._laser_on):
                 return False
             self._laser_on = [False] * MAX_LASERS
+            self.events.append(("lasers", deadline, deadline, tuple(self._laser_on)))
             return True
 
     def _halt(self, now: float) -> None:
         steps, _ = self._profile.at(now)
         self._profile = MotionProfile.rest(now, round_half_away(steps))
+        self.events.append(("halt", now, now, steps / self._spd()))
 
     def _emergency_stop(self, now: float) -> None:
         with self._lock:
@@ -465,7 +474,9 @@ class VirtualFirmware:
         reply = self._execute(frame, now)
         if tuple(self._laser_on) != before:
             with self._lock:  # the outputs switched while the command ran, before its reply
-                self._laser_log.append((self._clock(), before))
+                t = self._clock()
+                self._laser_log.append((t, before))
+                self.events.append(("lasers", t, t, tuple(self._laser_on)))
         if self._restart_pending:
             self._restart_pending = False
             self._reply(reply)
@@ -512,6 +523,7 @@ class VirtualFirmware:
             vmax = float(self._settings["speed"]) * spd
             amax = float(self._settings["accel"]) * spd
             self._profile = MotionProfile(now, p, v, target, plan_move(p, v, target, vmax, amax))
+            self.events.append(("move", now, self._profile.end, target / spd))
             return f"ok {self._format_pos(target)}"
 
     def _cmd_move(self, args: tuple[str, ...], now: float) -> str:

@@ -91,6 +91,8 @@ class TimedCamera(SimCamera):
         Frames lost because every driver buffer was full.
     """
 
+    streaming = True
+
     def __init__(
         self,
         renderer: Renderer,
@@ -121,6 +123,10 @@ class TimedCamera(SimCamera):
         self._next = 0  # first frame not yet delivered to the driver
         # Frames in the driver's buffers: (k, exposure start, exposure end, delivered).
         self._queue: collections.deque[tuple[int, float, float, float]] = collections.deque()
+        # (time of a control change, the values before it): frames show the controls of
+        # their exposure start, however late they are read.
+        self._control_log: collections.deque[tuple[float, dict[str, int]]] = \
+            collections.deque(maxlen=64)
 
     # ------------------------------------------------------------------ frame clock
 
@@ -209,6 +215,28 @@ class TimedCamera(SimCamera):
                     raise CameraFrameTimeout(f"camera {self.name} delivered no frame within "
                                              f"{timeout:.1f} s")
                 self.clock.sleep_until(arrives)
+
+    def _frame_period_s(self) -> float | None:
+        return self.timing.period_s
+
+    def _set_control(self, name: str, value: int) -> None:
+        before = dict(self._values)
+        super()._set_control(name, value)
+        self._control_log.append((self.clock.now(), before))
+
+    def render_at(self, exposed: float) -> np.ndarray:
+        """Render the scene as it was at ``exposed`` (s), with the controls set then."""
+        now_values = self._values
+        values = now_values
+        for changed, before in reversed(self._control_log):
+            if exposed >= changed:
+                break
+            values = before  # exposed before this change: the values before it
+        self._values = values
+        try:
+            return super().render_at(exposed)
+        finally:
+            self._values = now_values
 
     def _capture(self, timeout: float, not_before: float | None) -> tuple[np.ndarray, float]:
         self._attempts += 1

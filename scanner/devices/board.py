@@ -40,6 +40,10 @@ class Board(Protocol):
         degrees (whole microsteps, what triangulation must use)."""
         ...
 
+    def wait_moves(self, timeout: float | None = None) -> None:
+        """Wait until the table stands still (after ``move_to(..., wait=False)``)."""
+        ...
+
     def set_laser(self, index: int, on: bool) -> None:
         """Switch laser output ``index`` on or off (confirmed by the board)."""
         ...

@@ -176,6 +176,11 @@ class Camera(abc.ABC):
     card: str = ""
     #: The pixel format delivered (``"MJPG"``, ``"YUYV"``, ...), or ``"auto"``.
     pixel_format: str = "auto"
+    #: True for a camera that exposes frames on its own frame clock whether or not they
+    #: are read (V4L2 streaming); False for one that makes a frame when asked.  A scan
+    #: paces its lasers and table to a streaming camera's frames
+    #: (:mod:`scanner.pipeline.pacing`).
+    streaming: bool = False
 
     def __init__(self, name: str, size: tuple[int, int], *, timestamp_lag_s: float = 0.0,
                  clock: Clock | None = None) -> None:
@@ -223,20 +228,63 @@ class Camera(abc.ABC):
         """
         if self._closed:
             raise CameraError(f"camera {self.name} is closed")
-        wanted = self._settled_after if not_before is None else max(not_before,
-                                                                      self._settled_after)
+        start = self.clock.now()
+        frame, dropped = self._next_frame(start + timeout, not_before)
+        if frame is None:
+            stale = f" ({dropped} stale frames dropped)" if dropped else ""
+            raise CameraFrameTimeout(f"camera {self.name} delivered no fresh frame within "
+                                     f"{self.clock.now() - start:.1f} s{stale}")
+        return frame
+
+    def read(self, until: float, *, not_before: float | None = None) -> Frame | None:
+        """The next frame the camera delivers before ``until``, or None.
+
+        For schedulers that keep a streaming camera's queue drained and choose
+        frames by their exposure times (:mod:`scanner.pipeline.pacing`):
+        unlike :meth:`capture`, running out of time is not an error.
+
+        Parameters
+        ----------
+        until : float
+            A time on :attr:`clock`; waits at most until then (not at all if it
+            has passed: only a frame already delivered is returned).
+        not_before : float or None
+            Frames exposed earlier are dropped unread.  Unlike :meth:`capture`,
+            frames exposed before the last :meth:`set_controls` are not dropped:
+            the caller knows when it changed what and assigns frames by time.
+
+        Returns
+        -------
+        Frame or None
+
+        Raises
+        ------
+        CameraFormatUnavailable, CameraGone, CameraError
+            As :meth:`capture`.
+        """
+        if self._closed:
+            raise CameraError(f"camera {self.name} is closed")
+        return self._next_frame(until, -math.inf if not_before is None else not_before,
+                          settled=False)[0]
+
+    def _next_frame(self, deadline: float, not_before: float | None, *,
+              settled: bool = True) -> tuple[Frame | None, int]:
+        """The next fresh frame delivered by ``deadline`` (on :attr:`clock`), or None; and
+        how many stale frames were dropped on the way.  ``settled``: also drop frames
+        exposed before the last control change."""
+        after = self._settled_after if settled else -math.inf
+        wanted = after if not_before is None else max(not_before, after)
         hint = None if wanted == -math.inf else wanted + self.timestamp_lag_s
         clock = self.clock
-        start = clock.now()
-        deadline = start + timeout
         dropped = 0
         while True:
-            remaining = deadline - clock.now()
-            if remaining <= 0:
-                stale = f" ({dropped} stale frames dropped)" if dropped else ""
-                raise CameraFrameTimeout(f"camera {self.name} delivered no fresh frame within "
-                                         f"{clock.now() - start:.1f} s{stale}")
-            image, raw_stamp = self._capture(remaining, hint)
+            remaining = max(0.0, deadline - clock.now())
+            try:
+                image, raw_stamp = self._capture(remaining, hint)
+            except CameraFrameTimeout:
+                if remaining > 0.0 and clock.now() < deadline:
+                    raise  # the backend gave up before the deadline: a real timeout
+                return None, dropped
             stamp = raw_stamp - self.timestamp_lag_s
             if hint is not None and stamp < wanted:
                 dropped += 1
@@ -250,7 +298,7 @@ class Camera(abc.ABC):
                 f"camera {self.name} delivered a {image.shape} {image.dtype} frame, "
                 f"expected ({h}, {w}, 3) uint8", size=self.size)
         self._count += 1
-        return Frame(image, stamp, self._count - 1)
+        return Frame(image, stamp, self._count - 1), dropped
 
     # ---------------------------------------------------------------- controls
 
@@ -364,6 +412,12 @@ class Camera(abc.ABC):
         """Exposure time of one frame, seconds, where the camera says (None if unknown)."""
         return self._exposure_s()
 
+    @property
+    def frame_period_s(self) -> float | None:
+        """Time between exposure starts, s, as the camera is set (1 / frame rate); None
+        if unknown."""
+        return self._frame_period_s()
+
     def formats(self) -> list[FormatInfo]:
         """Pixel formats and sizes the camera offers (default: the one it delivers)."""
         return [FormatInfo("BGR3", "BGR 8-bit", [self.size])]
@@ -410,6 +464,10 @@ class Camera(abc.ABC):
 
     def _exposure_s(self) -> float | None:
         """Exposure time in seconds, or None (default)."""
+        return None
+
+    def _frame_period_s(self) -> float | None:
+        """Frame period in seconds, or None (default)."""
         return None
 
     def _close(self) -> None:  # noqa: B027 - optional hook

@@ -174,6 +174,8 @@ class Controller:
         self._motion: tuple[float, float] | None = None  # (speed deg/s, accel deg/s^2)
         self._target: float | None = None
         self._move_end: float | None = None
+        #: Expected duration of the last move sent, s (from its distance, speed and accel).
+        self.last_move_s: float | None = None
 
         if isinstance(port, str):
             self.port = port
@@ -437,6 +439,7 @@ class Controller:
         else:
             duration = 2.0 * math.sqrt(dist / accel)
         self._move_end = time.monotonic() + duration
+        self.last_move_s = duration
         self._target = target
 
     def wait_moves(self, timeout: float | None = None) -> None:

@@ -71,7 +71,7 @@ def _os_message(exc: OSError) -> str:
 
 
 class V4L2Camera(Camera):
-    """A V4L2 video capture device.
+    """A V4L2 video capture device (streaming: frames come on the camera's own clock).
 
     Parameters
     ----------
@@ -111,6 +111,8 @@ class V4L2Camera(Camera):
     CameraError
         For anything else; each message names the device and says what to do.
     """
+
+    streaming = True
 
     def __init__(self, path: str | Path, *, pixel_format: str = "auto",
                  size: tuple[int, int] | None = None, buffers: int = 4,
@@ -325,13 +327,15 @@ class V4L2Camera(Camera):
         deadline = time.monotonic() + timeout
         bt, mem = _raw.BufType.VIDEO_CAPTURE, _raw.Memory.MMAP
         fd = self._dev.fileno()
+        polled = False  # a zero timeout still takes a frame that is already queued
         while True:
             remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            if remaining <= 0 and polled:
                 raise CameraFrameTimeout(f"camera {self.path} delivered no fresh frame within "
                                          f"{timeout:.1f} s")
+            polled = True
             try:
-                ready, _, broken = select.select([fd], [], [fd], remaining)
+                ready, _, broken = select.select([fd], [], [fd], max(0.0, remaining))
             except (OSError, ValueError):
                 raise CameraGone(f"camera {self.path} disconnected") from None
             if broken and not ready:
@@ -475,6 +479,13 @@ class V4L2Camera(Camera):
                    errno.ERANGE: "out of range"}.get(exc.errno or 0, _os_message(exc))
             raise CameraControlMissing(f"camera {self.path} refused {name} = {value}: "
                                        f"{why}") from None
+
+    def _frame_period_s(self) -> float | None:
+        try:
+            fps = _lp.get_fps(self._dev, _raw.BufType.VIDEO_CAPTURE)
+            return 1.0 / float(fps) if fps else None
+        except (OSError, ZeroDivisionError, TypeError, ValueError):
+            return None
 
     def _exposure_s(self) -> float | None:
         try:

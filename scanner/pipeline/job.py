@@ -195,6 +195,11 @@ class Job(Generic[R]):
         self._running.set()
 
     @property
+    def pause_requested(self) -> bool:
+        """True from :meth:`pause` until :meth:`resume` (the work may not have paused yet)."""
+        return not self._running.is_set()
+
+    @property
     def stop_requested(self) -> str | None:
         """The reason given to :meth:`stop`, or None."""
         return self._stop_reason

@@ -12,7 +12,9 @@ off and returns the points captured so far.
 
 from __future__ import annotations
 
+import collections
 import logging
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -22,15 +24,28 @@ import numpy as np
 
 from scanner.devices.board import Board
 from scanner.devices.camera import Camera, Frame
-from scanner.errors import CalibrationError, DeviceError, InputError, StorageError, TriscanError
+from scanner.errors import (
+    CalibrationError,
+    CameraError,
+    DeviceError,
+    InputError,
+    StorageError,
+    TriscanError,
+)
 from scanner.io.calibration_file import Calibration, LaserCalibration
 from scanner.models.cloud import PointCloud
 from scanner.pipeline.job import JobStopped
+from scanner.pipeline.pacing import PacedCapture, Shot, StepWorker, can_pace
 from scanner.processing.geometry import rotation_z
 from scanner.processing.laser import LineParams, extract_line
 from scanner.processing.triangulate import camera_to_object, sample_bilinear, triangulate_laser
 
 log = logging.getLogger(__name__)
+
+#: The ways a scan can pace its captures (see :class:`ScanSettings`).
+PACINGS = ("auto", "stream", "wait")
+#: Tries of one step before a paced scan gives up on it (lost frames).
+STEP_TRIES = 5
 
 __all__ = ["FrameHook", "ScanResult", "ScanSettings", "StepControl", "StepSink",
            "extract_laser_step", "laser_step_cloud", "laser_step_points", "process_laser_frame",
@@ -66,6 +81,13 @@ class ScanSettings:
         Camera controls for the colour frame (longer exposure); when given, each
         step captures a separate colour frame with them, else the laser-off
         frame gives the colour.
+    pacing : str
+        ``"stream"``: switches and moves timed to the camera's frame clock,
+        frames chosen by exposure time, processing in a worker beside the
+        capture (:mod:`scanner.pipeline.pacing`); ``"wait"``: each frame waited
+        for until delivered before the next switch, processing in between;
+        ``"auto"`` (default): ``"stream"`` when the camera streams (V4L2, the
+        timed simulator) and the board moves without blocking, else ``"wait"``.
     """
 
     steps: int = 200
@@ -78,8 +100,11 @@ class ScanSettings:
     capture_timeout_s: float = 5.0
     laser_controls: dict[str, int | bool | str] = field(default_factory=dict)
     texture_controls: dict[str, int | bool | str] = field(default_factory=dict)
+    pacing: str = "auto"
 
     def __post_init__(self) -> None:
+        if self.pacing not in PACINGS:
+            raise InputError(f"pacing must be one of {', '.join(PACINGS)}, got {self.pacing!r}")
         if self.steps < 1:
             raise InputError(f"steps must be at least 1, got {self.steps}")
         if not self.lasers:
@@ -332,81 +357,240 @@ def run_scan(
             f"but camera {camera.name} delivers {camera.size[0]}x{camera.size[1]}"
         )
     lasers = [calibration.laser(name) for name in settings.lasers]
-    parts: list[PointCloud] = []
-    seconds = {"move": 0.0, "capture": 0.0, "process": 0.0}
-    done = 0
+    paced = can_pace(camera, controller)
+    if settings.pacing == "stream" and not paced:
+        raise InputError(f"pacing 'stream' needs a streaming camera and a board that moves "
+                         f"without blocking; camera {camera.name} or board "
+                         f"{getattr(controller, 'port', '?')} is not (use pacing 'wait')")
+    paced = paced and settings.pacing != "wait"
+    tally = _Tally(settings.steps, progress, control)
+    seconds = tally.seconds
     stopped_by: str | None = None
-    texture = dict(settings.texture_controls)
-    # Freshness times are on the camera's clock (real time on hardware, simulated time in
-    # the timed simulator); perf_counter below only measures this host's own work.
-    clock = camera.clock
     try:
         controller.lasers_off()
         if settings.laser_controls:
             camera.set_controls(settings.laser_controls)
-        laser_values = {k: c.value for k, c in camera.controls().items()} if texture else {}
         todo = [k for k in range(settings.steps) if sink is None or k not in sink.done]
-        done = settings.steps - len(todo)
-        for step in todo:
-            if control is not None:
-                control.checkpoint()
+        tally.done = settings.steps - len(todo)
+
+        def finish(step: int, angle: float, off: Frame, frames: list[Frame],
+                   colour: Frame | None) -> None:
             t0 = time.perf_counter()
-            angle = controller.move_to(settings.start_deg + step * 360.0 / settings.steps)
-            t1 = time.perf_counter()
-            colour = None
-            if texture:
-                # set_controls makes frames exposed before the change stale, like a move does.
-                changed = camera.set_controls(texture)  # with any automatic mode it switched
-                colour = camera.capture(timeout=settings.capture_timeout_s,
-                                        not_before=clock.now()).image
-                camera.set_controls({k: laser_values[k] for k in changed
-                                     if laser_values.get(k) is not None})
-            # Frames exposed before the table stopped may show it moving: never use them.
-            off = camera.capture(timeout=settings.capture_timeout_s, not_before=clock.now())
-            frames = []
-            for las in lasers:
-                controller.set_laser(las.output, True)
-                switched = clock.now()
-                try:
-                    frames.append(camera.capture(timeout=settings.capture_timeout_s,
-                                                 not_before=switched))
-                finally:
-                    controller.set_laser(las.output, False)
-            t2 = time.perf_counter()
             if frame_hook is not None:
                 frame_hook(step, angle, off, list(zip(lasers, frames, strict=True)))
             record: dict[str, np.ndarray] = {"angle": np.array(angle)}
+            image = None if colour is None else colour.image
             for las, on in zip(lasers, frames, strict=True):
-                pixels, cols = extract_laser_step(on.image, off.image, settings, colour)
+                pixels, cols = extract_laser_step(on.image, off.image, settings, image)
                 record[f"{las.name}/pixels"] = pixels
                 record[f"{las.name}/colors"] = cols
             step_cloud = laser_step_cloud(record, step, calibration, settings)
-            parts.append(step_cloud)
             if sink is not None:
                 raw = {"off": off.image, **{las.name: f.image for las, f in
                                             zip(lasers, frames, strict=True)}}
-                if colour is not None:
-                    raw["colour"] = colour
+                if image is not None:
+                    raw["colour"] = image
                 sink.record(step, record, raw if sink.keep_frames else {})
-            t3 = time.perf_counter()
-            seconds["move"] += t1 - t0
-            seconds["capture"] += t2 - t1
-            seconds["process"] += t3 - t2
-            done += 1
-            if progress is not None:
-                progress(done, settings.steps)
-            if control is not None:
-                control.step_done(step, step_cloud, done, settings.steps)
+            seconds["process"] += time.perf_counter() - t0
+            tally.step_done(step, step_cloud)
+
+        if paced:
+            _paced_steps(controller, camera, lasers, settings, todo, finish, tally)
+        else:
+            _waited_steps(controller, camera, lasers, settings, todo, finish, control, seconds)
     except BaseException as exc:
-        stopped_by, error, by_user = stop_reason(exc, done, settings.steps)
+        stopped_by, error, by_user = stop_reason(exc, tally.done, settings.steps)
     else:
         stopped_by, error, by_user = None, None, False
     finally:
         controller.lasers_off(quiet=True)
     if stopped_by:
         log.info("scan stopped: %s", stopped_by)
+    parts = sorted(tally.parts, key=lambda c: int(c.step[0]) if len(c.step) else -1)
     cloud = PointCloud.concatenate(parts) if parts else PointCloud.empty()
-    return ScanResult(cloud, done, settings.steps, stopped_by, seconds, error, by_user)
+    return ScanResult(cloud, tally.done, settings.steps, stopped_by, seconds, error, by_user)
+
+
+class _Tally:
+    """Completed steps of a scan, reported as they complete (from either thread)."""
+
+    def __init__(self, total: int, progress: Callable[[int, int], None] | None,
+                 control: StepControl | None) -> None:
+        self.total = total
+        self.done = 0
+        self.parts: list[PointCloud] = []
+        self.seconds = {"move": 0.0, "capture": 0.0, "process": 0.0}
+        self._progress = progress
+        self._control = control
+
+    def step_done(self, step: int, cloud: PointCloud) -> None:
+        self.parts.append(cloud)
+        self.done += 1
+        if self._progress is not None:
+            self._progress(self.done, self.total)
+        if self._control is not None:
+            self._control.step_done(step, cloud, self.done, self.total)
+
+
+#: ``finish(step, angle, off, [on frame per laser], colour frame or None)``: a step's frames.
+_Finish = Callable[[int, float, Frame, list[Frame], Frame | None], None]
+
+
+def _waited_steps(controller: Board, camera: Camera, lasers: list[LaserCalibration],
+                  settings: ScanSettings, todo: list[int], finish: _Finish,
+                  control: StepControl | None, seconds: dict[str, float]) -> None:
+    """The ``"wait"`` loop: each frame waited for until delivered, processing in between."""
+    texture = dict(settings.texture_controls)
+    # Freshness times are on the camera's clock (real time on hardware, simulated time in
+    # the timed simulator); perf_counter below only measures this host's own work.
+    clock = camera.clock
+    laser_values = {k: c.value for k, c in camera.controls().items()} if texture else {}
+    for step in todo:
+        if control is not None:
+            control.checkpoint()
+        t0 = time.perf_counter()
+        angle = controller.move_to(settings.start_deg + step * 360.0 / settings.steps)
+        t1 = time.perf_counter()
+        colour = None
+        if texture:
+            # set_controls makes frames exposed before the change stale, like a move does.
+            changed = camera.set_controls(texture)  # with any automatic mode it switched
+            colour = camera.capture(timeout=settings.capture_timeout_s, not_before=clock.now())
+            camera.set_controls({k: laser_values[k] for k in changed
+                                 if laser_values.get(k) is not None})
+        # Frames exposed before the table stopped may show it moving: never use them.
+        off = camera.capture(timeout=settings.capture_timeout_s, not_before=clock.now())
+        frames = []
+        for las in lasers:
+            controller.set_laser(las.output, True)
+            switched = clock.now()
+            try:
+                frames.append(camera.capture(timeout=settings.capture_timeout_s,
+                                             not_before=switched))
+            finally:
+                controller.set_laser(las.output, False)
+        seconds["move"] += t1 - t0
+        seconds["capture"] += time.perf_counter() - t1
+        finish(step, angle, off, frames, colour)
+
+
+def _paced_steps(controller: Board, camera: Camera, lasers: list[LaserCalibration],
+                 settings: ScanSettings, todo: list[int], finish: _Finish,
+                 tally: _Tally) -> None:
+    """The ``"stream"`` loop (see :mod:`scanner.pipeline.pacing`).
+
+    Each step's shots (colour frame, laser-off frame, one per laser) are timed
+    to the frame clock; the order alternates from step to step, so the state
+    at the end of one step is the first of the next and needs no switch.  Done
+    steps go to a worker that extracts and records them while the table turns;
+    a step with a shot that got no fresh frame (a dropped frame) is taken again
+    after the others, the table turning on to it (never back).
+    """
+    clock = camera.clock
+    control = tally._control
+    texture = dict(settings.texture_controls)
+    exposure = camera.exposure_s
+    restore: dict[str, int | bool | str] = {}
+    texture_exposure = None
+    if texture:
+        laser_values = {k: c.value for k, c in camera.controls().items()}
+        changed = camera.set_controls(texture)
+        texture_exposure = camera.exposure_s
+        restore = {k: laser_values[k] for k in changed if laser_values.get(k) is not None}
+        camera.set_controls(restore)
+    outputs: set[int] = set()  # lasers_off() ran: every output is off
+    mode = ["laser"]
+
+    def state(on: frozenset[int], colour: bool) -> Callable[[], float]:
+        def apply() -> float:
+            want = "texture" if colour else "laser"
+            if want != mode[0]:
+                camera.set_controls(texture if colour else restore)
+                mode[0] = want
+            for i in sorted(outputs - on):
+                controller.set_laser(i, False)
+                outputs.discard(i)
+            for i in sorted(on - outputs):
+                controller.set_laser(i, True)
+                outputs.add(i)
+            return clock.now()
+        return apply
+
+    shots = ([Shot("colour", state(frozenset(), True), texture_exposure)] if texture else []) \
+        + [Shot("off", state(frozenset(), False), exposure)] \
+        + [Shot(las.name, state(frozenset({las.output}), False), exposure) for las in lasers]
+    capture = PacedCapture(camera, timeout_s=settings.capture_timeout_s)
+
+    def work(item: tuple[int, float, dict[str, Frame]]) -> None:
+        step, angle, frames = item
+        finish(step, angle, frames["off"], [frames[las.name] for las in lasers],
+               frames.get("colour"))
+
+    worker: StepWorker[tuple[int, float, dict[str, Frame]]] = StepWorker(work)
+    clean = False
+    try:
+        t0 = time.perf_counter()
+        capture.start()
+        queue = collections.deque((step, 0) for step in todo)
+        angles: dict[tuple[int, int], float] = {}
+        position = -math.inf
+        index = 0
+
+        def hand_over() -> None:
+            for key, frames in capture.finished():
+                worker.put((key[0], angles.pop(key), frames))
+            for key in capture.failed():
+                angles.pop(key)
+                step, attempt = key
+                if attempt + 1 >= STEP_TRIES:
+                    raise CameraError(f"camera {camera.name}: no fresh frame for step {step} in "
+                                      f"{STEP_TRIES} tries (frames lost, or a frame clock the "
+                                      "camera does not keep)")
+                log.info("step %d: a frame was lost; taking it again", step)
+                queue.append((step, attempt + 1))
+
+        while queue or angles:
+            if queue and control is not None and getattr(control, "pause_requested", False):
+                capture.flush()
+                state(frozenset(), False)()  # no laser left on while paused
+                hand_over()
+                control.checkpoint()  # waits while paused
+                continue
+            if queue:
+                step, attempt = queue.popleft()
+                if control is not None:
+                    control.checkpoint()
+                worker.check()
+                nominal = settings.start_deg + step * 360.0 / settings.steps
+                # A step taken again is approached in the scan's direction, a turn on.
+                turns = max(0, math.ceil((position - nominal) / 360.0 - 1e-9)) if attempt else 0
+                t1 = time.perf_counter()
+                position = capture.move(controller, nominal + 360.0 * turns)
+                tally.seconds["move"] += time.perf_counter() - t1
+                angles[(step, attempt)] = position - 360.0 * turns
+                capture.take((step, attempt), shots if index % 2 == 0 else shots[::-1])
+                index += 1
+            else:
+                capture.flush()
+            hand_over()
+        tally.seconds["capture"] += time.perf_counter() - t0 - tally.seconds["move"]
+        controller.lasers_off()
+        if mode[0] == "texture":
+            camera.set_controls(restore)  # the camera is left as the scan found it
+        worker.close()
+        clean = True
+    finally:
+        if not clean:
+            controller.lasers_off(quiet=True)  # lasers off before the last steps are recorded
+            if mode[0] == "texture":
+                try:
+                    camera.set_controls(restore)
+                except DeviceError as exc:
+                    log.warning("could not set the camera back to the laser controls: %s", exc)
+            try:
+                worker.close()
+            except BaseException as exc:  # the error that stopped the scan is the one to report
+                log.warning("while stopping the scan: %s", exc)
 
 
 def stop_reason(exc: BaseException, done: int,

@@ -324,7 +324,7 @@ def test_scan_device_time_is_what_the_model_predicts(delay: float) -> None:
                 return render(*args, **kwargs)
             rig.renderer.render = slow  # type: ignore[method-assign]
         start = rig.clock.now()
-        result = run_scan(ctl, rig.camera, rig.ground_truth, ScanSettings(steps=10))
+        result = run_scan(ctl, rig.camera, rig.ground_truth, ScanSettings(steps=10, pacing="wait"))
         took = rig.clock.now() - start
         assert result.complete and len(result.cloud.points) > 100
         assert rig.camera.clock is rig.clock and isinstance(rig.clock, SimClock)
