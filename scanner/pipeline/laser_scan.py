@@ -535,6 +535,7 @@ def _paced_steps(controller: Board, camera: Camera, lasers: list[LaserCalibratio
         angles: dict[tuple[int, int], float] = {}
         position = -math.inf
         index = 0
+        misses = {"count": 0, "patient": False}
 
         def hand_over() -> None:
             for key, frames in capture.finished():
@@ -548,6 +549,12 @@ def _paced_steps(controller: Board, camera: Camera, lasers: list[LaserCalibratio
                                       "camera does not keep)")
                 log.info("step %d: a frame was lost; taking it again", step)
                 queue.append((step, attempt + 1))
+                misses["count"] += 1
+                if not misses["patient"] and misses["count"] > max(3, 0.1 * index):
+                    misses["patient"] = True
+                    log.warning("camera %s misses its frame clock (%d of %d steps): waiting "
+                                "for each frame from now on", camera.name, misses["count"],
+                                index)
 
         while queue or angles:
             if queue and control is not None and getattr(control, "pause_requested", False):
@@ -568,7 +575,10 @@ def _paced_steps(controller: Board, camera: Camera, lasers: list[LaserCalibratio
                 position = capture.move(controller, nominal + 360.0 * turns)
                 tally.seconds["move"] += time.perf_counter() - t1
                 angles[(step, attempt)] = position - 360.0 * turns
-                capture.take((step, attempt), shots if index % 2 == 0 else shots[::-1])
+                # Taken again, or on a camera that misses its frame clock: each shot is held
+                # until its frame is delivered (slower, but it cannot miss).
+                capture.take((step, attempt), shots if index % 2 == 0 else shots[::-1],
+                             hold=attempt > 0 or misses["patient"])
                 index += 1
             else:
                 capture.flush()

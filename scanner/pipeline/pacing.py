@@ -237,7 +237,7 @@ class PacedCapture:
             if slot.held_to == math.inf:
                 slot.held_to = now
 
-    def take(self, key: Hashable, shots: Sequence[Shot]) -> None:
+    def take(self, key: Hashable, shots: Sequence[Shot], *, hold: bool = False) -> None:
         """Apply each shot's state in turn, each after the previous shot's frame has ended
         its exposure; returns after the last shot's exposure (its frame comes later).
 
@@ -246,6 +246,15 @@ class PacedCapture:
         key : hashable
             Groups the shots (a step); :meth:`finished` and :meth:`failed` return it.
         shots : sequence of Shot
+        hold : bool
+            Hold each state until a frame exposed in it has been *delivered* (no
+            prediction: a frame latency per shot, but it cannot miss); for a step
+            taken again, and for cameras that do not keep their frame clock.
+
+        Raises
+        ------
+        CameraFrameTimeout
+            With ``hold``, when no frame comes within ``timeout_s``.
         """
         period = self.frame_clock.period_s or 0.0
         for shot in shots:
@@ -253,7 +262,17 @@ class PacedCapture:
             held = max(float(shot.apply()), self._still_since)
             exposure = period if shot.exposure_s is None else min(float(shot.exposure_s),
                                                                   max(period, 1e-9))
-            self._slots.append(_Slot(key, shot.name, held, exposure))
+            slot = _Slot(key, shot.name, held, exposure)
+            self._slots.append(slot)
+            if hold:
+                deadline = self.clock.now() + self.timeout_s
+                while slot.frame is None:
+                    if self.clock.now() >= deadline:
+                        raise CameraFrameTimeout(
+                            f"camera {self.camera.name} delivered no fresh frame for "
+                            f"{shot.name} of step {key} within {self.timeout_s:.1f} s")
+                    self.pump(min(deadline, self.clock.now() + (period or 0.01)))
+                continue
             guard = self.guard_s
             start = self.frame_clock.next_start(held + guard)
             self.pump(start + exposure + guard)

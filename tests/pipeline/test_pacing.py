@@ -256,3 +256,21 @@ def test_worker_keeps_order_bounds_its_queue_and_hands_errors_over() -> None:
     with pytest.raises(StorageError):
         failing.close()
     assert not math.isnan(worker.done) and worker.done == 5
+
+
+def test_a_camera_off_its_stated_frame_rate_still_gets_fresh_frames(caplog) -> None:
+    rig = create_rig(timing=timed(jitter_s=0.003), noise=False, seed=3, **SIZE)
+    used: list[tuple[str, Frame, tuple[bool, ...]]] = []
+
+    def hook(step, angle, off, frames):
+        used.append(("off", off, (False, False)))
+        for las, frame in frames:
+            used.append((las.name, frame, tuple(i == las.output for i in range(2))))
+
+    with rig:
+        rig.camera._frame_period_s = lambda: 1 / 45  # says 45 frames/s, runs at 30
+        result = run_scan(rig.controller, rig.camera, rig.ground_truth,
+                          ScanSettings(steps=12, pacing="stream"), frame_hook=hook)
+        assert result.complete, result.stopped_by
+        assert check_against_events(rig, used, rig.camera.frame_exposure_s) == 36
+    assert "misses its frame clock" in caplog.text
