@@ -43,6 +43,7 @@ for a quick run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 import time
@@ -51,7 +52,9 @@ import numpy as np
 
 import scanner
 from scanner.devices.camera import Frame
+from scanner.io.calibration_file import ProjectorCalibration
 from scanner.pipeline.laser_scan import run_scan
+from scanner.pipeline.structured_scan import StructuredSettings, run_structured_scan
 from sim.backend import SimRig, create_rig
 from sim.motion import move_time
 from sim.timed_camera import TimedCamera
@@ -141,6 +144,36 @@ def bench_horus(args: argparse.Namespace, steps: int, lasers: int,
                 "points": 0, "rms": math.nan, "lost": cam.lost, "stale": stale}
 
 
+def bench_structured(args: argparse.Namespace, patterns: str, pacing: str) -> dict[str, float]:
+    """A structured-light scan of ``args.poses`` table positions, paced or waited."""
+    w, h = args.size
+    rig = create_rig(width=w, height=h, timing=args.timing, seed=args.seed,
+                     object=args.object, projector=True)
+    with rig:
+        model, cam_to_proj = rig.rig.projector_truth()
+        cal = dataclasses.replace(rig.ground_truth,
+                                  projector=ProjectorCalibration(model, cam_to_proj, 0.0))
+        settings = StructuredSettings(steps=args.poses, patterns=patterns, pacing=pacing)
+        shown0 = rig.projector.shown
+        t0, w0 = rig.clock.now(), time.perf_counter()
+        result = run_structured_scan(rig.controller, rig.camera, rig.projector, cal, settings)
+        device, wall = rig.clock.now() - t0, time.perf_counter() - w0
+        if not result.complete:
+            raise SystemExit(f"the scan stopped: {result.stopped_by}")
+        d = surface_distances(rig.obj, result.cloud.points)
+        # patterns a pose: what was shown, less the blank screens at the ends
+        per_pose = (rig.projector.shown - shown0 - (2 if pacing == "wait" else 1)) // args.poses
+        fw = rig.firmware.settings
+        spd = float(fw["steps_per_deg"])
+        move = move_time(round(360.0 / args.poses * spd), float(fw["speed"]) * spd,
+                         float(fw["accel"]) * spd)
+        limit = args.poses * per_pose / rig.camera.timing.fps + args.poses * move \
+            + rig.camera.frame_exposure_s + rig.camera.timing.latency_s
+        return {"device": device, "wall": wall, "render": rig.camera.render_seconds,
+                "limit": limit, "frames": args.poses * per_pose, "points": len(d),
+                "rms": float(np.sqrt(np.mean(d ** 2))), "lost": rig.camera.lost, "stale": 0}
+
+
 def size(text: str) -> tuple[int, int]:
     w, _, h = text.lower().partition("x")
     return int(w), int(h)
@@ -174,6 +207,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="skip the Horus-style loop")
     parser.add_argument("--no-wait", action="store_false", dest="wait",
                         help="skip the wait-for-each-frame loop in the table")
+    parser.add_argument("--poses", type=int, default=12,
+                        help="table poses of the structured-light rows (12; 0: none)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     counts = [int(n) for n in args.lasers.split(",") if n.strip()]
@@ -204,6 +239,15 @@ def main(argv: list[str] | None = None) -> int:
                                  lambda s, n, t: bench_horus(args, s, n, t)))
                 for name, fn in runs:
                     print(row(name, steps, n, tex, fn(steps, n, tex)), flush=True)
+    if args.poses:
+        print(f"\nstructured light: {args.poses} poses, a 60 Hz projector (a pattern is on "
+              "screen from the next refresh; the host allows one refresh)")
+        print(header.replace("texture", "pattern"))
+        for patterns in ("gray", "phase"):
+            for pacing, name in (("stream", "paced"), ("wait", "wait")):
+                r = bench_structured(args, patterns, pacing)
+                print(row(name, args.poses, 0, False, r).replace("      no", f"{patterns:>8}"),
+                      flush=True)
     if args.accuracy_steps:
         aw, ah = args.accuracy
         print(f"\naccuracy at {aw}x{ah}, {args.accuracy_steps} steps, 2 lasers, webcam "

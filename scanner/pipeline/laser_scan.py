@@ -363,7 +363,7 @@ def run_scan(
                          f"without blocking; camera {camera.name} or board "
                          f"{getattr(controller, 'port', '?')} is not (use pacing 'wait')")
     paced = paced and settings.pacing != "wait"
-    tally = _Tally(settings.steps, progress, control)
+    tally = StepTally(settings.steps, progress, control)
     seconds = tally.seconds
     stopped_by: str | None = None
     try:
@@ -411,7 +411,7 @@ def run_scan(
     return ScanResult(cloud, tally.done, settings.steps, stopped_by, seconds, error, by_user)
 
 
-class _Tally:
+class StepTally:
     """Completed steps of a scan, reported as they complete (from either thread)."""
 
     def __init__(self, total: int, progress: Callable[[int, int], None] | None,
@@ -476,7 +476,7 @@ def _waited_steps(controller: Board, camera: Camera, lasers: list[LaserCalibrati
 
 def _paced_steps(controller: Board, camera: Camera, lasers: list[LaserCalibration],
                  settings: ScanSettings, todo: list[int], finish: _Finish,
-                 tally: _Tally) -> None:
+                 tally: StepTally) -> None:
     """The ``"stream"`` loop (see :mod:`scanner.pipeline.pacing`).
 
     Each step's shots (colour frame, laser-off frame, one per laser) are timed

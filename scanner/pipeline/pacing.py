@@ -43,7 +43,7 @@ import numpy as np
 
 from scanner.devices.board import Board
 from scanner.devices.camera import Camera, Frame
-from scanner.errors import CameraFrameTimeout
+from scanner.errors import CameraError, CameraFrameTimeout
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +86,7 @@ class FrameClock:
         self.period_s: float | None = period_s
         self.phase_s: float | None = None  # the start of the latest frame seen, fitted
         self.jitter_s = 0.0
+        self.fitted = False  # True once enough frames gave period, phase and jitter
 
     @property
     def ready(self) -> bool:
@@ -115,7 +116,13 @@ class FrameClock:
                 self.period_s = float(slope)
                 self.phase_s = float(icept)
                 resid = t - (icept + slope * k)
-                self.jitter_s = float(np.sqrt(np.mean(resid ** 2)))
+                n = len(t)
+                # Spread of a new frame about the fitted grid: its own jitter plus the
+                # line's uncertainty where it is used (at the newest frame, the fit's end).
+                sigma = float(np.sqrt(np.sum(resid ** 2) / (n - 2)))
+                lever = (k[-1] - k.mean()) ** 2 / max(float(np.sum((k - k.mean()) ** 2)), 1e-12)
+                self.jitter_s = sigma * math.sqrt(1.0 + 1.0 / n + lever)
+                self.fitted = n >= 8
 
     def next_start(self, after: float) -> float:
         """The first exposure start at or after ``after`` (s) on the grid.
@@ -179,7 +186,12 @@ class PacedCapture:
         :class:`~scanner.errors.CameraFrameTimeout` (the camera stopped).
     min_guard_s : float
         Least margin kept between a state change and an exposure edge, s; the
-        guard grows with the measured jitter (4 sigma).
+        guard grows with the measured jitter (``guard_sigmas`` sigma), and is an
+        eighth of a frame until the jitter is measured.
+    guard_sigmas : float
+        The guard in standard deviations of a frame's start about the predicted
+        grid: 4 where a missed frame costs a step taken again, less where
+        :meth:`complete` takes a missed shot again on the spot.
 
     Attributes
     ----------
@@ -190,11 +202,12 @@ class PacedCapture:
     """
 
     def __init__(self, camera: Camera, *, timeout_s: float = 5.0,
-                 min_guard_s: float = 0.001) -> None:
+                 min_guard_s: float = 0.002, guard_sigmas: float = 4.0) -> None:
         self.camera = camera
         self.clock = camera.clock
         self.timeout_s = float(timeout_s)
         self.min_guard_s = float(min_guard_s)
+        self.guard_sigmas = float(guard_sigmas)
         self.frame_clock = FrameClock(camera.frame_period_s)
         self.frames_read = 0
         self._slots: list[_Slot] = []
@@ -207,8 +220,12 @@ class PacedCapture:
         """Margin around exposure edges, s: 4x the jitter, at least ``min_guard_s``, at most
         a quarter frame."""
         period = self.frame_clock.period_s or 0.0
-        return min(max(self.min_guard_s, 4.0 * self.frame_clock.jitter_s), 0.25 * period) \
-            if period else self.min_guard_s
+        if not period:
+            return self.min_guard_s
+        if not self.frame_clock.fitted:
+            return 0.125 * period  # jitter not measured yet: an eighth of a frame
+        return min(max(self.min_guard_s, self.guard_sigmas * self.frame_clock.jitter_s),
+                   0.25 * period)
 
     def start(self) -> None:
         """Learn the frame clock from the first frames (a few frame periods).
@@ -275,6 +292,8 @@ class PacedCapture:
                 continue
             guard = self.guard_s
             start = self.frame_clock.next_start(held + guard)
+            log.debug("%s %s: held from %.4f s, frame predicted at %.4f s (guard %.4f s)",
+                      key, shot.name, held, start, guard)
             self.pump(start + exposure + guard)
 
     def move(self, board: Board, deg: float) -> float:
@@ -345,6 +364,35 @@ class PacedCapture:
                 raise CameraFrameTimeout(
                     f"camera {self.camera.name} delivered no frame for {slot.name} of step "
                     f"{slot.key} within {self.timeout_s:.1f} s")
+
+    def complete(self, key: Hashable, shots: Sequence[Shot], *, tries: int = 3) -> None:
+        """Wait until every shot of ``key`` has its frame, taking missed ones again at once
+        (held until delivered), before anything moves.
+
+        For steps with many shots (pattern sequences): one frame latency a step buys
+        retakes of single shots instead of whole steps.
+
+        Raises
+        ------
+        CameraError
+            When a shot still has no fresh frame after ``tries`` takes.
+        CameraFrameTimeout
+            When the camera stops delivering.
+        """
+        by_name = {shot.name: shot for shot in shots}
+        for _ in range(tries):
+            self._close_open()
+            mine = [s for s in self._slots if s.key == key]
+            while any(not s.resolved for s in mine):
+                self.pump(self.clock.now() + (self.frame_clock.period_s or 0.01))
+            missed = [s for s in mine if s.missed]
+            if not missed:
+                return
+            log.debug("step %s: taking %d shots again", key, len(missed))
+            self._slots = [s for s in self._slots if not (s.key == key and s.missed)]
+            self.take(key, [by_name[s.name] for s in missed], hold=True)
+        raise CameraError(f"camera {self.camera.name}: no fresh frame for step {key} in "
+                          f"{tries} tries")
 
     def flush(self) -> None:
         """End the open shot and read until every shot has its frame or is missed.

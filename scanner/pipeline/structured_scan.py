@@ -13,7 +13,9 @@ and returns the points captured so far, like the laser scan.
 
 from __future__ import annotations
 
+import collections
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -22,12 +24,21 @@ import cv2
 import numpy as np
 
 from scanner.devices.board import Board
-from scanner.devices.camera import Camera
+from scanner.devices.camera import Camera, Frame
 from scanner.devices.projector import Projector
-from scanner.errors import CalibrationError, DeviceError, InputError
+from scanner.errors import CalibrationError, CameraError, DeviceError, InputError
 from scanner.io.calibration_file import Calibration
 from scanner.models.cloud import PointCloud
-from scanner.pipeline.laser_scan import ScanResult, StepControl, StepSink, stop_reason
+from scanner.pipeline.laser_scan import (
+    PACINGS,
+    STEP_TRIES,
+    ScanResult,
+    StepControl,
+    StepSink,
+    StepTally,
+    stop_reason,
+)
+from scanner.pipeline.pacing import PacedCapture, Shot, StepWorker, can_pace
 from scanner.processing.geometry import rotation_z
 from scanner.processing.procam import consistent_mask, depth_edges, points_from_maps
 from scanner.processing.structured import GrayCodeSpec, PhaseGraySpec, decode_gray, decode_phase
@@ -67,6 +78,12 @@ class StructuredSettings:
         Use every ``stride``-th camera pixel in each direction (1: all).
     capture_timeout_s : float
         Deadline for each frame, seconds.
+    pacing : str
+        ``"stream"``: each pattern shown as soon as the previous pattern's frame
+        has ended its exposure and its frame chosen by exposure time (see
+        :mod:`scanner.pipeline.pacing`), decoding in a worker while the table
+        turns; ``"wait"``: each frame waited for until delivered; ``"auto"``:
+        ``"stream"`` with a streaming camera, as :class:`~scanner.pipeline.laser_scan.ScanSettings`.
     """
 
     steps: int = 12
@@ -82,8 +99,11 @@ class StructuredSettings:
     max_error_px: float = 1.5
     stride: int = 1
     capture_timeout_s: float = 5.0
+    pacing: str = "auto"
 
     def __post_init__(self) -> None:
+        if self.pacing not in PACINGS:
+            raise InputError(f"pacing must be one of {', '.join(PACINGS)}, got {self.pacing!r}")
         if self.steps < 1:
             raise InputError(f"steps must be at least 1, got {self.steps}")
         if self.stride < 1:
@@ -154,48 +174,53 @@ def run_structured_scan(
         else GrayCodeSpec(w, h, centred=settings.centred))
     patterns = spec.patterns()
     white_index = spec.gray.white_index if isinstance(spec, PhaseGraySpec) else spec.white_index
-    parts: list[PointCloud] = []
-    seconds = {"move": 0.0, "capture": 0.0, "process": 0.0}
-    done = 0
+    paced = can_pace(camera, controller)
+    if settings.pacing == "stream" and not paced:
+        raise InputError(f"pacing 'stream' needs a streaming camera and a board that moves "
+                         f"without blocking; camera {camera.name} is not (use pacing 'wait')")
+    paced = paced and settings.pacing != "wait"
+    tally = StepTally(settings.steps, progress, control)
+    seconds = tally.seconds
     stopped_by: str | None = None
     try:
         controller.lasers_off()
         todo = [k for k in range(settings.steps) if sink is None or k not in sink.done]
-        done = settings.steps - len(todo)
-        for step in todo:
-            if control is not None:
-                control.checkpoint()
+        tally.done = settings.steps - len(todo)
+
+        def finish(step: int, angle: float, images: list[np.ndarray]) -> None:
             t0 = time.perf_counter()
-            angle = controller.move_to(settings.start_deg + step * 360.0 / settings.steps)
-            t1 = time.perf_counter()
-            frames = []
-            colour = None
-            for k, pattern in enumerate(patterns):
-                on_screen = projector.show(pattern)
-                frame = camera.capture(timeout=settings.capture_timeout_s, not_before=on_screen)
-                if k == white_index:  # the all-white frame gives the colours
-                    colour = frame.image
-                frames.append(_grey(frame.image))
-            projector.blank()
-            t2 = time.perf_counter()
+            frames = [_grey(im) for im in images]
+            colour = images[white_index] if white_index is not None else None
             record = decode_step(frames, colour, spec, angle)
             step_cloud = structured_step_cloud(record, step, calibration, settings)
-            parts.append(step_cloud)
             if sink is not None:
                 raw = {f"pattern_{k:02d}": f for k, f in enumerate(frames)} \
                     if sink.keep_frames else {}
                 sink.record(step, record, raw)
-            del frames
-            seconds["move"] += t1 - t0
-            seconds["capture"] += t2 - t1
-            seconds["process"] += time.perf_counter() - t2
-            done += 1
-            if progress is not None:
-                progress(done, settings.steps)
-            if control is not None:
-                control.step_done(step, step_cloud, done, settings.steps)
+            seconds["process"] += time.perf_counter() - t0
+            tally.step_done(step, step_cloud)
+
+        if paced:
+            _paced_patterns(controller, camera, projector, patterns, settings, todo, finish,
+                            control, seconds)
+        else:
+            for step in todo:
+                if control is not None:
+                    control.checkpoint()
+                t0 = time.perf_counter()
+                angle = controller.move_to(settings.start_deg + step * 360.0 / settings.steps)
+                t1 = time.perf_counter()
+                images = []
+                for pattern in patterns:
+                    on_screen = projector.show(pattern)
+                    images.append(camera.capture(timeout=settings.capture_timeout_s,
+                                                 not_before=on_screen).image)
+                projector.blank()
+                seconds["move"] += t1 - t0
+                seconds["capture"] += time.perf_counter() - t1
+                finish(step, angle, images)
     except BaseException as exc:
-        stopped_by, error, by_user = stop_reason(exc, done, settings.steps)
+        stopped_by, error, by_user = stop_reason(exc, tally.done, settings.steps)
     else:
         stopped_by, error, by_user = None, None, False
     finally:
@@ -204,8 +229,80 @@ def run_structured_scan(
         except DeviceError:
             log.warning("could not blank projector %s", projector.name)
         controller.lasers_off(quiet=True)
+    parts = sorted(tally.parts, key=lambda c: int(c.step[0]) if len(c.step) else -1)
     cloud = PointCloud.concatenate(parts) if parts else PointCloud.empty()
-    return ScanResult(cloud, done, settings.steps, stopped_by, seconds, error, by_user)
+    return ScanResult(cloud, tally.done, settings.steps, stopped_by, seconds, error, by_user)
+
+
+def _paced_patterns(controller: Board, camera: Camera, projector: Projector,
+                    patterns: list[np.ndarray], settings: StructuredSettings, todo: list[int],
+                    finish: Callable[[int, float, list[np.ndarray]], None],
+                    control: StepControl | None, seconds: dict[str, float]) -> None:
+    """The ``"stream"`` loop: patterns paced to the camera's frames and the projector's
+    refresh (``show`` says when a pattern is on screen), frames assigned by exposure time,
+    decoding in a worker while the table turns to the next step."""
+    exposure = camera.exposure_s
+    shots = [Shot(f"pattern_{k:02d}", (lambda p=p: projector.show(p)), exposure)
+             for k, p in enumerate(patterns)]
+    names = [shot.name for shot in shots]
+    # A missed pattern is taken again on the spot (complete() below), so the guards can be
+    # tighter than for laser steps, whose misses cost a step taken again.
+    capture = PacedCapture(camera, timeout_s=settings.capture_timeout_s, guard_sigmas=2.5)
+
+    def work(item: tuple[int, float, dict[str, Frame]]) -> None:
+        step, angle, frames = item
+        finish(step, angle, [frames[n].image for n in names])
+
+    worker: StepWorker[tuple[int, float, dict[str, Frame]]] = StepWorker(work, depth=2)
+    clean = False
+    try:
+        t0 = time.perf_counter()
+        capture.start()
+        queue = collections.deque((step, 0) for step in todo)
+        angles: dict[tuple[int, int], float] = {}
+        position = -math.inf
+        while queue or angles:
+            if queue:
+                step, attempt = queue.popleft()
+                if control is not None:
+                    if getattr(control, "pause_requested", False):
+                        capture.flush()
+                        projector.blank()
+                    control.checkpoint()
+                worker.check()
+                nominal = settings.start_deg + step * 360.0 / settings.steps
+                turns = max(0, math.ceil((position - nominal) / 360.0 - 1e-9)) if attempt else 0
+                t1 = time.perf_counter()
+                position = capture.move(controller, nominal + 360.0 * turns)
+                seconds["move"] += time.perf_counter() - t1
+                angles[(step, attempt)] = position - 360.0 * turns
+                capture.take((step, attempt), shots)
+                capture.complete((step, attempt), shots)
+            else:
+                capture.flush()
+            for key, frames in capture.finished():
+                worker.put((key[0], angles.pop(key), frames))
+            for key in capture.failed():
+                angles.pop(key)
+                if key[1] + 1 >= STEP_TRIES:
+                    raise CameraError(f"camera {camera.name}: no fresh frame for step {key[0]} "
+                                      f"in {STEP_TRIES} tries")
+                log.info("step %d: a frame was lost; taking it again", key[0])
+                queue.append((key[0], key[1] + 1))
+        seconds["capture"] += time.perf_counter() - t0 - seconds["move"]
+        projector.blank()
+        worker.close()
+        clean = True
+    finally:
+        if not clean:
+            try:
+                projector.blank()
+            except DeviceError:
+                log.warning("could not blank projector %s", projector.name)
+            try:
+                worker.close()
+            except BaseException as exc:  # the error that stopped the scan is the one to report
+                log.warning("while stopping the scan: %s", exc)
 
 
 def decode_step(frames: list[np.ndarray], colour: np.ndarray | None,

@@ -274,3 +274,32 @@ def test_a_camera_off_its_stated_frame_rate_still_gets_fresh_frames(caplog) -> N
         assert result.complete, result.stopped_by
         assert check_against_events(rig, used, rig.camera.frame_exposure_s) == 36
     assert "misses its frame clock" in caplog.text
+
+
+def test_structured_light_is_paced_to_frames_and_refreshes() -> None:
+    import dataclasses
+
+    from scanner.io.calibration_file import ProjectorCalibration
+    from scanner.pipeline.structured_scan import StructuredSettings, run_structured_scan
+
+    figures = {}
+    for pacing in ("wait", "stream"):
+        rig = create_rig(object="vase", seed=22, projector=True, width=320, height=240,
+                         timing=timed(jitter_s=0.001), noise=False)
+        with rig:
+            model, cam_to_proj = rig.rig.projector_truth()
+            cal = dataclasses.replace(rig.ground_truth,
+                                      projector=ProjectorCalibration(model, cam_to_proj, 0.0))
+            t0 = rig.clock.now()
+            res = run_structured_scan(rig.controller, rig.camera, rig.projector, cal,
+                                      StructuredSettings(steps=3, patterns="gray",
+                                                         pacing=pacing))
+            took = rig.clock.now() - t0
+            assert res.complete, res.stopped_by
+            d = surface_distances(rig.obj, res.cloud.points)
+            figures[pacing] = (took, len(d), float(np.median(d)))
+    (t_wait, n_wait, med_wait), (t_stream, n_stream, med_stream) = (figures["wait"],
+                                                                    figures["stream"])
+    assert abs(n_stream - n_wait) <= 0.01 * n_wait
+    assert med_stream == pytest.approx(med_wait, rel=0.1, abs=0.01)
+    assert t_stream < 0.6 * t_wait
