@@ -136,8 +136,11 @@ class TimedCamera(SimCamera):
         one frame period."""
         exposure = self.timing.exposure_s
         if exposure is None:
-            exposure = self._exposure_s() or self.timing.period_s
+            exposure = super()._exposure_s() or self.timing.period_s
         return min(float(exposure), self.timing.period_s)
+
+    def _exposure_s(self) -> float | None:
+        return self.frame_exposure_s  # what the camera really does, as a driver reports it
 
     def _draw(self, k: int) -> tuple[float, bool]:
         while self._next_draw <= k:

@@ -90,12 +90,14 @@ def check_against_events(rig, used: list[tuple[str, Frame, tuple[bool, ...]]],
     return len(used)
 
 
-@pytest.mark.parametrize(("latency", "jitter", "drops"), [
-    (0.0, 0.0, 0.0), (0.1, 0.001, 0.0), (0.25, 0.004, 0.0), (0.1, 0.002, 0.08),
-    (0.18, 0.0, 0.1)])
+@pytest.mark.parametrize(("latency", "jitter", "drops", "exposure"), [
+    (0.0, 0.0, 0.0, None), (0.1, 0.001, 0.0, None), (0.25, 0.004, 0.0, None),
+    (0.1, 0.002, 0.08, None), (0.18, 0.0, 0.1, None), (0.1, 0.001, 0.0, 0.031),
+    (0.12, 0.002, 0.02, 0.024)])
 def test_every_used_frame_was_exposed_in_its_state(latency: float, jitter: float,
-                                                   drops: float) -> None:
-    model = timed(latency_s=latency, jitter_s=jitter, drop_rate=drops)
+                                                   drops: float,
+                                                   exposure: float | None) -> None:
+    model = timed(latency_s=latency, jitter_s=jitter, drop_rate=drops, exposure_s=exposure)
     rig = create_rig(timing=model, noise=False, seed=2, **SIZE)
     used: list[tuple[str, Frame, tuple[bool, ...]]] = []
 
