@@ -344,11 +344,12 @@ def _empty_line() -> LaserLine:
 
 def _difference(
     on: np.ndarray, off: np.ndarray | None, weights: tuple[float, float, float]
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Weighted, clipped on - off difference, (h, w) C-contiguous, 8-bit levels.
 
     uint8 where that is exact (uint8 frames, one channel of weight 1: the saturating
-    subtraction is ``clip(on - off, 0)``), float32 otherwise.
+    subtraction is ``clip(on - off, 0)``), float32 otherwise; with the 32-column block
+    maxima when the compiled kernel made them on the way (else None).
     """
     scale = 1.0 / _U16_PER_U8 if on.dtype == np.uint16 else 1.0
     if on.ndim == 2:
@@ -360,8 +361,10 @@ def _difference(
         # The default red laser: a quarter of float32's memory traffic and no clip pass.
         # Subtracting all three channels first is cheaper than extracting two.
         c = channels[0][0]
+        if off is not None and c is not None and laser_kernels.AVAILABLE:
+            return laser_kernels.channel_difference(on, off, c)  # one pass, same values
         d = on if off is None else cv2.subtract(on, off)
-        return np.ascontiguousarray(d if c is None else cv2.extractChannel(d, c))
+        return np.ascontiguousarray(d if c is None else cv2.extractChannel(d, c)), None
     if len(channels) == 1:
         c, w = channels[0]
         a = on if c is None else cv2.extractChannel(on, c)
@@ -383,7 +386,7 @@ def _difference(
         d = cv2.transform(src, m)
     d = np.ascontiguousarray(d, dtype=np.float32).reshape(on.shape[:2])
     np.maximum(d, 0.0, out=d)
-    return d
+    return d, None
 
 
 def _blur_kernel(sigma: float) -> np.ndarray:
@@ -464,14 +467,14 @@ def extract_line(
         off = off[y0:y1, x0:x1]
 
     weights = params.channel_weights
-    d = _difference(on, off, weights)
+    d, blocks = _difference(on, off, weights)
     h, w = d.shape
     r = np.arange(h)
     g = _blur_kernel(params.smooth_sigma)
     # The compiled kernels blur only where the blurred row can matter (laser_kernels).
     compiled = laser_kernels.AVAILABLE and d.dtype == np.uint8
     if compiled:
-        j, peak_s, bmax = laser_kernels.row_peaks(d, g, math.ceil(params.min_contrast))
+        j, peak_s, bmax = laser_kernels.row_peaks(d, g, math.ceil(params.min_contrast), blocks)
     else:
         s = cv2.sepFilter2D(d, cv2.CV_32F, g[:, None], np.ones((1, 1), np.float32),
                             borderType=cv2.BORDER_REPLICATE)
@@ -481,6 +484,12 @@ def extract_line(
     # search starts from the top of the profile.
     nb = d[r[:, None], np.clip(j[:, None] + np.arange(-1, 2), 0, w - 1)]
     j = np.clip(j + nb.argmax(axis=1) - 1, 0, w - 1)
+    # A row whose peak pixel is below the contrast threshold is dropped whatever follows,
+    # so the per-row work below is done for the others only: image rows ri, and r
+    # indexes them.
+    ri = np.flatnonzero(d[r, j] >= params.min_contrast)
+    j, peak_s = j[ri], peak_s[ri]
+    r = np.arange(len(ri))
 
     # Columns around the peak pixel; the width search needs up to max_width/2 + 1 per side.
     half_w = max(math.ceil(params.max_width / 2.0) + 1, int(params.window))
@@ -490,7 +499,7 @@ def extract_line(
     cols_c = np.clip(cols, 0, w - 1)
     # NaN outside the frame: never "below half maximum", so a stripe cut by the edge
     # has no measurable width and is dropped rather than mis-measured.
-    win = np.where(inside, d[r[:, None], cols_c], np.float32(np.nan)).astype(np.float64)
+    win = np.where(inside, d[ri[:, None], cols_c], np.float32(np.nan)).astype(np.float64)
 
     k = half_w  # index of the peak pixel in win
     peak = win[:, k]
@@ -521,7 +530,7 @@ def extract_line(
         grow = np.ceil(np.nan_to_num(width, posinf=0.0, neginf=0.0))
         half_fit = np.clip(grow, params.window, half_w).astype(np.int64)
     else:
-        half_fit = np.full(h, params.window, np.int64)
+        half_fit = np.full(len(ri), params.window, np.int64)
     in_fit = np.abs(offs)[None, :] <= half_fit[:, None]
 
     # Saturated laser-on pixels are excluded from the log fit; a saturated peak uses
@@ -529,7 +538,7 @@ def extract_line(
     level = params.saturation_level
     if level is None:
         level = float(np.iinfo(on.dtype).max)
-    sat = _saturated(on, r[:, None], cols_c, weights, level) & inside
+    sat = _saturated(on, ri[:, None], cols_c, weights, level) & inside
     sat_peak = sat[:, k - 1 : k + 2].any(axis=1)
 
     # The floor drops dim flank samples: their log is mostly noise and background
@@ -542,7 +551,7 @@ def extract_line(
     # the lower of the two shoulder levels just outside the half-maximum crossings,
     # where a Gaussian is below 1 % of its peak; the lower one, so that something
     # bright on one side cannot eat into the stripe.
-    pedestal = shoulder_pedestal(d, r, j, width, peak)
+    pedestal = shoulder_pedestal(d, ri, j, width, peak)
     lifted = np.nan_to_num(win) - pedestal[:, None]
 
     bright = (lifted > params.fit_floor * peak[:, None]) | (np.abs(offs) <= 1)[None, :]
@@ -568,16 +577,20 @@ def extract_line(
     pre_ok = (peak >= params.min_contrast) & (width <= params.max_width) & fit_ok
     if compiled:
         # Rows already rejected skip the test (bound +inf).
-        bound = np.where(pre_ok, params.secondary_ratio * peak_s, np.inf)
-        secondary = laser_kernels.row_secondary(d, g, bmax, j, np.floor(excl).astype(np.int64),
-                                                bound.astype(np.float64))
+        full = np.full(h, np.inf)
+        full[ri] = np.where(pre_ok, params.secondary_ratio * peak_s, np.inf)
+        j_full = np.zeros(h, np.int64)
+        j_full[ri] = j
+        excl_full = np.zeros(h, np.int64)
+        excl_full[ri] = np.floor(excl).astype(np.int64)
+        secondary = laser_kernels.row_secondary(d, g, bmax, j_full, excl_full, full)[ri]
     else:
         zoffs = np.where(np.abs(offs)[None, :] <= excl[:, None], offs[None, :], 0)
-        s[r[:, None], np.clip(j[:, None] + zoffs, 0, w - 1)] = 0.0
-        secondary = s.max(axis=1)
+        s[ri[:, None], np.clip(j[:, None] + zoffs, 0, w - 1)] = 0.0
+        secondary = s[ri].max(axis=1)
 
     ok = pre_ok & (secondary <= params.secondary_ratio * peak_s)
-    rows = r[ok] + y0
+    rows = ri[ok] + y0
     cols = j[ok] + offset[ok] + x0
     runs = run_ids(rows, cols, width[ok], params.max_jump)
     keep = np.bincount(runs)[runs] >= params.min_run if runs.size else np.ones(0, bool)
@@ -586,7 +599,7 @@ def extract_line(
         # Dropping short runs leaves the others whole, so their numbering still holds.
         runs = runs[keep]
     if params.subsurface and rows.size:
-        sel = np.flatnonzero(ok)[keep]
+        sel = ri[np.flatnonzero(ok)[keep]]
         # Window on the fitted centre, not the peak pixel: a skewed profile's peak sits
         # on its steep side, and a window there would cut the tail off.
         c0 = np.clip(np.rint(cols - x0).astype(np.int64), 0, w - 1)

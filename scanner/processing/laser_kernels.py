@@ -35,7 +35,7 @@ try:
 except ImportError:  # pragma: no cover - numba is a dependency; this keeps a fallback
     njit = None
 
-__all__ = ["AVAILABLE", "row_peaks", "row_secondary"]
+__all__ = ["AVAILABLE", "channel_difference", "row_peaks", "row_secondary", "smooth_along"]
 
 #: Whether the compiled kernels can be used.
 AVAILABLE = njit is not None
@@ -92,7 +92,7 @@ def _gsum(g: np.ndarray) -> float:
     return total * _SLACK
 
 
-def _row_peaks(d: np.ndarray, g: np.ndarray, floor: int
+def _row_peaks(d: np.ndarray, g: np.ndarray, floor: int, bmax: np.ndarray, filled: bool
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     h, w = d.shape
     r = (g.shape[0] - 1) // 2
@@ -100,12 +100,12 @@ def _row_peaks(d: np.ndarray, g: np.ndarray, floor: int
     nb = (w + _BLOCK - 1) // _BLOCK
     j = np.zeros(h, np.int64)
     peak = np.zeros(h, np.float32)
-    bmax = np.zeros((h, nb), np.int64)
     for i in range(h):
         row = d[i]
         m = 0
         for b in range(nb):
-            bmax[i, b] = _block_max(row, b * _BLOCK, min((b + 1) * _BLOCK, w))
+            if not filled:
+                bmax[i, b] = _block_max(row, b * _BLOCK, min((b + 1) * _BLOCK, w))
             m = max(m, bmax[i, b])
         if m < floor:
             continue  # no pixel reaches the contrast threshold: the row is dropped anyway
@@ -140,7 +140,58 @@ def _row_secondary(d: np.ndarray, g: np.ndarray, bmax: np.ndarray, j: np.ndarray
     return out
 
 
+def _channel_difference(on: np.ndarray, off: np.ndarray, c: int
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    h, w = on.shape[0], on.shape[1]
+    nb = (w + _BLOCK - 1) // _BLOCK
+    out = np.empty((h, w), np.uint8)
+    bmax = np.zeros((h, nb), np.int64)
+    for i in range(h):
+        ro = out[i]
+        for k in range(w):
+            a = on[i, k, c]
+            b = off[i, k, c]
+            ro[k] = a - b if a > b else 0  # cv2.subtract's saturation at 0
+        for bb in range(nb):  # the row is in cache: its block maxima cost little now
+            m = np.uint8(0)
+            for k in range(bb * _BLOCK, min((bb + 1) * _BLOCK, w)):
+                m = max(m, ro[k])
+            bmax[i, bb] = m
+    return out, bmax
+
+
+def _smooth_along(rows: np.ndarray, cols: np.ndarray, runs: np.ndarray, g: np.ndarray,
+                  mean: float) -> np.ndarray:
+    n = rows.shape[0]
+    r = (g.shape[0] - 1) // 2
+    out = np.empty(n)
+    for i in range(n):
+        s0 = s1 = s2 = t0 = t1 = 0.0
+        lo = i
+        while lo > 0 and runs[lo - 1] == runs[i] and rows[i] - rows[lo - 1] <= r:
+            lo -= 1
+        k = lo
+        while k < n and runs[k] == runs[i] and rows[k] - rows[i] <= r:
+            t = rows[k] - rows[i]
+            wt = g[t + r]
+            y = cols[k] - mean
+            s0 += wt
+            s1 += wt * t
+            s2 += wt * t * t
+            t0 += wt * y
+            t1 += wt * y * t
+            k += 1
+        det = s0 * s2 - s1 * s1
+        if det > 1e-9 * s0 * s0:
+            out[i] = (s2 * t0 - s1 * t1) / det + mean
+        else:
+            out[i] = t0 / s0 + mean
+    return out
+
+
 if njit is not None:
+    _smooth_along = njit(cache=True, nogil=True)(_smooth_along)
+    _channel_difference = njit(cache=True, nogil=True)(_channel_difference)
     _blur_at = njit(cache=True, nogil=True, inline="always")(_blur_at)
     _block_max = njit(cache=True, nogil=True, inline="always")(_block_max)
     _best_outside = njit(cache=True, nogil=True)(_best_outside)
@@ -149,7 +200,55 @@ if njit is not None:
     _row_secondary = njit(cache=True, nogil=True)(_row_secondary)
 
 
-def row_peaks(d: np.ndarray, g: np.ndarray, floor: int
+def channel_difference(on: np.ndarray, off: np.ndarray, channel: int
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """``clip(on[..., channel] - off[..., channel], 0)`` of two uint8 BGR frames in one pass,
+    with the block maxima :func:`row_peaks` needs.
+
+    Parameters
+    ----------
+    on, off : (h, w, 3) uint8 arrays
+        Laser-on and laser-off frames.
+    channel : int
+        0, 1 or 2 (BGR).
+
+    Returns
+    -------
+    d : (h, w) uint8 array, C-contiguous
+        Equal to ``cv2.extractChannel(cv2.subtract(on, off), channel)``, reading each
+        frame once.
+    bmax : (h, ceil(w / 32)) int64 array
+        Maximum of each 32-column block of ``d`` (pass to :func:`row_peaks`).
+    """
+    return _channel_difference(on, off, int(channel))
+
+
+def smooth_along(rows: np.ndarray, cols: np.ndarray, runs: np.ndarray, g: np.ndarray,
+                 mean: float) -> np.ndarray:
+    """The local weighted line fit of :func:`scanner.processing.stripe_fit.smooth_along`,
+    point by point (the same values to rounding).
+
+    Parameters
+    ----------
+    rows : (M,) int64 array
+        Image rows, increasing; consecutive within a run.
+    cols : (M,) float64 array
+        Stripe centres, pixels.
+    runs : (M,) int64 array
+        Run index of each point.
+    g : (2r + 1,) float64 array
+        Weights of the neighbours at row offsets ``-r .. r``.
+    mean : float
+        Subtracted from ``cols`` in the sums (conditioning), added back.
+
+    Returns
+    -------
+    (M,) float64 array
+    """
+    return _smooth_along(rows, cols, runs, g, float(mean))
+
+
+def row_peaks(d: np.ndarray, g: np.ndarray, floor: int, bmax: np.ndarray | None = None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Argmax and maximum of each row of ``d`` blurred along the rows by ``g``.
 
@@ -162,6 +261,8 @@ def row_peaks(d: np.ndarray, g: np.ndarray, floor: int
     floor : int
         Rows whose brightest pixel is below this (8-bit levels) are skipped:
         ``j`` 0 and ``peak`` 0 there.
+    bmax : (h, ceil(w / 32)) int64 array or None
+        The block maxima of ``d`` when already known (:func:`channel_difference`).
 
     Returns
     -------
@@ -172,7 +273,11 @@ def row_peaks(d: np.ndarray, g: np.ndarray, floor: int
     bmax : (h, ceil(w / 32)) int64 array
         Maximum of each 32-column block, for :func:`row_secondary`.
     """
-    return _row_peaks(d, g, int(floor))
+    h, w = d.shape
+    if bmax is None:
+        return _row_peaks(d, g, int(floor), np.zeros((h, (w + _BLOCK - 1) // _BLOCK), np.int64),
+                          False)
+    return _row_peaks(d, g, int(floor), bmax, True)
 
 
 def row_secondary(d: np.ndarray, g: np.ndarray, bmax: np.ndarray, j: np.ndarray,

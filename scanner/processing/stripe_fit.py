@@ -25,6 +25,8 @@ import math
 import numpy as np
 from scipy.ndimage import correlate1d
 
+from scanner.processing import laser_kernels
+
 __all__ = ["log_parabola_offset", "run_ids", "shoulder_pedestal", "smooth_along",
            "subsurface_shift"]
 
@@ -82,6 +84,11 @@ def smooth_along(rows: np.ndarray, cols: np.ndarray, runs: np.ndarray,
     if sigma <= 0.0 or cols.size < 2:
         return cols.copy()
     radius = max(1, math.ceil(3.0 * sigma))
+    if laser_kernels.AVAILABLE:
+        t = np.arange(-radius, radius + 1, dtype=np.float64)
+        return laser_kernels.smooth_along(np.asarray(rows, np.int64), cols,
+                                          np.asarray(runs, np.int64),
+                                          np.exp(-0.5 * (t / sigma) ** 2), cols.mean())
     # Lay the points out on one axis, runs separated by empty slots, so one
     # correlation serves every run without mixing them.
     pos = rows - rows[0] + runs * (2 * radius + 1)

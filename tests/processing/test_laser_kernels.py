@@ -70,3 +70,29 @@ def test_extract_line_is_the_same_without_the_kernels(params: LineParams,
         np.testing.assert_array_equal(a.rows, b.rows)
         np.testing.assert_allclose(a.cols, b.cols, rtol=0, atol=1e-9)
         np.testing.assert_array_equal(a.peak, b.peak)
+
+
+def test_channel_difference_and_smoothing_match_their_numpy_forms() -> None:
+    import cv2
+
+    from scanner.processing import stripe_fit
+
+    rng = np.random.default_rng(11)
+    on = rng.integers(0, 256, (37, 101, 3), dtype=np.uint8)
+    off = rng.integers(0, 256, (37, 101, 3), dtype=np.uint8)
+    for c in range(3):
+        d, bmax = laser_kernels.channel_difference(on, off, c)
+        np.testing.assert_array_equal(d, cv2.extractChannel(cv2.subtract(on, off), c))
+        padded = np.pad(d, ((0, 0), (0, 128 - 101)))
+        np.testing.assert_array_equal(bmax, padded.reshape(37, 4, 32).max(axis=2))
+    rows = np.r_[np.arange(5, 60), np.arange(70, 72), np.arange(80, 130)]
+    cols = 300 + np.cumsum(rng.normal(0, 0.3, rows.size))
+    runs = stripe_fit.run_ids(rows, cols, np.zeros_like(cols), 2.0)
+    fast = stripe_fit.smooth_along(rows, cols, runs, 2.5)
+    try:
+        laser_kernels.AVAILABLE = False
+        slow = stripe_fit.smooth_along(rows, cols, runs, 2.5)
+    finally:
+        laser_kernels.AVAILABLE = True
+    np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-9)
+    assert np.abs(fast - cols).max() > 0.01  # it did smooth
