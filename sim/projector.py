@@ -221,10 +221,7 @@ class SimProjector(Projector):
             Time on :attr:`clock` from which the host may take the pattern to be on
             screen: now plus the host's ``latency_s``.
         """
-        shown = super().show(image)
-        if self.clock is MONOTONIC:
-            return shown  # real time: what every projector returns
-        return self.clock.now() + self.latency_s
+        return super().show(image)  # on self.clock, like every projector
 
     def pattern_at(self, t: float | None = None) -> np.ndarray | None:
         """The pattern on screen at a time.

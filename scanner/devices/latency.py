@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import logging
 import statistics
-import time
 from dataclasses import dataclass
 
 import cv2
@@ -95,15 +94,18 @@ def measure_camera_lag(controller: Board, camera: Camera, laser: int = 0, *,
         at the table, too bright a room), or a switch never shows within
         ``timeout_s``.
     """
+    # Switch times, frame times and deadlines are all on the camera's clock (real time
+    # on hardware; the timed simulator's otherwise).
+    clock = camera.clock
     saved = camera.timestamp_lag_s
     camera.timestamp_lag_s = 0.0
     try:
         controller.lasers_off()
-        time.sleep(0.5)
-        off = _grey(camera.capture(timeout=timeout_s, not_before=time.monotonic()).image)
+        clock.sleep(0.5)
+        off = _grey(camera.capture(timeout=timeout_s, not_before=clock.now()).image)
         controller.set_laser(laser, True)
-        time.sleep(0.5)
-        on = _grey(camera.capture(timeout=timeout_s, not_before=time.monotonic()).image)
+        clock.sleep(0.5)
+        on = _grey(camera.capture(timeout=timeout_s, not_before=clock.now()).image)
         diff = on - off
         threshold = max(20.0, 0.5 * float(np.percentile(diff, 99.9)))
         mask = diff > threshold
@@ -121,9 +123,9 @@ def measure_camera_lag(controller: Board, camera: Camera, laser: int = 0, *,
             # changed frame bounds the lag from above counted from before the command, a
             # stale one from below counted from after the reply, so the round trip (long
             # on a loaded machine) never makes the lag too small.
-            before = time.monotonic()
+            before = clock.now()
             controller.set_laser(laser, state)
-            t0 = time.monotonic()
+            t0 = clock.now()
             latest_stale = float("nan")
             while True:
                 frame = camera.capture(timeout=timeout_s, not_before=before)
@@ -136,12 +138,12 @@ def measure_camera_lag(controller: Board, camera: Camera, laser: int = 0, *,
                     break
                 latest_stale = max(frame.timestamp - t0, latest_stale) \
                     if np.isfinite(latest_stale) else frame.timestamp - t0
-                if time.monotonic() - t0 > timeout_s:
+                if clock.now() - t0 > timeout_s:
                     raise CameraError(f"camera {camera.name} never showed laser {laser} "
                                       f"switching {'on' if state else 'off'} within "
                                       f"{timeout_s:.1f} s")
             stale.append(latest_stale)
-            time.sleep(0.05 + 0.1 * np.random.default_rng(len(first)).random())  # vary phase
+            clock.sleep(0.05 + 0.1 * np.random.default_rng(len(first)).random())  # vary phase
         known = [s for s in stale if np.isfinite(s)]
         lag = max(max(known, default=0.0), min(first), 0.0)
         gaps = np.diff(np.sort(stamps))

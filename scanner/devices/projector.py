@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import abc
 import logging
-import time
 
 import numpy as np
+
+from scanner.devices.clock import MONOTONIC, Clock
 
 # ProjectorError lives with the other typed errors; it is re-exported here, where
 # projector code has always found it.
@@ -40,6 +41,8 @@ class Projector(abc.ABC):
 
     #: The display the projector is (SDL index), or None when it is not a screen.
     display: int | None = None
+    #: The clock :meth:`show` returns times on (the camera's: real time on hardware).
+    clock: Clock = MONOTONIC
 
     def __init__(self, name: str, size: tuple[int, int], latency_s: float = 0.0) -> None:
         self.name = name
@@ -61,7 +64,8 @@ class Projector(abc.ABC):
         Returns
         -------
         float
-            ``time.monotonic`` time from which the pattern is on screen.
+            Time on :attr:`clock` (``time.monotonic`` on hardware) from which the
+            pattern is on screen.
 
         Raises
         ------
@@ -77,7 +81,7 @@ class Projector(abc.ABC):
                 f"projector {self.name} shows {w}x{h} uint8 patterns, got {img.shape} {img.dtype}")
         self._show(img)
         self.shown += 1
-        return time.monotonic() + self.latency_s
+        return self.clock.now() + self.latency_s
 
     def blank(self) -> float:
         """Show black (on every way out of a scan, like lasers off)."""

@@ -209,7 +209,7 @@ class LiveView:
         for spec in self.lasers:
             board.set_laser(spec.output, spec.name in on)
         self._physical = on
-        return time.monotonic()
+        return self.rig.camera.clock.now()  # the time frames are stamped on
 
     def _free_frames(self) -> None:
         s = self.settings

@@ -40,6 +40,17 @@ def test_lag_is_measured_within_a_few_milliseconds(lagging: SimRig) -> None:
     assert lagging.camera.timestamp_lag_s == 0.0  # restored
 
 
+def test_lag_is_measured_on_the_timed_simulator_clock() -> None:
+    # Frames on a 30 frames/s clock, 100 ms late, stamped 40 ms after their exposure.
+    rig = create_rig(width=160, height=120, noise=False, stamp_lag_s=0.04, timing="webcam30")
+    with rig:
+        t0 = rig.clock.now()
+        m = measure_camera_lag(rig.controller, rig.camera, 0)
+        assert rig.clock.now() - t0 > 1.0  # simulated seconds passed, not real ones
+    assert 0.04 - 0.005 <= m.lag_s <= 0.04 + 1 / 30 + 0.005, m.summary()
+    assert m.frame_period_s == pytest.approx(1 / 30, rel=0.05)
+
+
 def test_an_honest_camera_measures_no_lag() -> None:
     rig = create_rig(width=320, height=240, noise=False)
     try:
