@@ -95,6 +95,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     scan.add_argument("--sim-light", type=float, default=1.0, metavar="F",
                       help="simulator: room light (ambient and the lamp, which also lights the "
                            "laser-off frames) as a fraction of normal (0.05: a dark room)")
+    scan.add_argument("--sim-timing", default=None, metavar="MODEL",
+                      help="simulator: run on a simulated clock with device timing (webcam30: "
+                           "30 frames/s, 100 ms latency, a Ciclop table); the scan's device "
+                           "time is then printed")
+    scan.add_argument("--pacing", choices=("auto", "stream", "wait"), default="auto",
+                      help="stream: lasers, patterns and moves timed to the camera's frames; "
+                           "wait: each frame waited for; auto (default): stream when the "
+                           "camera streams")
     add_model_options(scan)
     scan.add_argument("--no-progress", action="store_true", help="no progress bar")
     scan.set_defaults(func=cmd_scan)
@@ -109,6 +117,9 @@ def _rig_options(args: argparse.Namespace) -> RigOptions:
         if args.sim_pose:
             raise InputError("--sim-pose turns the simulator's object; on a real scanner, "
                              "turn the object by hand")
+        if args.sim_timing:
+            raise InputError("--sim-timing is for the simulator (--sim); real devices take "
+                             "the time they take")
         if args.calibration is None:
             raise InputError("--calibration FILE is needed for a real scanner (make one with "
                              "`triscan calibrate`)")
@@ -131,7 +142,7 @@ def _rig_options(args: argparse.Namespace) -> RigOptions:
                             projector=structured, faults=parse_sim_faults(args.sim_faults),
                             camera_lag_s=lag, timeout_s=args.timeout,
                             realism=args.sim_realism, material=args.sim_material,
-                            light=args.sim_light)
+                            light=args.sim_light, timing=args.sim_timing)
 
 
 def cmd_scan(args: argparse.Namespace) -> int:
@@ -168,13 +179,13 @@ def cmd_scan(args: argparse.Namespace) -> int:
             cal_path = args.calibration
         calibration = Calibration.load(cal_path)
         if args.mode == "structured":
-            settings = StructuredSettings(steps=args.steps or 12)
+            settings = StructuredSettings(steps=args.steps or 12, pacing=args.pacing)
         else:
             laser, texture = rig.camera_controls()
             settings = ScanSettings(
                 steps=args.steps or 200,
                 lasers=laser_names(args.lasers, [las.name for las in calibration.lasers]),
-                laser_controls=laser, texture_controls=texture,
+                laser_controls=laser, texture_controls=texture, pacing=args.pacing,
                 line=LineParams(subsurface=args.translucent))
         job = ScanJob(rig, calibration, settings, session=args.session,
                       keep_frames=args.keep_frames, models=models, outputs=outputs)
@@ -193,7 +204,9 @@ def run_job(job: ScanJob, calibration: Calibration, outputs: Outputs, models: Mo
     total = job.plan.settings.steps
     bar = progress_bar(total, disabled=no_progress, initial=job.steps_before)
     job.subscribe(bar)
-    t0 = time.perf_counter()
+    # A simulator's clock (simulated seconds with --sim-timing); hardware is not opened here.
+    clock = job.rig.camera.clock if job.rig.simulation_seconds is not None else None
+    t0, device0 = time.perf_counter(), (0.0 if clock is None else clock.now())
     try:
         result = job.run()
     finally:
@@ -203,6 +216,8 @@ def run_job(job: ScanJob, calibration: Calibration, outputs: Outputs, models: Mo
     timing = f"{elapsed:.1f} s" + ("" if render_s is None else
                                    f" (rendering {render_s:.1f} s, triscan "
                                    f"{elapsed - render_s:.1f} s)")
+    if clock is not None and clock.simulated:
+        timing += f"; device time {clock.now() - device0:.1f} s on the simulated clock"
 
     def written(files: ScanFiles) -> None:
         say(f"{len(files.points)} points from {result.steps_done} of {result.steps_total} "

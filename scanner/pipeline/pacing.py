@@ -321,9 +321,12 @@ class PacedCapture:
 
     # ------------------------------------------------------------------ frames
 
-    def _wanted_from(self) -> float:
+    def _wanted_from(self, until: float) -> float:
+        # Frames exposed before the oldest shot still waiting are not wanted; with none
+        # waiting, no frame delivered by ``until`` is (a new shot's state can only begin
+        # after this read returns), so they go back to the driver unread.
         open_slots = [s.held_from for s in self._slots if not s.resolved]
-        return min(open_slots) if open_slots else self.clock.now()
+        return min(open_slots) if open_slots else until
 
     def pump(self, until: float) -> None:
         """Read every frame delivered until ``until`` (s on the clock) and assign it.
@@ -334,7 +337,7 @@ class PacedCapture:
             When a shot's frame is ``timeout_s`` overdue.
         """
         while True:
-            frame = self.camera.read(until, not_before=self._wanted_from())
+            frame = self.camera.read(until, not_before=self._wanted_from(until))
             if frame is None:
                 break
             self.frames_read += 1
