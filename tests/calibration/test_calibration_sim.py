@@ -19,7 +19,8 @@ from calibration.report import write_report
 from calibration.routine import CalibrationSettings, capture, solve
 from scanner.devices.controller import Controller
 from scanner.io.calibration_file import Calibration
-from scanner.pipeline.laser_scan import ScanSettings, run_scan
+from scanner.models.cloud import PointCloud
+from scanner.pipeline.laser_scan import ScanSettings, laser_step_cloud, run_scan
 from sim.backend import create_rig
 from sim.truth import evaluate, laser_agreement
 
@@ -92,17 +93,30 @@ def test_scan_with_the_calibrated_file(calibrated, tmp_path) -> None:
     _, outcome, _ = calibrated
     path = tmp_path / "calibration.json"
     outcome.calibration.save(path)
-    results = {}
-    for name in ("truth", "calibrated"):
-        rig = create_rig(object="vase", seed=12)
-        cal = rig.ground_truth if name == "truth" else Calibration.load(path)
-        try:
-            with Controller(rig.port) as controller:
-                scan = run_scan(controller, rig.camera, cal, ScanSettings(steps=200))
-            results[name] = (evaluate(rig.rig, rig.obj, scan.cloud.points),
-                             laser_agreement(scan.cloud))
-        finally:
-            rig.close()
+
+    class Steps:  # keeps each step's stripe pixels, to triangulate with both files
+        done: set[int] = set()  # noqa: RUF012 - one scan, never resumed
+        keep_frames = False
+        records: dict[int, dict] = {}  # noqa: RUF012
+
+        def record(self, step, data, frames) -> None:
+            self.records[step] = data
+
+    rig = create_rig(object="vase", seed=12)
+    settings = ScanSettings(steps=200)
+    steps = Steps()
+    try:
+        with Controller(rig.port) as controller:
+            run_scan(controller, rig.camera, rig.ground_truth, settings, sink=steps)
+        results = {}
+        # The same frames, triangulated with the true and the calibrated geometry.
+        for name, cal in (("truth", rig.ground_truth), ("calibrated", Calibration.load(path))):
+            cloud = PointCloud.concatenate([laser_step_cloud(rec, k, cal, settings)
+                                            for k, rec in sorted(steps.records.items())])
+            results[name] = (evaluate(rig.rig, rig.obj, cloud.points), laser_agreement(cloud))
+    finally:
+        rig.close()
+    assert len(steps.records) == 200
     truth_acc, _ = results["truth"]
     acc, (agree_rms, overlap) = results["calibrated"]
     print(f"truth: {truth_acc.summary()}\ncalibrated: {acc.summary()}; "
