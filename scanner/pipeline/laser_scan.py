@@ -484,7 +484,8 @@ def _paced_steps(controller: Board, camera: Camera, lasers: list[LaserCalibratio
     at the end of one step is the first of the next and needs no switch.  Done
     steps go to a worker that extracts and records them while the table turns;
     a step with a shot that got no fresh frame (a dropped frame) is taken again
-    after the others, the table turning on to it (never back).
+    as soon as that is known (its frames come a latency later, during the next
+    move), the table coming back to it from the step before.
     """
     clock = camera.clock
     control = tally._control
@@ -548,7 +549,7 @@ def _paced_steps(controller: Board, camera: Camera, lasers: list[LaserCalibratio
                                       f"{STEP_TRIES} tries (frames lost, or a frame clock the "
                                       "camera does not keep)")
                 log.info("step %d: a frame was lost; taking it again", step)
-                queue.append((step, attempt + 1))
+                queue.appendleft((step, attempt + 1))  # at once, while the table is near
                 misses["count"] += 1
                 if not misses["patient"] and misses["count"] > max(3, 0.1 * index):
                     misses["patient"] = True
@@ -570,15 +571,19 @@ def _paced_steps(controller: Board, camera: Camera, lasers: list[LaserCalibratio
                 worker.check()
                 nominal = settings.start_deg + step * 360.0 / settings.steps
                 # A step taken again is approached in the scan's direction, a turn on.
-                turns = max(0, math.ceil((position - nominal) / 360.0 - 1e-9)) if attempt else 0
                 t1 = time.perf_counter()
-                position = capture.move(controller, nominal + 360.0 * turns)
+                if attempt and position > nominal - 1e-9:
+                    # Taken again after the table went on: back to the step before, then
+                    # forward onto it, so that every step is approached the same way
+                    # (backlash).
+                    capture.move(controller, nominal - 360.0 / settings.steps)
+                position = capture.move(controller, nominal)
                 tally.seconds["move"] += time.perf_counter() - t1
-                angles[(step, attempt)] = position - 360.0 * turns
-                # Taken again, or on a camera that misses its frame clock: each shot is held
-                # until its frame is delivered (slower, but it cannot miss).
+                angles[(step, attempt)] = position
+                # Taken a third time, or on a camera that misses its frame clock: each shot is
+                # held until its frame is delivered (slower, but it cannot miss).
                 capture.take((step, attempt), shots if index % 2 == 0 else shots[::-1],
-                             hold=attempt > 0 or misses["patient"])
+                             hold=attempt > 1 or misses["patient"])
                 index += 1
             else:
                 capture.flush()
