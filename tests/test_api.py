@@ -54,7 +54,10 @@ def _sim(**kw) -> scanner.SimulatorOptions:
     return scanner.SimulatorOptions(width=160, height=120, noise=False, **kw)
 
 
-def test_job_pauses_resumes_and_stops_from_another_thread(tmp_path: Path) -> None:
+@pytest.mark.parametrize("timing", [None, "webcam30"])
+def test_job_pauses_resumes_and_stops_from_another_thread(tmp_path: Path,
+                                                          timing: str | None) -> None:
+    # Untimed: the wait-for-each-frame loop; webcam30: the paced loop with its worker.
     events: list[scanner.Event] = []
     at_step = {3: threading.Event(), 6: threading.Event()}
     paused = threading.Event()
@@ -66,7 +69,7 @@ def test_job_pauses_resumes_and_stops_from_another_thread(tmp_path: Path) -> Non
         if isinstance(event, scanner.Paused):
             paused.set()
 
-    with scanner.open_rig(_sim()) as rig:
+    with scanner.open_rig(_sim(timing=timing)) as rig:
         job = scanner.ScanJob(rig, rig.exact_calibration(), scanner.ScanSettings(steps=40),
                               session=tmp_path / "s")
         job.subscribe(listen)
@@ -93,17 +96,18 @@ def test_job_pauses_resumes_and_stops_from_another_thread(tmp_path: Path) -> Non
     stopped = next(e for e in events if isinstance(e, scanner.Stopped))
     assert stopped.by_user and stopped.error is None
     steps = [e.step for e in events if isinstance(e, scanner.StepDone)]
-    assert steps == list(range(result.steps_done))
+    # A paced step with a lost frame is taken again at once, so it may come one late.
+    assert sorted(steps) == list(range(result.steps_done))
     assert all(e.eta_s is not None and e.eta_s >= 0 for e in events
                if isinstance(e, scanner.StepDone))
 
     # The session has every step done; resuming it gives the uninterrupted scan.
-    assert sorted(scanner.read_session(tmp_path / "s").records) == steps
+    assert sorted(scanner.read_session(tmp_path / "s").records) == sorted(steps)
     job = scanner.resume_session(tmp_path / "s")
     assert job.steps_before == len(steps)
     resumed = job.run()
     assert resumed.complete
-    with scanner.open_rig(_sim()) as rig:
+    with scanner.open_rig(_sim(timing=timing)) as rig:
         whole = scanner.ScanJob(rig, rig.exact_calibration(),
                                 scanner.ScanSettings(steps=40)).run()
     assert np.array_equal(resumed.cloud.points, whole.cloud.points)

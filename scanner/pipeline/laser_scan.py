@@ -562,6 +562,7 @@ def _paced_steps(controller: Board, camera: Camera, lasers: list[LaserCalibratio
                 capture.flush()
                 state(frozenset(), False)()  # no laser left on while paused
                 hand_over()
+                worker.drain()  # every step taken is recorded before the pause
                 control.checkpoint()  # waits while paused
                 continue
             if queue:

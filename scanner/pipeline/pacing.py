@@ -466,15 +466,23 @@ class StepWorker(Generic[T]):
     def _run(self) -> None:
         while True:
             stop, item = self._queue.get()
-            if stop:
-                return
-            if self._error is not None:
-                continue  # failed: drain without working, so put() never blocks forever
             try:
+                if stop:
+                    return
+                if self._error is not None:
+                    continue  # failed: drain without working, so put() never blocks forever
                 self._work(item)
                 self.done += 1
             except BaseException as exc:  # handed to the capture thread by check()
                 self._error = exc
+            finally:
+                self._queue.task_done()
+
+    def drain(self) -> None:
+        """Wait until every queued item is done (before a pause, say); raises the worker's
+        error."""
+        self._queue.join()
+        self.check()
 
     def check(self) -> None:
         """Raise the worker's exception, if it failed."""

@@ -268,6 +268,9 @@ def _paced_patterns(controller: Board, camera: Camera, projector: Projector,
                     if getattr(control, "pause_requested", False):
                         capture.flush()
                         projector.blank()
+                        for key, frames in capture.finished():
+                            worker.put((key[0], angles.pop(key), frames))
+                        worker.drain()  # every step taken is recorded before the pause
                     control.checkpoint()
                 worker.check()
                 nominal = settings.start_deg + step * 360.0 / settings.steps
