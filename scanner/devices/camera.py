@@ -265,25 +265,28 @@ class Camera(abc.ABC):
         if self._closed:
             raise CameraError(f"camera {self.name} is closed")
         return self._next_frame(until, -math.inf if not_before is None else not_before,
-                          settled=False)[0]
+                                settled=False, quiet=True)[0]
 
     def _next_frame(self, deadline: float, not_before: float | None, *,
-              settled: bool = True) -> tuple[Frame | None, int]:
+                    settled: bool = True, quiet: bool = False) -> tuple[Frame | None, int]:
         """The next fresh frame delivered by ``deadline`` (on :attr:`clock`), or None; and
         how many stale frames were dropped on the way.  ``settled``: also drop frames
-        exposed before the last control change."""
+        exposed before the last control change; ``quiet``: None when the backend times
+        out (else its :class:`CameraFrameTimeout` is raised, naming the camera)."""
         after = self._settled_after if settled else -math.inf
         wanted = after if not_before is None else max(not_before, after)
         hint = None if wanted == -math.inf else wanted + self.timestamp_lag_s
         clock = self.clock
         dropped = 0
         while True:
-            remaining = max(0.0, deadline - clock.now())
+            remaining = deadline - clock.now()
+            if remaining <= 0.0 and not quiet:
+                return None, dropped
             try:
-                image, raw_stamp = self._capture(remaining, hint)
+                image, raw_stamp = self._capture(max(0.0, remaining), hint)
             except CameraFrameTimeout:
-                if remaining > 0.0 and clock.now() < deadline:
-                    raise  # the backend gave up before the deadline: a real timeout
+                if not quiet:
+                    raise
                 return None, dropped
             stamp = raw_stamp - self.timestamp_lag_s
             if hint is not None and stamp < wanted:
