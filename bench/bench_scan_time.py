@@ -10,34 +10,38 @@ scan loop share one simulated clock, so the *device time* printed is what the
 scan would take on that hardware, exactly, however long this machine takes to
 render the frames (the wall time, printed beside it).
 
-For today's ``run_scan`` with 1 and 2 lasers it prints the device time, the
-wall time (and how much of it was rendering) and the camera-bound limit:
+For each number of steps (``--steps 200,400,800``), lasers (1, 2) and with
+and without a colour frame a step (25 ms exposure), it prints the device
+time, the wall time (and how much of it was rendering), the points and their
+RMS against the object's true surface for: the paced scan (``pacing="stream"``,
+:mod:`scanner.pipeline.pacing`), the wait-for-each-frame loop
+(``pacing="wait"``) and a Horus-style loop.  The camera-bound limit:
 
     limit = frames / fps + steps * move + exposure + latency
 
-where frames = steps * (1 + lasers) (a laser-off frame and one per laser),
-``move`` is one step's trapezoidal move (the table must stand still while any
-frame is exposed, so moves cannot overlap exposures), and the last frame's
-exposure and latency are paid once.  A loop that keeps the camera busy on
-every frame slot except while the table turns reaches it; the ratio says how
-far a loop is from it.
+where frames = steps * (1 + lasers [+ 1 colour frame]), ``move`` is one
+step's trapezoidal move (the table must stand still while any frame is
+exposed, so moves cannot overlap exposures), and the last frame's exposure
+and latency are paid once; the ratio says how far a loop is from it.  Device
+time does not depend on the resolution (``--resolution``, 320x240 by
+default); the accuracy rows (``--accuracy 1280x960``) compare both loops on
+full frames.  The Horus-style loop reads and throws away a fixed number of
+frames after every change (``--flush``, 2) instead of using frame times, and
+counts the frames it used that were exposed before the change (stale: the
+wrong laser or table angle).  Then structured light, ``--poses`` (12) table
+positions with the Gray code and the Gray code with phase shift, paced and
+waited.
 
-With ``--horus`` (default) it also times a Horus-style loop on the same model:
-a fixed number of frames read and thrown away after every change ("flush",
-``--flush``) instead of frame timestamps, and counts the frames it used that
-were exposed before the change (stale: the wrong laser or table angle).
+Figures (2026-12-22, ``webcam30``; the README's table): paced 1.01-1.12x the
+limit over all 12 laser configurations (200 steps, 2 lasers: 61.4 s against
+58.1 s; the wait loop 119.9 s, 2.07x; flush 2: 72.6 s with 599 of 600 frames
+stale), structured light 1.08x (Gray 28.4 s, 504 frames; waited 2.91x); at
+1280x960 both loops give 212,054 points, RMS 13.0 µm.
 
-Figures (2026-12-22, ``webcam30``, 200 steps, 1280x960; device time does not depend on
-the machine): today's ``run_scan`` 93.2 s with 1 laser (limit 51.4 s, 1.81x) and
-119.9 s with 2 (limit 58.1 s, 2.06x), no stale frame; each capture waits about
-half a frame for the next exposure start, then exposure and latency (130 ms).  The
-Horus-style loop with ``--flush 2`` takes 52.9 s and 72.6 s but 399 of 400 and 599
-of 600 frames it uses are stale (4 buffers and 100 ms of frames in flight); it needs
-``--flush 8`` for none: 132.9 s and 192.8 s (2.59x, 3.32x).
-
-Run: ``python bench/bench_scan_time.py [--steps 200] [--resolution 1280x960]
-[--lasers 1,2] [--flush 2] [--no-horus]``; ``--resolution 320x240 --steps 20``
-for a quick run.
+Run: ``python bench/bench_scan_time.py [--steps 200,400,800] [--lasers 1,2]
+[--no-texture] [--flush 2] [--no-horus] [--no-wait] [--poses 12]
+[--accuracy-steps 200]``; ``--steps 20 --accuracy-steps 0 --poses 0`` for a
+quick run.
 """
 
 from __future__ import annotations
