@@ -89,6 +89,38 @@ def time_incremental(images: list[np.ndarray], spec: GrayCodeSpec, runs: int
     return statistics.median(results[1:]), statistics.median(adds), max(adds[len(images):])
 
 
+def time_incremental_phase(runs: int) -> tuple[float, float, float]:
+    """IncrementalPhaseDecoder on a synthetic 1280x1024 view of a 1024x768 Gray code +
+    4-step phase capture: median seconds of the last ``add()`` plus ``result()``, and of
+    a whole ``decode_phase``; the valid share."""
+    from scanner.processing.structured.incremental import IncrementalPhaseDecoder
+    from scanner.processing.structured.phase import PhaseGraySpec, decode_phase
+
+    spec = PhaseGraySpec(1024, 768, steps=4, period_px=16.0)
+    rng = np.random.default_rng(0)
+    v, u = np.mgrid[0:1024, 0:1280]
+    x = np.clip(np.rint(0.75 * u + 8.0 * np.sin(v / 90.0)), 0, 1023).astype(np.int32)
+    y = np.clip(np.rint(0.72 * v + 10.0), 0, 767).astype(np.int32)
+    images = [np.clip(20 + 0.75 * p[y, x] + rng.normal(0, 2, x.shape), 0, 255).astype(np.uint8)
+              for p in spec.patterns()]
+    lasts, wholes = [], []
+    valid = 0.0
+    for _ in range(runs + 1):
+        dec = IncrementalPhaseDecoder(spec)
+        for i, img in enumerate(images[:-1]):
+            dec.add(i, img)
+        t0 = time.perf_counter()
+        dec.add(len(images) - 1, images[-1])
+        res = dec.result()
+        lasts.append(time.perf_counter() - t0)
+        valid = float(res.mask.mean())
+    for _ in range(max(1, runs // 2)):
+        t0 = time.perf_counter()
+        decode_phase(images, spec)
+        wholes.append(time.perf_counter() - t0)
+    return statistics.median(lasts[1:]), statistics.median(wholes), valid
+
+
 def _opencv(white_threshold: int, black_threshold: int):
     gcp = cv2.structured_light.GrayCodePattern.create(1024, 768)
     gcp.setWhiteThreshold(white_threshold)
@@ -204,6 +236,11 @@ def main() -> int:
     res, add_med, add_max = time_incremental(images, spec, args.runs)
     print(f"  IncrementalGrayDecoder: result() after the last frame median {1e3 * res:5.1f} ms; "
           f"add() median {1e3 * add_med:4.1f} ms, largest {1e3 * add_max:4.1f} ms per frame")
+
+    last, whole, valid = time_incremental_phase(args.runs)
+    print(f"  IncrementalPhaseDecoder (synthetic 1280x1024, 1024x768 Gray + 4-step phase, "
+          f"{100 * valid:.0f} % valid): last add() + result() median {1e3 * last:5.1f} ms; "
+          f"decode_phase of the whole capture {1e3 * whole:6.1f} ms")
 
     thresholds = f"white threshold {WHITE_THRESHOLD}, black threshold {BLACK_THRESHOLD}"
     med2, best2, one, nonzero = time_opencv_decode(images, args.opencv_runs, WHITE_THRESHOLD,

@@ -127,3 +127,32 @@ def test_numpy_path_of_the_incremental_decoder(monkeypatch: pytest.MonkeyPatch) 
     for i in np.random.default_rng(4).permutation(spec.n_images):
         dec.add(int(i), imgs[i])
     assert_same(dec.result(), ref)
+
+
+@pytest.mark.parametrize(("dtype", "order", "kwargs"), [
+    (np.uint8, "forward", {}),
+    (np.uint8, "shuffled", {"min_modulation": 6.0}),
+    (np.uint16, "backward", {"black_ratio": 0.05, "robust": False}),
+])
+def test_phase_decoder_is_decode_phase(dtype: type, order: str, kwargs: dict) -> None:
+    from scanner.processing.structured.incremental import IncrementalPhaseDecoder
+    from scanner.processing.structured.phase import PhaseGraySpec, decode_phase
+
+    spec = PhaseGraySpec(64, 48, steps=4, period_px=8.0)
+    images = capture(spec, dtype, seed=5)
+    want = decode_phase(images, spec, **kwargs)
+    assert 0.3 < want.mask.mean() < 0.99 and (~want.mask).sum() > 100  # both kinds
+    idx = list(range(len(images)))
+    if order == "shuffled":
+        np.random.default_rng(2).shuffle(idx)
+    elif order == "backward":
+        idx.reverse()
+    dec = IncrementalPhaseDecoder(spec, **kwargs)
+    for i in idx[:-1]:
+        dec.add(i, images[i])
+    with pytest.raises(InputError, match=f"frames \\[{idx[-1]}\\]"):
+        dec.result()
+    dec.add(idx[-1], images[idx[-1]])
+    assert_same(dec.result(), want)
+    with pytest.raises(InputError, match="added already"):
+        dec.add(idx[0], images[idx[0]])

@@ -1,4 +1,4 @@
-"""Gray-code decoding as the frames arrive.
+"""Gray-code and phase-shift decoding as the frames arrive.
 
 :func:`~scanner.processing.structured.gray.decode_gray` waits for the whole
 capture.  :class:`IncrementalGrayDecoder` does the per-bit work (the code, the
@@ -28,14 +28,24 @@ from scanner.processing.structured.common import (
 )
 from scanner.processing.structured.gray import (
     AxisBits,
+    AxisCode,
     GrayCodeSpec,
+    LightModel,
     assemble_gray,
     light_from_extremes,
+    light_model,
     outside,
     separation_images,
 )
+from scanner.processing.structured.phase import (
+    FringeSums,
+    PhaseGraySpec,
+    assemble_phase,
+    gray_axis,
+    phase_axis,
+)
 
-__all__ = ["IncrementalGrayDecoder"]
+__all__ = ["IncrementalGrayDecoder", "IncrementalPhaseDecoder"]
 
 
 class IncrementalGrayDecoder:
@@ -228,3 +238,117 @@ class IncrementalGrayDecoder:
             proj_x=px, proj_y=py, mask=mask.reshape(shape), confidence=conf,
             invalid_reasons={name: reasons[k].reshape(shape) for k, name in enumerate(REASONS)},
             projector_size=(spec.width, spec.height), direct=direct, global_light=glob)
+
+
+class IncrementalPhaseDecoder:
+    """Decode a Gray-code + phase-shift capture frame by frame; ``result()`` equals
+    :func:`~scanner.processing.structured.phase.decode_phase`'s.
+
+    The light model and the coarse codes are worked out as soon as the Gray-code
+    frames are in (they come first in ``spec.patterns()``), each axis's fringe
+    sums grow as its fringes come, and an axis is unwrapped once its last fringe
+    is in: after the capture's last frame only that axis and the assembly are
+    left.
+
+    Parameters
+    ----------
+    spec : PhaseGraySpec
+        What is projected; frames are indexed in the order of ``spec.patterns()``.
+    shadow_threshold, contrast_threshold, min_modulation, robust, black_ratio, separation_levels
+        As for :func:`~scanner.processing.structured.phase.decode_phase`.
+
+    Raises
+    ------
+    InputError
+        A bad parameter.
+    """
+
+    def __init__(self, spec: PhaseGraySpec, *, shadow_threshold: float = 4.0,
+                 contrast_threshold: float = 2.0, min_modulation: float = 3.0,
+                 robust: bool = True, black_ratio: float = 0.0,
+                 separation_levels: tuple[int, int] = (1, 5)) -> None:
+        check_thresholds(shadow_threshold=shadow_threshold,
+                         contrast_threshold=contrast_threshold, min_modulation=min_modulation)
+        check_black_ratio(black_ratio)
+        self.spec = spec
+        self._shadow = float(shadow_threshold)
+        self._contrast = float(contrast_threshold)
+        self._min_modulation = float(min_modulation)
+        self._robust = bool(robust)
+        self._black_ratio = float(black_ratio)
+        self._levels = separation_levels
+        self._planes: dict[int, np.ndarray] = {}
+        self._scale = 1.0
+        self._light: LightModel | None = None
+        self._codes: list[AxisCode] = []
+        self._sums: list[FringeSums] = []
+        self._axes: list[dict[str, np.ndarray] | None] = [None, None]
+
+    @property
+    def missing(self) -> list[int]:
+        """Indices of the frames not added yet."""
+        return [i for i in range(self.spec.n_images) if i not in self._planes]
+
+    def add(self, index: int, image: np.ndarray) -> None:
+        """Take frame ``index`` of the capture and do the work it allows.
+
+        Raises
+        ------
+        InputError
+            An index out of range or given twice, or a frame unlike the first.
+        """
+        n = self.spec.n_images
+        if isinstance(index, bool) or not isinstance(index, int | np.integer) \
+                or not 0 <= index < n:
+            raise InputError(f"frame index must be an integer 0 to {n - 1}, got {index!r}")
+        index = int(index)
+        if index in self._planes:
+            raise InputError(f"frame {index} was added already")
+        (plane,), scale = grey_planes([image], 1, "one frame")
+        if self._planes:
+            first = next(iter(self._planes.values()))
+            if plane.shape != first.shape or plane.dtype != first.dtype:
+                raise InputError(f"frame {index} is a {plane.shape[1]}x{plane.shape[0]} "
+                                 f"{plane.dtype} image but the first frame is a "
+                                 f"{first.shape[1]}x{first.shape[0]} {first.dtype} image")
+        else:
+            self._scale = scale
+            self._sums = [FringeSums(plane.shape, self.spec.steps) for _ in range(2)]
+        self._planes[index] = plane
+        self._advance()
+
+    def _advance(self) -> None:
+        spec, g = self.spec, self.spec.gray
+        planes, scale = self._planes, self._scale
+        t = self._contrast * scale
+        if self._light is None and all(i in planes for i in range(g.n_images)):
+            gray = [planes[i] for i in range(g.n_images)]
+            self._light = light_model(gray, g, self._black_ratio, self._levels, t,
+                                      self._shadow * scale, self._robust)
+            self._codes = [gray_axis(gray, spec, axis, t, self._light) for axis in (0, 1)]
+        for axis, sums in enumerate(self._sums):
+            first = g.n_images + axis * spec.steps
+            # Fringes are summed in shift order, as wrapped_phase does (same rounding).
+            while sums.added < spec.steps and first + sums.added in planes:
+                sums.add(planes[first + sums.added])
+            if sums.added == spec.steps and self._light is not None \
+                    and self._axes[axis] is None:
+                self._axes[axis] = phase_axis(spec, axis, self._codes[axis], sums.phase(),
+                                              self._light, scale, self._min_modulation)
+
+    def result(self) -> DecodeResult:
+        """The decoded maps, identical to ``decode_phase``'s on the same frames.
+
+        Raises
+        ------
+        InputError
+            Frames are missing.
+        """
+        missing = self.missing
+        if missing:
+            raise InputError(f"frames {missing} of {self.spec.n_images} are missing; "
+                             f"{self.spec.describe_capture()}")
+        assert self._light is not None and self._axes[0] is not None \
+            and self._axes[1] is not None
+        return assemble_phase(self.spec, [self._axes[0], self._axes[1]], self._light,
+                              self._scale)

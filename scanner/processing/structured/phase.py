@@ -17,9 +17,16 @@ from scanner.processing.structured.common import (
     check_thresholds,
     grey_planes,
 )
-from scanner.processing.structured.gray import GrayCodeSpec, decode_axis, light_model
+from scanner.processing.structured.gray import (
+    AxisCode,
+    GrayCodeSpec,
+    LightModel,
+    decode_axis,
+    light_model,
+)
 
-__all__ = ["PhaseGraySpec", "PhaseShiftSpec", "decode_phase", "wrapped_phase"]
+__all__ = ["FringeSums", "PhaseGraySpec", "PhaseShiftSpec", "assemble_phase", "decode_phase",
+           "gray_axis", "phase_axis", "wrapped_phase"]
 
 @dataclass(frozen=True)
 class PhaseShiftSpec:
@@ -187,15 +194,47 @@ def wrapped_phase(fringes: Sequence[np.ndarray], steps: int | None = None
     n = len(fringes) if steps is None else int(steps)
     if n < 3 or len(fringes) != n:
         raise InputError(f"phase shifting needs N >= 3 images, got {len(fringes)} for N = {n}")
-    s = np.zeros(np.shape(fringes[0]), np.float32)
-    c = np.zeros_like(s)
-    a = np.zeros_like(s)
-    for k, img in enumerate(fringes):
-        f = np.asarray(img, np.float32)
-        delta = 2.0 * np.pi * k / n
-        s += np.float32(math.sin(delta)) * f
-        c += np.float32(math.cos(delta)) * f
-        a += f
+    sums = FringeSums(np.shape(fringes[0]), n)
+    for img in fringes:
+        sums.add(img)
+    return sums.phase()
+
+
+class FringeSums:
+    """The running sums of :func:`wrapped_phase`, fringe by fringe (in shift order).
+
+    Parameters
+    ----------
+    shape : (int, int)
+        ``(H, W)`` of the images.
+    steps : int
+        N, the phase shifts.
+    """
+
+    def __init__(self, shape: tuple[int, ...], steps: int) -> None:
+        self.steps = int(steps)
+        self.added = 0
+        self._s = np.zeros(shape, np.float32)
+        self._c = np.zeros_like(self._s)
+        self._a = np.zeros_like(self._s)
+
+    def add(self, image: np.ndarray) -> None:
+        """Add the next fringe image (shift ``added``)."""
+        f = np.asarray(image, np.float32)
+        delta = 2.0 * np.pi * self.added / self.steps
+        self._s += np.float32(math.sin(delta)) * f
+        self._c += np.float32(math.cos(delta)) * f
+        self._a += f
+        self.added += 1
+
+    def phase(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Wrapped phase, modulation and offset (see :func:`wrapped_phase`)."""
+        s, c, a, n = self._s, self._c, self._a, self.steps
+        return _phase_of(s, c, a, n)
+
+
+def _phase_of(s: np.ndarray, c: np.ndarray, a: np.ndarray, n: int
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     phase = np.arctan2(s, c)
     phase = np.where(phase < 0, phase + np.float32(2.0 * np.pi), phase).astype(np.float32)
     # Rounding can land exactly on 2 pi; keep the documented half-open range.
@@ -251,35 +290,56 @@ def decode_phase(
     t = float(contrast_threshold) * scale
     light = light_model(planes[:g.n_images], g, black_ratio, separation_levels, t,
                          float(shadow_threshold) * scale, robust)
-    shadow, low_direct = light.shadow, light.low
+    axes = []
+    for axis in (0, 1):
+        ax = gray_axis(planes, spec, axis, t, light)
+        first = g.n_images + axis * spec.steps
+        wrapped = wrapped_phase(planes[first:first + spec.steps])
+        axes.append(phase_axis(spec, axis, ax, wrapped, light, scale, min_modulation))
+    return assemble_phase(spec, axes, light, scale)
 
+
+def gray_axis(planes: Sequence[np.ndarray], spec: PhaseGraySpec, axis: int, t: float,
+              light: LightModel) -> AxisCode:
+    """The coarse Gray code of one axis (0: columns, 1: rows) of a phase capture."""
+    g = spec.gray
+    start, bits = (0, g.col_bits) if axis == 0 else (2 * g.col_bits, g.row_bits)
+    return decode_axis(list(planes), start, max(bits - spec.coarse_drop, 0), t, light)
+
+
+def phase_axis(spec: PhaseGraySpec, axis: int, ax: AxisCode,
+               wrapped: tuple[np.ndarray, np.ndarray, np.ndarray], light: LightModel,
+               scale: float, min_modulation: float) -> dict[str, np.ndarray]:
+    """One axis of :func:`decode_phase`: the unwrapped coordinate and its flags."""
+    g = spec.gray
+    offset, size = (g.col_offset, g.width) if axis == 0 else (g.row_offset, g.height)
     p = float(spec.period_px)
     drop = spec.coarse_drop
     half_block = (2**drop - 1) / 2.0
     # Largest honest |x - coarse| (half a block; half a pixel when no bit is dropped),
     # plus an eighth of a period for blur.
     tol = 2.0 ** (drop - 1) + p / 8.0
-    axes = []
-    for start, bits, offset, size, fringe in (
-            (0, g.col_bits, g.col_offset, g.width, 0),
-            (2 * g.col_bits, g.row_bits, g.row_offset, g.height, 1)):
-        n_use = max(bits - drop, 0)
-        ax = decode_axis(planes, start, n_use, t, light)
-        coarse = ax.code.astype(np.float32) * 2**drop + half_block - offset
-        first = g.n_images + fringe * spec.steps
-        phase, mod, off = wrapped_phase(planes[first:first + spec.steps])
-        frac = phase * np.float32(p / (2.0 * np.pi))
-        x = frac + np.float32(p) * np.round((coarse - frac) / np.float32(p))
-        mod_levels = mod / scale
-        visible = off - light.ambient
-        conf = np.clip(mod / np.maximum(visible, 1e-6), 0.0, 1.0)
-        axes.append({
-            "x": x.astype(np.float32), "conf": conf,
-            "low": mod_levels < float(min_modulation),
-            "ambiguous": ax.ambiguous, "indirect": ax.indirect,
-            "unwrap": np.abs(x - coarse) > tol,
-            "range": (x < -0.5) | (x >= size - 0.5),
-        })
+    coarse = ax.code.astype(np.float32) * 2**drop + half_block - offset
+    phase, mod, off = wrapped
+    frac = phase * np.float32(p / (2.0 * np.pi))
+    x = frac + np.float32(p) * np.round((coarse - frac) / np.float32(p))
+    mod_levels = mod / scale
+    visible = off - light.ambient
+    conf = np.clip(mod / np.maximum(visible, 1e-6), 0.0, 1.0)
+    return {
+        "x": x.astype(np.float32), "conf": conf,
+        "low": mod_levels < float(min_modulation),
+        "ambiguous": ax.ambiguous, "indirect": ax.indirect,
+        "unwrap": np.abs(x - coarse) > tol,
+        "range": (x < -0.5) | (x >= size - 0.5),
+    }
+
+
+def assemble_phase(spec: PhaseGraySpec, axes: list[dict[str, np.ndarray]], light: LightModel,
+                   scale: float) -> DecodeResult:
+    """The :class:`DecodeResult` of :func:`decode_phase` from its two :func:`phase_axis`."""
+    g = spec.gray
+    shadow, low_direct = light.shadow, light.low
     ax_, ay_ = axes
     flags = {
         "shadow": shadow,
