@@ -192,6 +192,9 @@ class PacedCapture:
         The guard in standard deviations of a frame's start about the predicted
         grid: 4 where a missed frame costs a step taken again, less where
         :meth:`complete` takes a missed shot again on the spot.
+    on_frame : callable or None
+        Called as ``on_frame(key, name, frame)`` as soon as a shot has its frame
+        (a frame once assigned is final), e.g. to decode frames as they come.
 
     Attributes
     ----------
@@ -202,12 +205,14 @@ class PacedCapture:
     """
 
     def __init__(self, camera: Camera, *, timeout_s: float = 5.0,
-                 min_guard_s: float = 0.002, guard_sigmas: float = 4.0) -> None:
+                 min_guard_s: float = 0.002, guard_sigmas: float = 4.0,
+                 on_frame: Callable[[Hashable, str, Frame], None] | None = None) -> None:
         self.camera = camera
         self.clock = camera.clock
         self.timeout_s = float(timeout_s)
         self.min_guard_s = float(min_guard_s)
         self.guard_sigmas = float(guard_sigmas)
+        self.on_frame = on_frame
         self.frame_clock = FrameClock(camera.frame_period_s)
         self.frames_read = 0
         self._slots: list[_Slot] = []
@@ -354,6 +359,8 @@ class PacedCapture:
                 return  # before this state held (and every later one): not wanted
             if start + slot.exposure_s <= slot.held_to:
                 slot.frame = frame
+                if self.on_frame is not None:
+                    self.on_frame(slot.key, slot.name, frame)
                 return
             # Exposed across the change, or after it: no later frame fits this shot.
             slot.missed = True

@@ -13,20 +13,19 @@ and returns the points captured so far, like the laser scan.
 
 from __future__ import annotations
 
-import collections
 import logging
-import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
 
 from scanner.devices.board import Board
-from scanner.devices.camera import Camera, Frame
+from scanner.devices.camera import Camera
 from scanner.devices.projector import Projector
-from scanner.errors import CalibrationError, CameraError, DeviceError, InputError
+from scanner.errors import CalibrationError, DeviceError, InputError
 from scanner.io.calibration_file import Calibration
 from scanner.models.cloud import PointCloud
 from scanner.pipeline.laser_scan import (
@@ -42,6 +41,11 @@ from scanner.pipeline.pacing import PacedCapture, Shot, StepWorker, can_pace
 from scanner.processing.geometry import rotation_z
 from scanner.processing.procam import consistent_mask, depth_edges, points_from_maps
 from scanner.processing.structured import GrayCodeSpec, PhaseGraySpec, decode_gray, decode_phase
+from scanner.processing.structured.common import DecodeResult
+from scanner.processing.structured.incremental import (
+    IncrementalGrayDecoder,
+    IncrementalPhaseDecoder,
+)
 from scanner.processing.triangulate import camera_to_object, sample_bilinear
 
 log = logging.getLogger(__name__)
@@ -187,11 +191,10 @@ def run_structured_scan(
         todo = [k for k in range(settings.steps) if sink is None or k not in sink.done]
         tally.done = settings.steps - len(todo)
 
-        def finish(step: int, angle: float, images: list[np.ndarray]) -> None:
+        def finish(step: int, angle: float, dec: DecodeResult, colour: np.ndarray | None,
+                   frames: list[np.ndarray]) -> None:
             t0 = time.perf_counter()
-            frames = [_grey(im) for im in images]
-            colour = images[white_index] if white_index is not None else None
-            record = decode_step(frames, colour, spec, angle)
+            record = step_record(dec, colour, angle)
             step_cloud = structured_step_cloud(record, step, calibration, settings)
             if sink is not None:
                 raw = {f"pattern_{k:02d}": f for k, f in enumerate(frames)} \
@@ -201,8 +204,8 @@ def run_structured_scan(
             tally.step_done(step, step_cloud)
 
         if paced:
-            _paced_patterns(controller, camera, projector, patterns, settings, todo, finish,
-                            control, seconds)
+            _paced_patterns(controller, camera, projector, spec, settings, todo, finish,
+                            control, seconds, keep_frames=sink is not None and sink.keep_frames)
         else:
             for step in todo:
                 if control is not None:
@@ -218,7 +221,13 @@ def run_structured_scan(
                 projector.blank()
                 seconds["move"] += t1 - t0
                 seconds["capture"] += time.perf_counter() - t1
-                finish(step, angle, images)
+                frames = [_grey(im) for im in images]
+                colour = images[white_index] if white_index is not None else None
+                t2 = time.perf_counter()
+                dec = decode_phase(frames, spec) if isinstance(spec, PhaseGraySpec) else \
+                    decode_gray(frames, spec)
+                seconds["process"] += time.perf_counter() - t2
+                finish(step, angle, dec, colour, frames)
     except BaseException as exc:
         stopped_by, error, by_user = stop_reason(exc, tally.done, settings.steps)
     else:
@@ -234,64 +243,79 @@ def run_structured_scan(
     return ScanResult(cloud, tally.done, settings.steps, stopped_by, seconds, error, by_user)
 
 
+#: ``finish(step, angle, decoded, colour frame or None, grey frames kept)``: a decoded step.
+_Finish = Callable[[int, float, DecodeResult, "np.ndarray | None", list[np.ndarray]], None]
+
+
 def _paced_patterns(controller: Board, camera: Camera, projector: Projector,
-                    patterns: list[np.ndarray], settings: StructuredSettings, todo: list[int],
-                    finish: Callable[[int, float, list[np.ndarray]], None],
-                    control: StepControl | None, seconds: dict[str, float]) -> None:
+                    spec: GrayCodeSpec | PhaseGraySpec, settings: StructuredSettings,
+                    todo: list[int], finish: _Finish, control: StepControl | None,
+                    seconds: dict[str, float], *, keep_frames: bool) -> None:
     """The ``"stream"`` loop: patterns paced to the camera's frames and the projector's
-    refresh (``show`` says when a pattern is on screen), frames assigned by exposure time,
-    decoding in a worker while the table turns to the next step."""
+    refresh (``show`` says when a pattern is on screen), frames assigned by exposure time.
+
+    Each frame goes to the worker as soon as it is assigned, where an incremental
+    decoder (:mod:`scanner.processing.structured.incremental`) does its share of the
+    decoding, so a step's maps are ready a moment after its last frame, while the
+    table turns to the next step.
+    """
+    patterns = spec.patterns()
+    white_index = spec.gray.white_index if isinstance(spec, PhaseGraySpec) else spec.white_index
     exposure = camera.exposure_s
     shots = [Shot(f"pattern_{k:02d}", (lambda p=p: projector.show(p)), exposure)
              for k, p in enumerate(patterns)]
-    names = [shot.name for shot in shots]
+    index = {shot.name: k for k, shot in enumerate(shots)}
+    decoders: dict[Hashable, tuple[Any, dict[int, np.ndarray]]] = {}
+
+    def work(item: tuple[Any, ...]) -> None:
+        kind, key = item[0], item[1]
+        if kind == "frame":  # one frame: its share of the decoding
+            k, image = item[2], item[3]
+            if key not in decoders:
+                decoders[key] = (IncrementalPhaseDecoder(spec) if isinstance(spec, PhaseGraySpec)
+                                 else IncrementalGrayDecoder(spec), {})
+            dec, kept = decoders[key]
+            grey = _grey(image)
+            t0 = time.perf_counter()
+            dec.add(k, grey)
+            seconds["process"] += time.perf_counter() - t0
+            if k == white_index:
+                kept[-1] = image  # the colour frame
+            if keep_frames:
+                kept[k] = grey
+        else:  # the step's frames are all in
+            dec, kept = decoders.pop(key)
+            t0 = time.perf_counter()
+            result = dec.result()
+            seconds["process"] += time.perf_counter() - t0
+            finish(key[0], item[2], result, kept.get(-1),
+                   [kept[k] for k in range(len(patterns))] if keep_frames else [])
+
+    # Frames of one step and a step's end wait at most: memory stays about two steps.
+    worker: StepWorker[tuple[Any, ...]] = StepWorker(work, depth=len(patterns) + 2)
     # A missed pattern is taken again on the spot (complete() below), so the guards can be
     # tighter than for laser steps, whose misses cost a step taken again.
-    capture = PacedCapture(camera, timeout_s=settings.capture_timeout_s, guard_sigmas=2.5)
-
-    def work(item: tuple[int, float, dict[str, Frame]]) -> None:
-        step, angle, frames = item
-        finish(step, angle, [frames[n].image for n in names])
-
-    worker: StepWorker[tuple[int, float, dict[str, Frame]]] = StepWorker(work, depth=2)
+    capture = PacedCapture(camera, timeout_s=settings.capture_timeout_s, guard_sigmas=2.5,
+                           on_frame=lambda key, name, frame: worker.put(
+                               ("frame", key, index[name], frame.image)))
     clean = False
     try:
         t0 = time.perf_counter()
         capture.start()
-        queue = collections.deque((step, 0) for step in todo)
-        angles: dict[tuple[int, int], float] = {}
-        position = -math.inf
-        while queue or angles:
-            if queue:
-                step, attempt = queue.popleft()
-                if control is not None:
-                    if getattr(control, "pause_requested", False):
-                        capture.flush()
-                        projector.blank()
-                        for key, frames in capture.finished():
-                            worker.put((key[0], angles.pop(key), frames))
-                        worker.drain()  # every step taken is recorded before the pause
-                    control.checkpoint()
-                worker.check()
-                nominal = settings.start_deg + step * 360.0 / settings.steps
-                turns = max(0, math.ceil((position - nominal) / 360.0 - 1e-9)) if attempt else 0
-                t1 = time.perf_counter()
-                position = capture.move(controller, nominal + 360.0 * turns)
-                seconds["move"] += time.perf_counter() - t1
-                angles[(step, attempt)] = position - 360.0 * turns
-                capture.take((step, attempt), shots)
-                capture.complete((step, attempt), shots)
-            else:
-                capture.flush()
-            for key, frames in capture.finished():
-                worker.put((key[0], angles.pop(key), frames))
-            for key in capture.failed():
-                angles.pop(key)
-                if key[1] + 1 >= STEP_TRIES:
-                    raise CameraError(f"camera {camera.name}: no fresh frame for step {key[0]} "
-                                      f"in {STEP_TRIES} tries")
-                log.info("step %d: a frame was lost; taking it again", key[0])
-                queue.append((key[0], key[1] + 1))
+        for step in todo:
+            if control is not None:
+                if getattr(control, "pause_requested", False):
+                    projector.blank()
+                    worker.drain()  # every step taken is recorded before the pause
+                control.checkpoint()
+            worker.check()
+            t1 = time.perf_counter()
+            angle = capture.move(controller, settings.start_deg + step * 360.0 / settings.steps)
+            seconds["move"] += time.perf_counter() - t1
+            capture.take((step, 0), shots)
+            capture.complete((step, 0), shots, tries=STEP_TRIES)
+            for key, _ in capture.finished():
+                worker.put(("done", key, angle))
         seconds["capture"] += time.perf_counter() - t0 - seconds["move"]
         projector.blank()
         worker.close()
@@ -321,6 +345,12 @@ def decode_step(frames: list[np.ndarray], colour: np.ndarray | None,
     """
     dec = decode_phase(frames, spec) if isinstance(spec, PhaseGraySpec) else \
         decode_gray(frames, spec)
+    return step_record(dec, colour, angle)
+
+
+def step_record(dec: DecodeResult, colour: np.ndarray | None,
+                angle: float) -> dict[str, np.ndarray]:
+    """What a session keeps of one decoded step (see :func:`decode_step`)."""
     record = {"angle": np.array(angle), "proj_x": dec.proj_x.astype(np.float32),
               "proj_y": dec.proj_y.astype(np.float32), "mask": dec.mask}
     if colour is not None:

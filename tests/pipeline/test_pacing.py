@@ -305,3 +305,45 @@ def test_structured_light_is_paced_to_frames_and_refreshes() -> None:
     assert abs(n_stream - n_wait) <= 0.01 * n_wait
     assert med_stream == pytest.approx(med_wait, rel=0.1, abs=0.01)
     assert t_stream < 0.6 * t_wait
+
+
+def test_paced_structured_steps_decode_as_the_frames_come_and_equal_a_batch_decode() -> None:
+    import dataclasses
+
+    from scanner.io.calibration_file import ProjectorCalibration
+    from scanner.pipeline.structured_scan import (
+        StructuredSettings,
+        decode_step,
+        run_structured_scan,
+    )
+    from scanner.processing.structured import PhaseGraySpec
+
+    class Sink:
+        keep_frames = True
+
+        def __init__(self) -> None:
+            self.done: set[int] = set()
+            self.steps: dict[int, tuple[dict, dict]] = {}
+
+        def record(self, step, data, frames) -> None:
+            self.steps[step] = (data, frames)
+
+    rig = create_rig(object="vase", seed=4, projector=True, width=160, height=120,
+                     timing=timed(drop_rate=0.02), noise=False)
+    sink = Sink()
+    with rig:
+        model, cam_to_proj = rig.rig.projector_truth()
+        cal = dataclasses.replace(rig.ground_truth,
+                                  projector=ProjectorCalibration(model, cam_to_proj, 0.0))
+        res = run_structured_scan(rig.controller, rig.camera, rig.projector, cal,
+                                  StructuredSettings(steps=2, pacing="stream"), sink=sink)
+        assert res.complete, res.stopped_by
+        spec = PhaseGraySpec(*rig.projector.size)
+    assert sorted(sink.steps) == [0, 1]
+    for data, frames in sink.steps.values():
+        assert len(frames) == spec.n_images
+        again = decode_step([frames[f"pattern_{k:02d}"] for k in range(spec.n_images)],
+                            data["colour"], spec, float(data["angle"]))
+        for name in ("proj_x", "proj_y", "mask"):
+            np.testing.assert_array_equal(data[name], again[name], err_msg=name)
+        assert data["mask"].mean() > 0.05
