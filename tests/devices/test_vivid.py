@@ -207,8 +207,10 @@ def test_camera_contract_passes_on_vivid_in_a_guest(tmp_path: Path) -> None:
             pytest.fail(f"CI must run the vivid guest, but {reason}", pytrace=False)
         pytest.skip(f"the vivid guest cannot run here: {reason}")
     result = run_in_guest(
-        [".venv/bin/python", "-m", "pytest", *GUEST_TESTS, "-p", "no:cacheprovider", "-q",
-         f"--junitxml={GUEST_OUT}/junit.xml"],
+        # The simulated backends of the contract run on the host already; rendering them
+        # under emulation would only cost minutes.
+        [".venv/bin/python", "-m", "pytest", *GUEST_TESTS, "-k", "not sim", "-p",
+         "no:cacheprovider", "-q", f"--junitxml={GUEST_OUT}/junit.xml"],
         # No JIT in the emulated guest: compiling there costs minutes and the guest tests
         # the V4L2 path, not the kernels (their fallback gives the same results).
         env={"TRISCAN_V4L2_DEVICE": "/dev/video0", "TRISCAN_JIT": "0"},
