@@ -213,6 +213,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="skip the wait-for-each-frame loop in the table")
     parser.add_argument("--poses", type=int, default=12,
                         help="table poses of the structured-light rows (12; 0: none)")
+    parser.add_argument("--memory", action="store_true",
+                        help="only the paced scan's peak traced memory (tracemalloc) for each "
+                             "--steps, 2 lasers: flat if the queues are bounded")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     counts = [int(n) for n in args.lasers.split(",") if n.strip()]
@@ -231,6 +234,17 @@ def main(argv: list[str] | None = None) -> int:
               f"{'device s':>10}{'limit s':>9}{'ratio':>7}{'wall s':>8}{'render':>8}"
               f"{'points':>9}{'rms µm':>8}{'lost':>6}{'stale':>7}")
     print(header)
+    if args.memory:
+        import tracemalloc
+
+        for steps in step_counts:
+            tracemalloc.start()
+            r = bench_run_scan(args, steps, 2, False, "stream")
+            _, peak = tracemalloc.get_traced_memory()
+            tracemalloc.stop()
+            print(f"paced {steps} steps, 2 lasers, {w}x{h}: peak traced memory "
+                  f"{peak / 2**20:.1f} MiB ({r['points']} points kept)", flush=True)
+        return 0
     textures = [False, True] if args.texture else [False]
     for steps in step_counts:
         for n in counts:
