@@ -48,6 +48,33 @@ from scanner.processing.structured.phase import (
 __all__ = ["IncrementalGrayDecoder", "IncrementalPhaseDecoder"]
 
 
+def _frame_plane(planes: dict[int, np.ndarray], n: int, index: int,
+                 image: np.ndarray) -> tuple[int, np.ndarray, float]:
+    """Check frame ``index`` of an ``n``-frame capture against those already taken;
+    ``(index, grey plane, scale)`` (see ``grey_planes``).
+
+    Raises
+    ------
+    InputError
+        An index out of range or given twice, or a frame unlike the first.
+    """
+    if isinstance(index, bool) or not isinstance(index, int | np.integer) or not 0 <= index < n:
+        raise InputError(f"frame index must be an integer 0 to {n - 1}, got {index!r}")
+    index = int(index)
+    if index in planes:
+        raise InputError(f"frame {index} was added already")
+    (plane,), scale = grey_planes([image], 1, "one frame")
+    if planes:
+        first = next(iter(planes.values()))
+        if plane.shape != first.shape:
+            raise InputError(f"frame {index} is {plane.shape[1]}x{plane.shape[0]} but the "
+                             f"first frame is {first.shape[1]}x{first.shape[0]}")
+        if plane.dtype != first.dtype:
+            raise InputError(f"frame {index} is {plane.dtype} but the first frame is "
+                             f"{first.dtype}")
+    return index, plane, scale
+
+
 class IncrementalGrayDecoder:
     """Decode a Gray-code capture frame by frame; ``result()`` equals ``decode_gray``'s.
 
@@ -109,23 +136,9 @@ class IncrementalGrayDecoder:
         InputError
             An index out of range or given twice, or a frame unlike the first.
         """
-        n = self.spec.n_images
-        if isinstance(index, bool) or not isinstance(index, int | np.integer) \
-                or not 0 <= index < n:
-            raise InputError(f"frame index must be an integer 0 to {n - 1}, got {index!r}")
-        index = int(index)
-        if index in self._planes:
-            raise InputError(f"frame {index} was added already")
-        (plane,), scale = grey_planes([image], 1, "one frame")
-        if self._planes:
-            first = next(iter(self._planes.values()))
-            if plane.shape != first.shape:
-                raise InputError(f"frame {index} is {plane.shape[1]}x{plane.shape[0]} but the "
-                                 f"first frame is {first.shape[1]}x{first.shape[0]}")
-            if plane.dtype != first.dtype:
-                raise InputError(f"frame {index} is {plane.dtype} but the first frame is "
-                                 f"{first.dtype}")
-        else:
+        first = not self._planes
+        index, plane, scale = _frame_plane(self._planes, self.spec.n_images, index, image)
+        if first:
             self._scale = scale
             self._axes = [AxisBits(plane.shape, plane.dtype, bits) for _, bits in self._layout]
             # Integer frames go through the compiled finish, which needs each axis's
@@ -297,21 +310,9 @@ class IncrementalPhaseDecoder:
         InputError
             An index out of range or given twice, or a frame unlike the first.
         """
-        n = self.spec.n_images
-        if isinstance(index, bool) or not isinstance(index, int | np.integer) \
-                or not 0 <= index < n:
-            raise InputError(f"frame index must be an integer 0 to {n - 1}, got {index!r}")
-        index = int(index)
-        if index in self._planes:
-            raise InputError(f"frame {index} was added already")
-        (plane,), scale = grey_planes([image], 1, "one frame")
-        if self._planes:
-            first = next(iter(self._planes.values()))
-            if plane.shape != first.shape or plane.dtype != first.dtype:
-                raise InputError(f"frame {index} is a {plane.shape[1]}x{plane.shape[0]} "
-                                 f"{plane.dtype} image but the first frame is a "
-                                 f"{first.shape[1]}x{first.shape[0]} {first.dtype} image")
-        else:
+        first = not self._planes
+        index, plane, scale = _frame_plane(self._planes, self.spec.n_images, index, image)
+        if first:
             self._scale = scale
             self._sums = [FringeSums(plane.shape, self.spec.steps) for _ in range(2)]
         self._planes[index] = plane
