@@ -22,18 +22,10 @@ whole image with OpenCV.
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 
-try:
-    # TRISCAN_JIT=0 keeps the kernels off (the fallback gives the same results): for
-    # machines where compiling costs more than it saves, e.g. an emulated qemu guest.
-    if os.environ.get("TRISCAN_JIT", "1") == "0":
-        raise ImportError("compiled kernels switched off by TRISCAN_JIT=0")
-    from numba import njit
-except ImportError:  # pragma: no cover - numba is a dependency; this keeps a fallback
-    njit = None
+from scanner.processing.jit import njit
 
 __all__ = ["AVAILABLE", "channel_difference", "row_peaks", "row_secondary", "smooth_along"]
 

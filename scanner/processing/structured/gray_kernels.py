@@ -18,20 +18,10 @@ bit-identical.  Integer (uint8, uint16) planes only; without numba,
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
+from scanner.processing.jit import njit
 from scanner.processing.structured.common import REASONS
-
-try:
-    # TRISCAN_JIT=0 keeps the kernels off (the fallback gives the same results): for
-    # machines where compiling costs more than it saves, e.g. an emulated qemu guest.
-    if os.environ.get("TRISCAN_JIT", "1") == "0":
-        raise ImportError("compiled kernels switched off by TRISCAN_JIT=0")
-    from numba import njit
-except ImportError:  # pragma: no cover - numba is a dependency; this keeps a fallback
-    njit = None
 
 __all__ = ["AVAILABLE", "codes", "finish", "plane_list", "result_buffers"]
 
