@@ -35,7 +35,7 @@ from scanner.errors import (
 from scanner.io.calibration_file import Calibration, LaserCalibration
 from scanner.models.cloud import PointCloud
 from scanner.pipeline.job import JobStopped
-from scanner.pipeline.pacing import PacedCapture, Shot, StepWorker, can_pace
+from scanner.pipeline.pacing import PacedCapture, Shot, StepWorker, use_pacing
 from scanner.processing.geometry import rotation_z
 from scanner.processing.laser import LineParams, extract_line
 from scanner.processing.triangulate import camera_to_object, sample_bilinear, triangulate_laser
@@ -357,12 +357,7 @@ def run_scan(
             f"but camera {camera.name} delivers {camera.size[0]}x{camera.size[1]}"
         )
     lasers = [calibration.laser(name) for name in settings.lasers]
-    paced = can_pace(camera, controller)
-    if settings.pacing == "stream" and not paced:
-        raise InputError(f"pacing 'stream' needs a streaming camera and a board that moves "
-                         f"without blocking; camera {camera.name} or board "
-                         f"{getattr(controller, 'port', '?')} is not (use pacing 'wait')")
-    paced = paced and settings.pacing != "wait"
+    paced = use_pacing(settings.pacing, camera, controller)
     tally = StepTally(settings.steps, progress, control)
     seconds = tally.seconds
     stopped_by: str | None = None
@@ -395,7 +390,7 @@ def run_scan(
             tally.step_done(step, step_cloud)
 
         if paced:
-            _paced_steps(controller, camera, lasers, settings, todo, finish, tally)
+            _paced_steps(controller, camera, lasers, settings, todo, finish, tally, control)
         else:
             _waited_steps(controller, camera, lasers, settings, todo, finish, control, seconds)
     except BaseException as exc:
@@ -476,7 +471,7 @@ def _waited_steps(controller: Board, camera: Camera, lasers: list[LaserCalibrati
 
 def _paced_steps(controller: Board, camera: Camera, lasers: list[LaserCalibration],
                  settings: ScanSettings, todo: list[int], finish: _Finish,
-                 tally: StepTally) -> None:
+                 tally: StepTally, control: StepControl | None) -> None:
     """The ``"stream"`` loop (see :mod:`scanner.pipeline.pacing`).
 
     Each step's shots (colour frame, laser-off frame, one per laser) are timed
@@ -488,7 +483,6 @@ def _paced_steps(controller: Board, camera: Camera, lasers: list[LaserCalibratio
     move), the table coming back to it from the step before.
     """
     clock = camera.clock
-    control = tally._control
     texture = dict(settings.texture_controls)
     exposure = camera.exposure_s
     restore: dict[str, int | bool | str] = {}

@@ -43,11 +43,11 @@ import numpy as np
 
 from scanner.devices.board import Board
 from scanner.devices.camera import Camera, Frame
-from scanner.errors import CameraError, CameraFrameTimeout
+from scanner.errors import CameraError, CameraFrameTimeout, InputError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FrameClock", "PacedCapture", "Shot", "StepWorker", "can_pace"]
+__all__ = ["FrameClock", "PacedCapture", "Shot", "StepWorker", "can_pace", "use_pacing"]
 
 T = TypeVar("T")
 
@@ -57,6 +57,22 @@ def can_pace(camera: Camera, board: object) -> bool:
     blocking (``move_to(..., wait=False)`` and ``wait_moves``)."""
     return bool(getattr(camera, "streaming", False)) and callable(getattr(board, "wait_moves",
                                                                          None))
+
+
+def use_pacing(pacing: str, camera: Camera, board: object) -> bool:
+    """Whether a scan with ``pacing`` (``"auto"``, ``"stream"`` or ``"wait"``) is paced.
+
+    Raises
+    ------
+    InputError
+        For ``"stream"`` where :func:`can_pace` says no.
+    """
+    paced = can_pace(camera, board)
+    if pacing == "stream" and not paced:
+        raise InputError(f"pacing 'stream' needs a streaming camera and a board that moves "
+                         f"without blocking; camera {camera.name} or board "
+                         f"{getattr(board, 'port', '?')} is not (use pacing 'wait')")
+    return paced and pacing != "wait"
 
 
 class FrameClock:

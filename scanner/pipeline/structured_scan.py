@@ -37,7 +37,7 @@ from scanner.pipeline.laser_scan import (
     StepTally,
     stop_reason,
 )
-from scanner.pipeline.pacing import PacedCapture, Shot, StepWorker, can_pace
+from scanner.pipeline.pacing import PacedCapture, Shot, StepWorker, use_pacing
 from scanner.processing.geometry import rotation_z
 from scanner.processing.procam import consistent_mask, depth_edges, points_from_maps
 from scanner.processing.structured import GrayCodeSpec, PhaseGraySpec, decode_gray, decode_phase
@@ -178,11 +178,7 @@ def run_structured_scan(
         else GrayCodeSpec(w, h, centred=settings.centred))
     patterns = spec.patterns()
     white_index = spec.gray.white_index if isinstance(spec, PhaseGraySpec) else spec.white_index
-    paced = can_pace(camera, controller)
-    if settings.pacing == "stream" and not paced:
-        raise InputError(f"pacing 'stream' needs a streaming camera and a board that moves "
-                         f"without blocking; camera {camera.name} is not (use pacing 'wait')")
-    paced = paced and settings.pacing != "wait"
+    paced = use_pacing(settings.pacing, camera, controller)
     tally = StepTally(settings.steps, progress, control)
     seconds = tally.seconds
     stopped_by: str | None = None

@@ -90,6 +90,17 @@ def check_against_events(rig, used: list[tuple[str, Frame, tuple[bool, ...]]],
     return len(used)
 
 
+def frames_used() -> tuple[list[tuple[str, Frame, tuple[bool, ...]]], object]:
+    """A list and the frame hook that fills it: (shot, frame, lasers it must show)."""
+    used: list[tuple[str, Frame, tuple[bool, ...]]] = []
+
+    def hook(step, angle, off, frames):
+        used.append(("off", off, (False, False)))
+        for las, frame in frames:
+            used.append((las.name, frame, tuple(i == las.output for i in range(2))))
+    return used, hook
+
+
 @pytest.mark.parametrize(("latency", "jitter", "drops", "exposure"), [
     (0.0, 0.0, 0.0, None), (0.1, 0.001, 0.0, None), (0.25, 0.004, 0.0, None),
     (0.1, 0.002, 0.08, None), (0.18, 0.0, 0.1, None), (0.1, 0.001, 0.0, 0.031),
@@ -99,12 +110,7 @@ def test_every_used_frame_was_exposed_in_its_state(latency: float, jitter: float
                                                    exposure: float | None) -> None:
     model = timed(latency_s=latency, jitter_s=jitter, drop_rate=drops, exposure_s=exposure)
     rig = create_rig(timing=model, noise=False, seed=2, **SIZE)
-    used: list[tuple[str, Frame, tuple[bool, ...]]] = []
-
-    def hook(step, angle, off, frames):
-        used.append(("off", off, (False, False)))
-        for las, frame in frames:
-            used.append((las.name, frame, tuple(i == las.output for i in range(2))))
+    used, hook = frames_used()
 
     with rig:
         settings = ScanSettings(steps=12, pacing="stream")
@@ -262,12 +268,7 @@ def test_worker_keeps_order_bounds_its_queue_and_hands_errors_over() -> None:
 
 def test_a_camera_off_its_stated_frame_rate_still_gets_fresh_frames(caplog) -> None:
     rig = create_rig(timing=timed(jitter_s=0.003), noise=False, seed=3, **SIZE)
-    used: list[tuple[str, Frame, tuple[bool, ...]]] = []
-
-    def hook(step, angle, off, frames):
-        used.append(("off", off, (False, False)))
-        for las, frame in frames:
-            used.append((las.name, frame, tuple(i == las.output for i in range(2))))
+    used, hook = frames_used()
 
     with rig:
         rig.camera._frame_period_s = lambda: 1 / 45  # says 45 frames/s, runs at 30
