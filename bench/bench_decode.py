@@ -7,8 +7,12 @@ memory, it prints:
 * the time of :func:`scanner.processing.structured.decode_gray` (robust and
   sign-only), median and best of several runs; the same with the numpy path
   (what runs without numba, the decoder before its compiled passes);
-* :class:`~scanner.processing.structured.incremental.IncrementalGrayDecoder`:
-  the time of ``result()`` after the last frame, and of ``add()`` per frame;
+* the incremental decoders
+  (:class:`~scanner.processing.structured.incremental.IncrementalGrayDecoder` on
+  the capture, ``IncrementalPhaseDecoder`` on a synthetic 1280x1024 phase
+  capture), frames in ``capture_order`` (what a scan projects) and in pattern
+  order: the time from the last frame to the maps (that frame's ``add()`` plus
+  ``result()``), and of ``add()`` per frame;
 * the anchor: OpenCV's whole-image C++ decoder
   ``cv2.structured_light.GrayCodePattern.decode()``, in the same process.  It
   only decodes stereo pairs (it returns a disparity map, not projector
@@ -52,7 +56,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from scanner.io.capture import read_capture  # noqa: E402
 from scanner.processing.structured import GrayCodeSpec, decode_gray, gray_kernels  # noqa: E402
-from scanner.processing.structured.incremental import IncrementalGrayDecoder  # noqa: E402
+from scanner.processing.structured.incremental import (  # noqa: E402
+    IncrementalGrayDecoder,
+    capture_order,
+)
 
 DEFAULT_CAPTURE = (Path(__file__).resolve().parents[1] / ".." / "shared" / "realdata"
                    / "procam-graycode" / "capture_0")
@@ -72,27 +79,29 @@ def time_ours(images: list[np.ndarray], spec: GrayCodeSpec, robust: bool, runs: 
     return statistics.median(times), min(times), res.mask, res.proj_x, res.proj_y
 
 
-def time_incremental(images: list[np.ndarray], spec: GrayCodeSpec, runs: int
-                     ) -> tuple[float, float, float]:
-    """IncrementalGrayDecoder: median ``result()`` seconds after the last frame, median and
-    largest ``add()`` seconds over the frames."""
-    results, adds = [], []
+def time_incremental(images: list[np.ndarray], spec: GrayCodeSpec, runs: int,
+                     order: list[int]) -> tuple[float, float, float]:
+    """IncrementalGrayDecoder fed in ``order``: median seconds from the last frame to the
+    maps (its ``add()`` plus ``result()``), median and largest ``add()`` per frame."""
+    lasts, adds = [], []
     for _ in range(runs + 1):  # the first warms the compiled code
         dec = IncrementalGrayDecoder(spec)
-        for i, img in enumerate(images):
+        for i in order[:-1]:
             t0 = time.perf_counter()
-            dec.add(i, img)
+            dec.add(i, images[i])
             adds.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
+        dec.add(order[-1], images[order[-1]])
         dec.result()
-        results.append(time.perf_counter() - t0)
-    return statistics.median(results[1:]), statistics.median(adds), max(adds[len(images):])
+        lasts.append(time.perf_counter() - t0)
+    return statistics.median(lasts[1:]), statistics.median(adds), max(adds[len(order):])
 
 
-def time_incremental_phase(runs: int) -> tuple[float, float, float]:
+def time_incremental_phase(runs: int, in_capture_order: bool) -> tuple[float, float, float]:
     """IncrementalPhaseDecoder on a synthetic 1280x1024 view of a 1024x768 Gray code +
-    4-step phase capture: median seconds of the last ``add()`` plus ``result()``, and of
-    a whole ``decode_phase``; the valid share."""
+    4-step phase capture, fed in ``capture_order`` or in pattern order: median seconds
+    from the last frame to the maps (its ``add()`` plus ``result()``), of a whole
+    ``decode_phase``; the valid share."""
     from scanner.processing.structured.incremental import IncrementalPhaseDecoder
     from scanner.processing.structured.phase import PhaseGraySpec, decode_phase
 
@@ -103,14 +112,15 @@ def time_incremental_phase(runs: int) -> tuple[float, float, float]:
     y = np.clip(np.rint(0.72 * v + 10.0), 0, 767).astype(np.int32)
     images = [np.clip(20 + 0.75 * p[y, x] + rng.normal(0, 2, x.shape), 0, 255).astype(np.uint8)
               for p in spec.patterns()]
+    order = capture_order(spec) if in_capture_order else list(range(spec.n_images))
     lasts, wholes = [], []
     valid = 0.0
     for _ in range(runs + 1):
         dec = IncrementalPhaseDecoder(spec)
-        for i, img in enumerate(images[:-1]):
-            dec.add(i, img)
+        for i in order[:-1]:
+            dec.add(i, images[i])
         t0 = time.perf_counter()
-        dec.add(len(images) - 1, images[-1])
+        dec.add(order[-1], images[order[-1]])
         res = dec.result()
         lasts.append(time.perf_counter() - t0)
         valid = float(res.mask.mean())
@@ -233,14 +243,18 @@ def main() -> int:
             gray_kernels.AVAILABLE = True
         print(f"  triscan decode_gray, numpy path (robust): median {1e3 * np_med:7.1f} ms "
               f"(compiled {np_med / ours:.1f}x faster)")
-    res, add_med, add_max = time_incremental(images, spec, args.runs)
-    print(f"  IncrementalGrayDecoder: result() after the last frame median {1e3 * res:5.1f} ms; "
-          f"add() median {1e3 * add_med:4.1f} ms, largest {1e3 * add_max:4.1f} ms per frame")
-
-    last, whole, valid = time_incremental_phase(args.runs)
-    print(f"  IncrementalPhaseDecoder (synthetic 1280x1024, 1024x768 Gray + 4-step phase, "
-          f"{100 * valid:.0f} % valid): last add() + result() median {1e3 * last:5.1f} ms; "
-          f"decode_phase of the whole capture {1e3 * whole:6.1f} ms")
+    for name, order in (("capture_order", capture_order(spec)),
+                        ("pattern order", list(range(spec.n_images)))):
+        last, add_med, add_max = time_incremental(images, spec, args.runs, order)
+        print(f"  IncrementalGrayDecoder, frames in {name}: maps ready {1e3 * last:5.1f} ms "
+              f"after the last frame (its add() + result(), median); add() median "
+              f"{1e3 * add_med:4.1f} ms, largest {1e3 * add_max:4.1f} ms per frame")
+    for in_order in (True, False):
+        last, whole, valid = time_incremental_phase(args.runs, in_order)
+        name = "capture_order" if in_order else "pattern order"
+        print(f"  IncrementalPhaseDecoder (synthetic 1280x1024, 1024x768 Gray + 4-step phase, "
+              f"{100 * valid:.0f} % valid), frames in {name}: maps ready {1e3 * last:5.1f} ms "
+              f"after the last frame; decode_phase of the whole capture {1e3 * whole:6.1f} ms")
 
     thresholds = f"white threshold {WHITE_THRESHOLD}, black threshold {BLACK_THRESHOLD}"
     med2, best2, one, nonzero = time_opencv_decode(images, args.opencv_runs, WHITE_THRESHOLD,

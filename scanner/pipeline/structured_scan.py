@@ -45,6 +45,7 @@ from scanner.processing.structured.common import DecodeResult
 from scanner.processing.structured.incremental import (
     IncrementalGrayDecoder,
     IncrementalPhaseDecoder,
+    capture_order,
 )
 from scanner.processing.triangulate import camera_to_object, sample_bilinear
 
@@ -261,6 +262,8 @@ def _paced_patterns(controller: Board, camera: Camera, projector: Projector,
     shots = [Shot(f"pattern_{k:02d}", (lambda p=p: projector.show(p)), exposure)
              for k, p in enumerate(patterns)]
     index = {shot.name: k for k, shot in enumerate(shots)}
+    # Shown in the order that leaves least decoding after the last frame.
+    shots = [shots[k] for k in capture_order(spec)]
     decoders: dict[Hashable, tuple[Any, dict[int, np.ndarray]]] = {}
 
     def work(item: tuple[Any, ...]) -> None:

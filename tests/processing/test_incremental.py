@@ -156,3 +156,78 @@ def test_phase_decoder_is_decode_phase(dtype: type, order: str, kwargs: dict) ->
     assert_same(dec.result(), want)
     with pytest.raises(InputError, match="added already"):
         dec.add(idx[0], images[idx[0]])
+
+
+@pytest.mark.parametrize("spec", [GrayCodeSpec(64, 40), GrayCodeSpec(1024, 768),
+                                  GrayCodeSpec(5, 3)])
+def test_capture_order_is_a_permutation_ending_on_a_row_pair(spec: GrayCodeSpec) -> None:
+    from scanner.processing.structured.gray import separation_images
+    from scanner.processing.structured.incremental import capture_order
+    from scanner.processing.structured.phase import PhaseGraySpec
+
+    order = capture_order(spec)
+    assert sorted(order) == list(range(spec.n_images))
+    assert order[:2] == [spec.white_index, spec.black_index]
+    if spec.row_bits > 4:  # a row bit the light model does not need: it goes last
+        a, b = order[-2:]
+        assert b == a + 1 and a >= 2 * spec.col_bits and a % 2 == 0
+        assert a not in separation_images(spec, (1, 5))
+    phase = PhaseGraySpec(spec.width, spec.height, period_px=8.0)
+    order = capture_order(phase)
+    assert sorted(order) == list(range(phase.n_images))
+    fringes = list(range(phase.gray.n_images, phase.n_images))
+    if spec.row_bits > 4:
+        # The fringes come just before the last pair, a row bit the unwrapping uses.
+        assert order[-2 - len(fringes):-2] == fringes
+        k = (order[-2] - 2 * spec.col_bits) // 2
+        assert k < spec.row_bits - phase.coarse_drop
+
+
+@pytest.mark.parametrize(("dtype", "kwargs"), [
+    (np.uint8, {}), (np.uint8, {"robust": False}), (np.uint16, {"black_ratio": 0.05}),
+    (np.uint8, {"separation_levels": (0, 3), "contrast_threshold": 4.0}),
+])
+def test_capture_order_gives_decode_gray(dtype: type, kwargs: dict) -> None:
+    from scanner.processing.structured.incremental import capture_order
+
+    spec = GrayCodeSpec(64, 40, centred=True)
+    imgs = capture(spec, dtype, seed=6)
+    dec = IncrementalGrayDecoder(spec, **kwargs)
+    for i in capture_order(spec, kwargs.get("separation_levels", (1, 5))):
+        dec.add(i, imgs[i])
+    assert_same(dec.result(), decode_gray(imgs, spec, **kwargs))
+
+
+@pytest.mark.parametrize(("dtype", "kwargs", "compiled"), [
+    (np.uint8, {}, True), (np.uint8, {"min_modulation": 6.0, "contrast_threshold": 3.0}, True),
+    (np.uint16, {"black_ratio": 0.05, "robust": False}, True),
+    (np.uint8, {}, False),
+])
+def test_phase_decoder_in_capture_order(dtype: type, kwargs: dict, compiled: bool,
+                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    from scanner.processing.structured import phase_kernels
+    from scanner.processing.structured.incremental import IncrementalPhaseDecoder, capture_order
+    from scanner.processing.structured.phase import PhaseGraySpec, decode_phase
+
+    spec = PhaseGraySpec(64, 48, steps=4, period_px=8.0, centred=True)
+    images = capture(spec, dtype, seed=7)
+    rng, g, top = np.random.default_rng(8), spec.gray.n_images, np.iinfo(dtype).max
+    for k in range(g, spec.n_images):  # fringes of noise: unwrap errors
+        images[k][90:110, 100:140] = rng.integers(0, top, (20, 40))
+    for k in range(g):  # a dim patch: low contrast
+        images[k][60:80, 40:80] = images[k][60:80, 40:80] // 8 + top // 4
+    images[0][20:40, 120:150] = top // 2  # a most significant bit undecided
+    images[1][20:40, 120:150] = top // 2 + 1
+    want = decode_phase(images, spec, **kwargs)
+    # Several reasons at once, so that their precedence is checked.
+    assert sum(m.any() for m in want.invalid_reasons.values()) >= 3 + kwargs.get("robust", 1)
+    if not compiled:
+        monkeypatch.setattr(phase_kernels, "AVAILABLE", False)
+    dec = IncrementalPhaseDecoder(spec, **kwargs)
+    order = capture_order(spec)
+    for i in order:
+        dec.add(i, images[i])
+    # Before the last pair the result but its last axis was prepared (compiled path).
+    assert (dec._last is not None) == (compiled and phase_kernels.AVAILABLE)
+    assert_same(dec.result(), want)
+    assert_same(dec.result(), want)  # repeatable

@@ -23,7 +23,8 @@ import numpy as np
 from scanner.processing.jit import njit
 from scanner.processing.structured.common import REASONS
 
-__all__ = ["AVAILABLE", "codes", "finish", "plane_list", "result_buffers"]
+__all__ = ["AVAILABLE", "add_pair", "assemble", "binary", "codes", "finish", "plane_list",
+           "result_buffers"]
 
 #: Whether the compiled passes can be used.
 AVAILABLE = njit is not None
@@ -174,10 +175,69 @@ def _finish(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y,
         direct_o[i], glob_o[i] = d, g
 
 
+
+def _binary(gray):
+    # Gray to binary: each bit the XOR of the Gray bits down to it (a prefix XOR).
+    c = np.int64(gray)
+    s = 1
+    while s < 32:
+        c ^= c >> s
+        s += s
+    return c
+
+
+def _add_pair(p, q, bit, gray, margin):
+    # One bit of one axis in any order: its Gray bit set in place, the margin lowered.
+    zero = gray.dtype.type(0)
+    for i in range(p.shape[0]):
+        a, b = p[i], q[i]
+        gray[i] |= bit if a > b else zero
+        margin[i] = min(margin[i], max(a, b) - min(a, b))
+
+
+def _assemble(gray_x, gray_y, margin_x, margin_y, shadow, low, direct, indirect, t,
+              off_x, size_x, off_y, size_y, b, proj_x, proj_y, mask, conf, reasons):
+    # assemble_gray's arithmetic pixel by pixel, in the same order (see _finish).  No
+    # branches ('&', '|' and selects, not 'and', 'or', 'if'), so that the loop vectorises.
+    f32 = np.float32
+    nan, zero, one = f32(np.nan), f32(0.0), f32(1.0)
+    full0, one_b = f32(max(t, 1e-6) / (1.0 - b)), f32(1.0 - b)
+    fx, fy = f32(off_x), f32(off_y)
+    end_x, end_y, below_x, below_y = off_x + size_x, off_y + size_y, off_x != 0, off_y != 0
+    for i in range(gray_x.shape[0]):
+        cx, cy = _binary(gray_x[i]), _binary(gray_y[i])
+        amb_x, amb_y = margin_x[i] < t, margin_y[i] < t
+        bad_x = (cx >= end_x) | (below_x & (cx < off_x))
+        bad_y = (cy >= end_y) | (below_y & (cy < off_y))
+        ind_x, ind_y = (indirect[i] & 1) != 0, (indirect[i] & 2) != 0
+        r0 = shadow[i]
+        common = r0 | low[i]
+        proj_x[i] = nan if common | amb_x | ind_x | bad_x else f32(cx) - fx
+        proj_y[i] = nan if common | amb_y | ind_y | bad_y else f32(cy) - fy
+        # REASONS order: shadow, low_contrast, ambiguous, indirect, unwrap, out_of_range.
+        amb, ind = amb_x | amb_y, ind_x | ind_y
+        r1 = ~r0 & low[i]
+        r2 = ~common & amb
+        r3 = ~(common | amb) & ind
+        r5 = ~(common | amb | ind) & (bad_x | bad_y)
+        ok = ~(common | amb | ind | bad_x | bad_y)
+        reasons[0, i], reasons[1, i], reasons[2, i] = r0, r1, r2
+        reasons[3, i], reasons[4, i], reasons[5, i] = r3, False, r5
+        mask[i] = ok
+        c = f32(min(margin_x[i], margin_y[i]))
+        conf[i] = min(c / (max(direct[i], full0) * one_b), one) if ok else zero
+
+
 if njit is not None:
     _codes = njit(cache=True, nogil=True, error_model="numpy")(_codes)
     _axis_codes = njit(cache=True, nogil=True, error_model="numpy")(_axis_codes)
     _finish = njit(cache=True, nogil=True, error_model="numpy")(_finish)
+    _binary = njit(cache=True, nogil=True, inline="always")(_binary)
+    _add_pair = njit(cache=True, nogil=True, error_model="numpy")(_add_pair)
+    _assemble = njit(cache=True, nogil=True, error_model="numpy")(_assemble)
+
+#: The binary value of a Gray code (an integer), compiled where numba is (for other kernels).
+binary = _binary
 
 
 def plane_list(planes: list[np.ndarray]) -> tuple[np.ndarray, ...]:
@@ -271,3 +331,56 @@ def finish(white: np.ndarray, black: np.ndarray, lmax: np.ndarray, lmin: np.ndar
     _finish(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y, pats_x, pats_y,
             float(b), float(t), float(shadow_t), bool(robust), proj_x, proj_y, mask, conf,
             direct, glob, reasons, float(scale))
+
+
+def add_pair(p: np.ndarray, q: np.ndarray, bit: int, gray: np.ndarray,
+             margin: np.ndarray) -> None:
+    """Add one bit of one axis, in any order of the bits; all arrays (n,), in place.
+
+    Parameters
+    ----------
+    p, q : (n,) planes
+        The bit's pattern and inverse.
+    bit : int
+        The bit's value in the axis's Gray code, ``2**(n_bits - 1 - k)`` for the
+        ``k``-th most significant bit.
+    gray : (n,) uint16 or uint32
+        The Gray code so far; the bit is set where ``p > q``.
+    margin : (n,) planes' dtype
+        Smallest ``|p - q|`` so far, lowered in place.
+    """
+    _add_pair(p, q, gray.dtype.type(bit), gray, margin)
+
+
+def assemble(gray_x: np.ndarray, gray_y: np.ndarray, margin_x: np.ndarray,
+             margin_y: np.ndarray, shadow: np.ndarray, low: np.ndarray, direct: np.ndarray,
+             indirect: np.ndarray, t: float, off_x: int, size_x: int, off_y: int,
+             size_y: int, b: float, proj_x: np.ndarray, proj_y: np.ndarray, mask: np.ndarray,
+             conf: np.ndarray, reasons: np.ndarray) -> None:
+    """:func:`~scanner.processing.structured.gray.assemble_gray`'s maps in one pass.
+
+    Parameters
+    ----------
+    gray_x, gray_y : (n,) uint16 or uint32
+        Each axis's Gray code (from :func:`add_pair`).
+    margin_x, margin_y : (n,) planes' dtype
+        Each axis's smallest ``|p - q|``.
+    shadow, low : (n,) bool
+        The light model's shadow and low-contrast pixels.
+    direct : (n,) float32
+        Direct light, native units.
+    indirect : (n,) uint8
+        1: the column bits' value tests failed, 2: the row bits'.
+    t, b : float
+        Contrast threshold (native units) and black ratio.
+    off_x, size_x, off_y, size_y : int
+        Code of projector column / row 0 and the projector's width / height.
+    proj_x, proj_y, conf : (n,) float32
+        Out: projector column and row (NaN where invalid), confidence.
+    mask : (n,) bool
+        Out: valid pixels.
+    reasons : (len(REASONS), n) bool
+        Out: each invalid pixel under its first reason.
+    """
+    _assemble(gray_x, gray_y, margin_x, margin_y, shadow, low, direct, indirect, float(t),
+              off_x, size_x, off_y, size_y, float(b), proj_x, proj_y, mask, conf, reasons)
