@@ -60,9 +60,8 @@ from scipy.ndimage import gaussian_filter1d
 
 from scanner.processing import laser_kernels
 from scanner.processing.stripe_fit import (
-    log_parabola_offset,
+    fit_rows,
     run_ids,
-    shoulder_pedestal,
     smooth_along,
     subsurface_shift,
 )
@@ -397,23 +396,6 @@ def _blur_kernel(sigma: float) -> np.ndarray:
     return cv2.getGaussianKernel(2 * radius + 1, sigma, cv2.CV_32F).ravel()
 
 
-def _saturated(
-    on: np.ndarray,
-    r: np.ndarray,
-    c: np.ndarray,
-    weights: tuple[float, float, float],
-    level: float,
-) -> np.ndarray:
-    """True where a positively weighted channel of ``on`` at (r, c) is at ``level``."""
-    if on.ndim == 2:
-        return on[r, c] >= level
-    sat = np.zeros(np.broadcast_shapes(r.shape, c.shape), bool)
-    for ch, w in enumerate(weights):
-        if w > 0.0:
-            sat |= on[r, c, ch] >= level
-    return sat
-
-
 def extract_line(
     on: np.ndarray,
     off: np.ndarray | None = None,
@@ -493,86 +475,19 @@ def extract_line(
 
     # Columns around the peak pixel; the width search needs up to max_width/2 + 1 per side.
     half_w = max(math.ceil(params.max_width / 2.0) + 1, int(params.window))
-    offs = np.arange(-half_w, half_w + 1)
-    cols = j[:, None] + offs
-    inside = (cols >= 0) & (cols < w)
-    cols_c = np.clip(cols, 0, w - 1)
-    # NaN outside the frame: never "below half maximum", so a stripe cut by the edge
-    # has no measurable width and is dropped rather than mis-measured.
-    win = np.where(inside, d[ri[:, None], cols_c], np.float32(np.nan)).astype(np.float64)
-
-    k = half_w  # index of the peak pixel in win
-    peak = win[:, k]
-    half = 0.5 * peak
-
-    # Half-maximum crossings, linearly interpolated, as offsets from j.
-    below = win < half[:, None]
-    right = below[:, k + 1 :]
-    m_r = right.argmax(axis=1)
-    found_r = right[r, m_r]
-    va, vb = win[r, k + m_r], win[r, np.minimum(k + m_r + 1, 2 * k)]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x_right = m_r + (va - half) / (va - vb)
-    left = below[:, k - 1 :: -1]
-    m_l = left.argmax(axis=1)
-    found_l = left[r, m_l]
-    va, vb = win[r, k - m_l], win[r, np.maximum(k - m_l - 1, 0)]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x_left = -m_l - (va - half) / (va - vb)
-    found = found_r & found_l
-    x_left = np.where(found, x_left, np.nan)
-    x_right = np.where(found, x_right, np.nan)
-    width = np.where(found, x_right - x_left, np.inf)
-
-    # Fit half-width per row: at least `window`, grown to ±FWHM for wide stripes so
-    # the fit sees the flanks (near the Cramer-Rao bound for sigma up to ~3 px).
-    if params.adaptive_window:
-        grow = np.ceil(np.nan_to_num(width, posinf=0.0, neginf=0.0))
-        half_fit = np.clip(grow, params.window, half_w).astype(np.int64)
-    else:
-        half_fit = np.full(len(ri), params.window, np.int64)
-    in_fit = np.abs(offs)[None, :] <= half_fit[:, None]
-
-    # Saturated laser-on pixels are excluded from the log fit; a saturated peak uses
-    # the midpoint of the half-maximum crossings (centre of the plateau) instead.
     level = params.saturation_level
     if level is None:
         level = float(np.iinfo(on.dtype).max)
-    sat = _saturated(on, ri[:, None], cols_c, weights, level) & inside
-    sat_peak = sat[:, k - 1 : k + 2].any(axis=1)
-
-    # The floor drops dim flank samples: their log is mostly noise and background
-    # residue, and at the far ends of the window they have large leverage.  The
-    # peak's direct neighbours always count, so a very narrow stripe still gets
-    # a 3-point Gaussian fit (a lone hot pixel, with dark neighbours, gets none).
-    # Local pedestal: a constant left under the stripe (ambient change between the
-    # frames, no off frame, background residue) bends log D and biases the fit when
-    # the window is off-centre (~0.05 px for a pedestal of 10 % of the peak).  Take
-    # the lower of the two shoulder levels just outside the half-maximum crossings,
-    # where a Gaussian is below 1 % of its peak; the lower one, so that something
-    # bright on one side cannot eat into the stripe.
-    pedestal = shoulder_pedestal(d, ri, j, width, peak)
-    lifted = np.nan_to_num(win) - pedestal[:, None]
-
-    bright = (lifted > params.fit_floor * peak[:, None]) | (np.abs(offs) <= 1)[None, :]
-    usable = in_fit & inside & ~sat & bright & (lifted > 0.0)
-    offset = log_parabola_offset(lifted, usable, half_w)
-    mid = 0.5 * (x_left + x_right)
-    offset = np.where(sat_peak, mid, offset)
-    # Sanity clamp: a symmetric stripe's centre lies between its half-maximum
-    # crossings and inside the fit window; anything else is a failed fit.
-    with np.errstate(invalid="ignore"):
-        fit_ok = (
-            np.isfinite(offset)
-            & (np.abs(offset) <= half_fit)
-            & (offset >= x_left)
-            & (offset <= x_right)
-        )
+    # Width, saturation, pedestal and the sub-pixel fit of each row (stripe_fit.fit_rows).
+    fit = laser_kernels.row_fits if compiled else fit_rows
+    peak, width, offset, fit_ok = fit(d, on, ri, j, half_w, params.window,
+                                      params.adaptive_window, weights, level, params.fit_floor)
+    offs = np.arange(-half_w, half_w + 1)
 
     # Reflection test: blank the main peak's neighbourhood in s (our own scratch
     # copy) and look at what is left of the row.
     excl = np.minimum(
-        np.maximum(params.min_separation, np.nan_to_num(width, posinf=0.0, neginf=0.0)), half_w
+        np.maximum(params.min_separation, np.where(np.isfinite(width), width, 0.0)), half_w
     )
     pre_ok = (peak >= params.min_contrast) & (width <= params.max_width) & fit_ok
     if compiled:

@@ -27,7 +27,8 @@ import numpy as np
 
 from scanner.processing.jit import njit
 
-__all__ = ["AVAILABLE", "channel_difference", "row_peaks", "row_secondary", "smooth_along"]
+__all__ = ["AVAILABLE", "channel_difference", "row_fits", "row_peaks", "row_secondary",
+           "smooth_along"]
 
 #: Whether the compiled kernels can be used.
 AVAILABLE = njit is not None
@@ -181,7 +182,105 @@ def _smooth_along(rows: np.ndarray, cols: np.ndarray, runs: np.ndarray, g: np.nd
     return out
 
 
+
+def _row_fits(d, on, ri, j, half_w, window, adaptive, sat_ch, level, fit_floor):
+    # stripe_fit.fit_rows row by row, in float64 as there; only the sums of the
+    # log-parabola fit are added in another order than numpy's matrix products.
+    n, w = ri.shape[0], d.shape[1]
+    k = half_w
+    size = 2 * k + 1
+    nan, inf = np.nan, np.inf
+    peak_o, width_o = np.empty(n), np.empty(n)
+    offset_o, ok_o = np.empty(n), np.zeros(n, np.bool_)
+    win = np.empty(size)
+    for m in range(n):
+        row, jj = ri[m], j[m]
+        for t in range(size):
+            c = jj - k + t
+            win[t] = np.float64(d[row, c]) if 0 <= c < w else nan
+        peak = win[k]
+        half = 0.5 * peak
+        # Half-maximum crossings (NaN is never below half), as offsets from jj.
+        m_r = 0
+        while m_r < k and not win[k + 1 + m_r] < half:
+            m_r += 1
+        found_r = m_r < k
+        if not found_r:
+            m_r = 0
+        m_l = 0
+        while m_l < k and not win[k - 1 - m_l] < half:
+            m_l += 1
+        found_l = m_l < k
+        if not found_l:
+            m_l = 0
+        x_left = x_right = nan
+        width = inf
+        if found_r and found_l:
+            va, vb = win[k + m_r], win[min(k + m_r + 1, 2 * k)]
+            x_right = m_r + (va - half) / (va - vb)
+            va, vb = win[k - m_l], win[max(k - m_l - 1, 0)]
+            x_left = -m_l - (va - half) / (va - vb)
+            width = x_right - x_left
+        finite = width if math.isfinite(width) else 0.0
+        half_fit = min(max(math.ceil(finite), window), half_w) if adaptive else window
+        # Pedestal: the lower shoulder, 1-2 px outside the crossings (shoulder_pedestal).
+        sh = math.ceil(finite) + 1
+        ped = inf
+        for side in (-1, 1):
+            total, count = 0.0, 0
+            for dist in (sh, sh + 1):
+                c = jj + side * dist
+                if 0 <= c < w:
+                    total += np.float64(d[row, c])
+                    count += 1
+            if count > 0:
+                ped = min(ped, total / count)
+        ped = min(ped, 0.5 * peak)
+        if not math.isfinite(ped):
+            ped = 0.0
+        # The log-parabola fit over the usable samples (log_parabola_offset).
+        s0 = s1 = s2 = s3 = s4 = t0 = t1 = t2 = 0.0
+        n_ok = 0
+        sat_peak = False
+        for t in range(size):
+            c = jj - k + t
+            inside = 0 <= c < w
+            sat = False
+            if inside:
+                for ch in range(sat_ch.shape[0]):
+                    if sat_ch[ch] and on[row, c, ch] >= level:
+                        sat = True
+            if sat and k - 1 <= t <= k + 1:
+                sat_peak = True
+            lifted = (win[t] if inside else 0.0) - ped
+            x = np.float64(t - k)
+            bright = lifted > fit_floor * peak or abs(t - k) <= 1
+            if abs(t - k) <= half_fit and inside and not sat and bright and lifted > 0.0:
+                wt = lifted * lifted
+                y = math.log(lifted)
+                s0 += wt
+                s1 += wt * x
+                s2 += wt * (x * x)
+                s3 += wt * (x * x * x)
+                s4 += wt * (x * x * x * x)
+                t0 += wt * y
+                t1 += (wt * y) * x
+                t2 += (wt * y) * (x * x)
+                n_ok += 1
+        det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s2 * s3) + s2 * (s1 * s3 - s2 * s2)
+        det_b = s0 * (t1 * s4 - s3 * t2) - t0 * (s1 * s4 - s2 * s3) + s2 * (s1 * t2 - t1 * s2)
+        det_c = s0 * (s2 * t2 - t1 * s3) - s1 * (s1 * t2 - t1 * s2) + t0 * (s1 * s3 - s2 * s2)
+        good = n_ok >= 3 and abs(det) > 1e-12 * abs(s0 * s2 * s4) and det_c * det < 0
+        offset = -det_b / (2.0 * det_c) if good else nan
+        if sat_peak:
+            offset = 0.5 * (x_left + x_right)
+        peak_o[m], width_o[m], offset_o[m] = peak, width, offset
+        ok_o[m] = (math.isfinite(offset) and abs(offset) <= half_fit
+                   and offset >= x_left and offset <= x_right)
+    return peak_o, width_o, offset_o, ok_o
+
 if njit is not None:
+    _row_fits = njit(cache=True, nogil=True, error_model="numpy")(_row_fits)
     _smooth_along = njit(cache=True, nogil=True)(_smooth_along)
     _channel_difference = njit(cache=True, nogil=True)(_channel_difference)
     _blur_at = njit(cache=True, nogil=True, inline="always")(_blur_at)
@@ -300,3 +399,18 @@ def row_secondary(d: np.ndarray, g: np.ndarray, bmax: np.ndarray, j: np.ndarray,
         not evaluated).
     """
     return _row_secondary(d, g, bmax, j, excl, bound)
+
+
+def row_fits(d: np.ndarray, on: np.ndarray, ri: np.ndarray, j: np.ndarray, half_w: int,
+             window: int, adaptive: bool, weights: tuple[float, float, float], level: float,
+             fit_floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`scanner.processing.stripe_fit.fit_rows` row by row (the same values to
+    rounding: the fit's sums are added in another order).
+
+    Parameters and returns as for ``fit_rows``; ``d`` is the uint8 stripe signal.
+    """
+    on3 = on[:, :, None] if on.ndim == 2 else on
+    sat_ch = np.array([True] if on.ndim == 2 else [wt > 0.0 for wt in weights])
+    return _row_fits(d, on3, np.ascontiguousarray(ri, np.int64),
+                     np.ascontiguousarray(j, np.int64), int(half_w), int(window),
+                     bool(adaptive), sat_ch, float(level), float(fit_floor))

@@ -27,7 +27,7 @@ from scipy.ndimage import correlate1d
 
 from scanner.processing import laser_kernels
 
-__all__ = ["log_parabola_offset", "run_ids", "shoulder_pedestal", "smooth_along",
+__all__ = ["fit_rows", "log_parabola_offset", "run_ids", "shoulder_pedestal", "smooth_along",
            "subsurface_shift"]
 
 
@@ -250,3 +250,137 @@ def log_parabola_offset(v: np.ndarray, usable: np.ndarray, half: int) -> np.ndar
         good = (n_ok >= 3) & (np.abs(det) > 1e-12 * np.abs(scale)) & (det_c * det < 0)
         offset = np.where(good, -det_b / (2.0 * np.where(good, det_c, 1.0)), np.nan)
     return offset
+
+
+def fit_rows(d: np.ndarray, on: np.ndarray, ri: np.ndarray, j: np.ndarray, half_w: int,
+             window: int, adaptive: bool, weights: tuple[float, float, float], level: float,
+             fit_floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Across-stripe measurements and sub-pixel fit of the rows of ``extract_line``.
+
+    Parameters
+    ----------
+    d : (H, W) array
+        The stripe signal (weighted on - off difference), 8-bit levels.
+    on : (H, W) or (H, W, 3) array
+        The laser-on frame (for its saturated pixels).
+    ri, j : (N,) int arrays
+        The rows to fit and their peak columns, pixels.
+    half_w : int
+        Half-width of the samples read around the peak (the width search), pixels.
+    window : int
+        Least half-width of the fit, pixels.
+    adaptive : bool
+        Grow the fit's half-width to the stripe's FWHM.
+    weights : (3,) floats
+        Channel weights; a positively weighted channel at ``level`` is saturated.
+    level : float
+        Saturation level of ``on``.
+    fit_floor : float
+        Samples below this share of the peak (above the pedestal) are not fitted.
+
+    Returns
+    -------
+    peak : (N,) float64
+        ``d`` at the peak column.
+    width : (N,) float64
+        Full width at half maximum, pixels (inf where not measurable).
+    offset : (N,) float64
+        Sub-pixel centre minus ``j``, pixels; the midpoint of the half-maximum
+        crossings where the peak is saturated.
+    fit_ok : (N,) bool
+        The fit is finite, inside the fit window and between the crossings.
+    """
+    w = d.shape[1]
+    r = np.arange(len(ri))
+    offs = np.arange(-half_w, half_w + 1)
+    cols = j[:, None] + offs
+    inside = (cols >= 0) & (cols < w)
+    cols_c = np.clip(cols, 0, w - 1)
+    # NaN outside the frame: never "below half maximum", so a stripe cut by the edge
+    # has no measurable width and is dropped rather than mis-measured.
+    win = np.where(inside, d[ri[:, None], cols_c], np.float32(np.nan)).astype(np.float64)
+
+    k = half_w  # index of the peak pixel in win
+    peak = win[:, k]
+    half = 0.5 * peak
+
+    # Half-maximum crossings, linearly interpolated, as offsets from j.
+    below = win < half[:, None]
+    right = below[:, k + 1 :]
+    m_r = right.argmax(axis=1)
+    found_r = right[r, m_r]
+    va, vb = win[r, k + m_r], win[r, np.minimum(k + m_r + 1, 2 * k)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_right = m_r + (va - half) / (va - vb)
+    left = below[:, k - 1 :: -1]
+    m_l = left.argmax(axis=1)
+    found_l = left[r, m_l]
+    va, vb = win[r, k - m_l], win[r, np.maximum(k - m_l - 1, 0)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_left = -m_l - (va - half) / (va - vb)
+    found = found_r & found_l
+    x_left = np.where(found, x_left, np.nan)
+    x_right = np.where(found, x_right, np.nan)
+    width = np.where(found, x_right - x_left, np.inf)
+
+    # Fit half-width per row: at least `window`, grown to ±FWHM for wide stripes so
+    # the fit sees the flanks (near the Cramer-Rao bound for sigma up to ~3 px).
+    if adaptive:
+        grow = np.ceil(np.nan_to_num(width, posinf=0.0, neginf=0.0))
+        half_fit = np.clip(grow, window, half_w).astype(np.int64)
+    else:
+        half_fit = np.full(len(ri), window, np.int64)
+    in_fit = np.abs(offs)[None, :] <= half_fit[:, None]
+
+    # Saturated laser-on pixels are excluded from the log fit; a saturated peak uses
+    # the midpoint of the half-maximum crossings (centre of the plateau) instead.
+    sat = _saturated(on, ri[:, None], cols_c, weights, level) & inside
+    sat_peak = sat[:, k - 1 : k + 2].any(axis=1)
+
+    # The floor drops dim flank samples: their log is mostly noise and background
+    # residue, and at the far ends of the window they have large leverage.  The
+    # peak's direct neighbours always count, so a very narrow stripe still gets
+    # a 3-point Gaussian fit (a lone hot pixel, with dark neighbours, gets none).
+    # Local pedestal: a constant left under the stripe (ambient change between the
+    # frames, no off frame, background residue) bends log D and biases the fit when
+    # the window is off-centre (~0.05 px for a pedestal of 10 % of the peak).  Take
+    # the lower of the two shoulder levels just outside the half-maximum crossings,
+    # where a Gaussian is below 1 % of its peak; the lower one, so that something
+    # bright on one side cannot eat into the stripe.
+    pedestal = shoulder_pedestal(d, ri, j, width, peak)
+    lifted = np.nan_to_num(win) - pedestal[:, None]
+
+    bright = (lifted > fit_floor * peak[:, None]) | (np.abs(offs) <= 1)[None, :]
+    usable = in_fit & inside & ~sat & bright & (lifted > 0.0)
+    offset = log_parabola_offset(lifted, usable, half_w)
+    mid = 0.5 * (x_left + x_right)
+    offset = np.where(sat_peak, mid, offset)
+    # Sanity clamp: a symmetric stripe's centre lies between its half-maximum
+    # crossings and inside the fit window; anything else is a failed fit.
+    with np.errstate(invalid="ignore"):
+        fit_ok = (
+            np.isfinite(offset)
+            & (np.abs(offset) <= half_fit)
+            & (offset >= x_left)
+            & (offset <= x_right)
+        )
+    return peak, width, offset, fit_ok
+
+
+def _saturated(
+    on: np.ndarray,
+    r: np.ndarray,
+    c: np.ndarray,
+    weights: tuple[float, float, float],
+    level: float,
+) -> np.ndarray:
+    """True where a positively weighted channel of ``on`` at (r, c) is at ``level``."""
+    if on.ndim == 2:
+        return on[r, c] >= level
+    sat = np.zeros(np.broadcast_shapes(r.shape, c.shape), bool)
+    for ch, w in enumerate(weights):
+        if w > 0.0:
+            sat |= on[r, c, ch] >= level
+    return sat
+
+

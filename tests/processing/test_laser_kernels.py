@@ -59,10 +59,16 @@ def test_row_peaks_equal_the_whole_image_argmax(seed: int) -> None:
 
 @pytest.mark.parametrize("params", [LineParams(), LineParams(smooth_sigma=0.0),
                                     LineParams(secondary_ratio=0.3, along_sigma=0.0),
-                                    LineParams(smooth_sigma=2.0, min_contrast=0.0)])
-def test_extract_line_is_the_same_without_the_kernels(params: LineParams,
+                                    LineParams(smooth_sigma=2.0, min_contrast=0.0),
+                                    LineParams(adaptive_window=False, window=4, fit_floor=0.2)])
+@pytest.mark.parametrize("grey", [False, True])
+def test_extract_line_is_the_same_without_the_kernels(params: LineParams, grey: bool,
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     pairs = [scene(seed) for seed in range(3)]
+    # A stripe cut by the frame's edge: rows whose width cannot be measured.
+    pairs.append(tuple(np.ascontiguousarray(np.roll(a, -145, axis=1)) for a in pairs[0]))
+    if grey:  # one channel: the per-row fit reads a 2-D frame for saturation
+        pairs = [tuple(np.ascontiguousarray(a[..., 2]) for a in p) for p in pairs]
     fast = [extract_line(on, off, params) for on, off in pairs]
     monkeypatch.setattr(laser_kernels, "AVAILABLE", False)
     for (on, off), a in zip(pairs, fast, strict=True):
@@ -70,6 +76,7 @@ def test_extract_line_is_the_same_without_the_kernels(params: LineParams,
         np.testing.assert_array_equal(a.rows, b.rows)
         np.testing.assert_allclose(a.cols, b.cols, rtol=0, atol=1e-9)
         np.testing.assert_array_equal(a.peak, b.peak)
+        np.testing.assert_allclose(a.width, b.width, rtol=0, atol=1e-12)
 
 
 def test_channel_difference_and_smoothing_match_their_numpy_forms() -> None:
