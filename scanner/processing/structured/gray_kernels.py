@@ -109,71 +109,82 @@ def _finish(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y,
     inv_1b, two_g = f32(1.0 / (1.0 - b)), f32(2.0 / (1.0 - b * b))
     t32, sh32, low32 = f32(t), f32(shadow_t), f32(t / (1.0 - b))
     full0, one_b, sc = f32(max(t, 1e-6) / (1.0 - b)), f32(1.0 - b), f32(scale)
-    zero, nan = f32(0.0), f32(np.nan)
-    # Pixel by pixel: faster here than blocks (measured 13 against 20 ms at 1280x1024),
-    # since few pixels read the patterns (the value tests stop at the first undecided
-    # bit, the finest first).
+    zero, one, nan = f32(0.0), f32(1.0), f32(np.nan)
     nx, ny = len(pats_x) // 2, len(pats_y) // 2
-    for i in range(white.shape[0]):
-        w, k = f32(white[i]), f32(black[i])
-        a = k
-        if b != 0.0:
-            a = f32(f32(w * neg_b) + k) * inv_1b
-        hi = max(f32(lmax[i]) - a, zero)
-        g = max(f32(lmin[i]) - a, zero)
-        d = hi - g
-        if b != 0.0:
-            d = d * inv_1b
-            g = max(g - hi * fb, zero)
-        g = g * two_g
-        shadow = (w - k) < sh32
-        low = robust and d < low32
-        ind_x = ind_y = False
-        if robust and not (shadow or low) and d <= g:
+    # Per block: the light model and the assembly in branch-free loops over block views
+    # (few arrays each: the compiler then vectorises them); between them the value tests,
+    # pixel by pixel, of the few doubtful pixels the extremes over the bits do not settle.
+    # State per pixel: 1 shadow, 2 low contrast, 4 / 8 test the column / row bits,
+    # 16 / 32 a test failed.
+    state = np.empty(_BLOCK, np.uint8)
+    sure_hi, sure_lo = np.empty(_BLOCK, np.float32), np.empty(_BLOCK, np.float32)
+    direct, glob = np.empty(_BLOCK, np.float32), np.empty(_BLOCK, np.float32)
+    n = white.shape[0]
+    for c0 in range(0, n, _BLOCK):
+        c1 = min(c0 + _BLOCK, n)
+        m = c1 - c0
+        wh, bl, hi_, lo_ = white[c0:c1], black[c0:c1], lmax[c0:c1], lmin[c0:c1]
+        ax, bx, ay, by = gmin_x[c0:c1], gmax_x[c0:c1], gmin_y[c0:c1], gmax_y[c0:c1]
+        for k in range(m):
+            w, kk = f32(wh[k]), f32(bl[k])
+            # With b = 0 the black-ratio terms are exact no-ops (x * -0 + k = k, x * 1 = x,
+            # g - 0 = g): computed anyway, so that the loop has no branch.
+            a = f32(f32(w * neg_b) + kk) * inv_1b
+            hi = max(f32(hi_[k]) - a, zero)
+            g = max(f32(lo_[k]) - a, zero)
+            d = (hi - g) * inv_1b
+            g = max(g - hi * fb, zero) * two_g
+            shadow = (w - kk) < sh32
+            low = robust & (d < low32)
+            doubt = robust & ~(shadow | low) & (d <= g)
             s_hi = a + fb * d + g + t32
             s_lo = a + d + fb * g - t32
-            # The extremes over the bits settle some pixels without reading the patterns;
-            # the finest bits are the most often undecided: they go first.
-            if gmin_x[i] < s_hi and gmax_x[i] > s_lo:
+            # An integer compares with a float32 exactly in float32 (below 2**24).
+            test_x = doubt & (f32(ax[k]) < s_hi) & (f32(bx[k]) > s_lo)
+            test_y = doubt & (f32(ay[k]) < s_hi) & (f32(by[k]) > s_lo)
+            state[k] = ((1 if shadow else 0) | (2 if low else 0) | (4 if test_x else 0)
+                        | (8 if test_y else 0))
+            sure_hi[k], sure_lo[k], direct[k], glob[k] = s_hi, s_lo, d, g
+        for k in range(m):
+            st = state[k]
+            if st & 12 == 0:
+                continue
+            i, s_hi, s_lo = c0 + k, sure_hi[k], sure_lo[k]
+            # The finest bits are the most often undecided: they go first.
+            if st & 4:
                 for j in range(nx - 1, -1, -1):
                     p, q = pats_x[2 * j][i], pats_x[2 * j + 1][i]
                     if max(p, q) < s_hi and min(p, q) > s_lo:
-                        ind_x = True
+                        st |= 16
                         break
-            if gmin_y[i] < s_hi and gmax_y[i] > s_lo:
+            if st & 8:
                 for j in range(ny - 1, -1, -1):
                     p, q = pats_y[2 * j][i], pats_y[2 * j + 1][i]
                     if max(p, q) < s_hi and min(p, q) > s_lo:
-                        ind_y = True
+                        st |= 32
                         break
-        fl = flags[i]
-        # REASONS order: shadow, low_contrast, ambiguous, indirect, unwrap, out_of_range.
-        ok = False
-        if shadow:
-            reasons[0, i] = True
-        elif low:
-            reasons[1, i] = True
-        elif fl & 1:
-            reasons[2, i] = True
-        elif ind_x or ind_y:
-            reasons[3, i] = True
-        elif fl & 2:
-            reasons[5, i] = True
-        else:
-            ok = True
-        mask[i] = ok
-        if shadow or low or ind_x:
-            proj_x[i] = nan
-        if shadow or low or ind_y:
-            proj_y[i] = nan
-        if ok:
-            conf[i] = min(conf[i] / (max(d, full0) * one_b), f32(1.0))
-        else:
-            conf[i] = zero
-        if scale != 1.0:
-            d, g = d / sc, g / sc
-        direct_o[i], glob_o[i] = d, g
-
+            state[k] = st
+        fl, mk = flags[c0:c1], mask[c0:c1]
+        r0, r1, r2 = reasons[0, c0:c1], reasons[1, c0:c1], reasons[2, c0:c1]
+        r3, r5 = reasons[3, c0:c1], reasons[5, c0:c1]
+        for k in range(m):
+            st, f = state[k], fl[k]
+            shadow, low, ind = (st & 1) != 0, (st & 2) != 0, (st & 48) != 0
+            amb, bad = (f & 1) != 0, (f & 2) != 0
+            common = shadow | low
+            # REASONS order: shadow, low_contrast, ambiguous, indirect, unwrap, out_of_range.
+            r0[k], r1[k], r2[k] = shadow, ~shadow & low, ~common & amb
+            r3[k], r5[k] = ~(common | amb) & ind, ~(common | amb | ind) & bad
+            mk[k] = ~(common | amb | ind | bad)
+        px, py, cf = proj_x[c0:c1], proj_y[c0:c1], conf[c0:c1]
+        for k in range(m):
+            st = state[k]
+            px[k] = nan if (st & 19) != 0 else px[k]  # shadow, low or a column test failed
+            py[k] = nan if (st & 35) != 0 else py[k]
+            cf[k] = min(cf[k] / (max(direct[k], full0) * one_b), one) if mk[k] else zero
+        do, go = direct_o[c0:c1], glob_o[c0:c1]
+        for k in range(m):
+            do[k], go[k] = direct[k] / sc, glob[k] / sc  # x / 1 = x
 
 
 def _binary(gray):
