@@ -453,7 +453,9 @@ def decode_gray(
     check_thresholds(shadow_threshold=shadow_threshold, contrast_threshold=contrast_threshold)
     check_black_ratio(black_ratio)
     t = float(contrast_threshold) * scale
-    if gray_kernels.AVAILABLE and planes[0].dtype.kind == "u":
+    # The compiled passes hold a code in 16 bits (projectors up to 65536 pixels).
+    if gray_kernels.AVAILABLE and planes[0].dtype.kind == "u" \
+            and max(spec.col_bits, spec.row_bits) <= 16:
         return _decode_compiled(planes, spec, t, float(shadow_threshold) * scale, robust,
                                 float(black_ratio), separation_levels, scale)
     light = light_model(planes, spec, black_ratio, separation_levels, t,
@@ -510,24 +512,21 @@ def assemble_gray(spec: GrayCodeSpec, light: LightModel, ax: AxisCode, ay: AxisC
 def _decode_compiled(planes: list[np.ndarray], spec: GrayCodeSpec, t: float,
                      shadow_t: float, robust: bool, b: float, levels: tuple[int, int],
                      scale: float) -> DecodeResult:
-    """:func:`decode_gray` of integer planes in two compiled passes (identical maps)."""
-    shape, n, dtype = planes[0].shape, planes[0].size, planes[0].dtype
+    """:func:`decode_gray` of integer planes in one compiled pass (identical maps)."""
+    shape, n = planes[0].shape, planes[0].size
     # Written in full by the passes, so never zeroed first; reasons only where set.
     maps = [np.empty(n, np.float32) for _ in range(5)]
     mask = np.empty(n, bool)
     reasons = np.zeros((len(REASONS), n), bool)
-    lmax, lmin, *extremes = (np.empty(n, dtype) for _ in range(6))
-    flags = np.empty(n, np.uint8)
     cb, rb = spec.col_bits, spec.row_bits
     pats_x = gray_kernels.plane_list(planes[:2 * cb])
     pats_y = gray_kernels.plane_list(planes[2 * cb:2 * (cb + rb)])
     sep = gray_kernels.plane_list([planes[i] for i in separation_images(spec, levels)])
     px, py, conf, direct, glob = maps
-    gray_kernels.codes(pats_x, pats_y, sep, t, spec.col_offset, spec.width, spec.row_offset,
-                       spec.height, lmax, lmin, flags, *extremes, px, py, conf)
-    gray_kernels.finish(planes[spec.white_index].ravel(), planes[spec.black_index].ravel(),
-                        lmax, lmin, flags, *extremes, pats_x, pats_y, b, t, shadow_t, robust,
-                        px, py, mask, conf, direct, glob, reasons, scale)
+    gray_kernels.decode(pats_x, pats_y, sep, planes[spec.white_index].ravel(),
+                        planes[spec.black_index].ravel(), t, spec.col_offset, spec.width,
+                        spec.row_offset, spec.height, b, shadow_t, robust, px, py, mask, conf,
+                        direct, glob, reasons, scale)
     return DecodeResult(
         proj_x=px.reshape(shape), proj_y=py.reshape(shape), mask=mask.reshape(shape),
         confidence=conf.reshape(shape),

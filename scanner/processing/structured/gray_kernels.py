@@ -1,13 +1,17 @@
 """Compiled (numba) per-pixel passes of Gray-code decoding, identical to the numpy path.
 
 :func:`~scanner.processing.structured.gray.decode_gray` in numpy makes a dozen
-full-image temporaries per bit and as many for the light model; here each pixel
-is decoded in registers: :func:`codes` reads every pattern once per pixel (the
-Gray-to-binary chain, the margins, the separation extremes), :func:`finish`
-adds the white and black captures (the light model, the value tests of doubtful
-pixels, the result maps).  :class:`~scanner.processing.structured.incremental.
-IncrementalGrayDecoder` runs :func:`codes`' work frame by frame instead and
-only :func:`finish` after the last frame.
+full-image temporaries per bit and as many for the light model; here
+:func:`decode` goes block by block (2048 pixels): it reads every pattern once
+(the Gray-to-binary chain, the margins, the separation extremes), then the
+white and black captures (the light model, the value tests of doubtful pixels,
+the result maps), with every intermediate block-sized.  The loops are written
+for the compiler's vectoriser: selects instead of branches, the planes' narrow
+integer types kept (numba's ``min``, ``max`` and arithmetic would widen them to
+64 bits), few arrays per loop.
+:class:`~scanner.processing.structured.incremental.IncrementalGrayDecoder`
+instead adds each bit as it comes (:func:`add_pair`) and assembles the maps in
+one pass after the last frame (:func:`assemble`).
 
 The float32 arithmetic is numpy's, operation by operation in the same order
 (float32 operands give float32 operations; the few float64 constants are
@@ -23,7 +27,7 @@ import numpy as np
 from scanner.processing.jit import njit
 from scanner.processing.structured.common import REASONS
 
-__all__ = ["AVAILABLE", "add_pair", "assemble", "binary", "codes", "finish", "plane_list",
+__all__ = ["AVAILABLE", "add_pair", "assemble", "binary", "decode", "plane_list",
            "result_buffers"]
 
 #: Whether the compiled passes can be used.
@@ -37,69 +41,81 @@ _BLOCK = 2048
 
 
 def _codes(pats_x, pats_y, sep, t, off_x, size_x, off_y, size_y, lmax, lmin, flags,
-           gmin_x, gmax_x, gmin_y, gmax_y, proj_x, proj_y, conf):
-    n = lmax.shape[0]
+           gmin_x, gmax_x, gmin_y, gmax_y, proj_x, proj_y, conf, start, stop, base):
+    # Pixels start .. stop - 1; lmax, lmin, flags and the extremes hold pixel i at i - base.
     top = np.iinfo(lmax.dtype).max
-    code = np.empty(_BLOCK, np.uint32)
-    binary = np.empty(_BLOCK, np.uint8)
+    code = np.empty(_BLOCK, np.uint16)  # up to 16 bits (decode_gray checks)
+    binary = np.empty(_BLOCK, np.bool_)
     margin = np.empty(_BLOCK, lmax.dtype)
-    for c0 in range(0, n, _BLOCK):
-        c1 = min(c0 + _BLOCK, n)
-        m = c1 - c0
+    for c0 in range(start, stop, _BLOCK):
+        c1 = min(c0 + _BLOCK, stop)
+        m, b0, b1 = c1 - c0, c0 - base, c1 - base
         # Block views indexed from 0: simple loops the compiler vectorises.
-        bmax, bmin, bfl, bconf = lmax[c0:c1], lmin[c0:c1], flags[c0:c1], conf[c0:c1]
+        bmax, bmin, bfl, bconf = lmax[b0:b1], lmin[b0:b1], flags[b0:b1], conf[c0:c1]
         first = sep[0][c0:c1]
         for k in range(m):
             bmax[k] = bmin[k] = first[k]
         for s in range(1, len(sep)):
             plane = sep[s][c0:c1]
-            for k in range(m):
-                bmax[k] = max(bmax[k], plane[k])
-                bmin[k] = min(bmin[k], plane[k])
+            for k in range(m):  # selects, not min/max: no promotion (see _axis_codes)
+                v = plane[k]
+                bmax[k] = v if v > bmax[k] else bmax[k]
+                bmin[k] = v if v < bmin[k] else bmin[k]
         for k in range(m):
             bfl[k] = 0
             bconf[k] = top
-        _axis_codes(pats_x, c0, m, t, off_x, size_x, code, binary, margin, gmin_x, gmax_x,
-                    proj_x, bfl, bconf)
-        _axis_codes(pats_y, c0, m, t, off_y, size_y, code, binary, margin, gmin_y, gmax_y,
-                    proj_y, bfl, bconf)
+        _axis_codes(pats_x, c0, m, t, off_x, size_x, code, binary, margin, gmin_x[b0:b1],
+                    gmax_x[b0:b1], proj_x, bfl, bconf)
+        _axis_codes(pats_y, c0, m, t, off_y, size_y, code, binary, margin, gmin_y[b0:b1],
+                    gmax_y[b0:b1], proj_y, bfl, bconf)
 
 
-def _axis_codes(pats, c0, m, t, off, size, code, binary, margin, gmin, gmax, proj_all,
+def _axis_codes(pats, c0, m, t, off, size, code, binary, margin, lo, hi, proj_all,
                 bfl, bconf):
     # One axis of one block of _codes (a function of its own: the two axes' tuples may
-    # differ in length, hence in type).
+    # differ in length, hence in type); lo, hi are the block's views of the extremes.
     f32 = np.float32
     nan = f32(np.nan)
-    top = np.iinfo(gmin.dtype).max
-    lo, hi, proj = gmin[c0:c0 + m], gmax[c0:c0 + m], proj_all[c0:c0 + m]
+    top = np.iinfo(lo.dtype).max
+    one, zero = code.dtype.type(1), code.dtype.type(0)
+    proj = proj_all[c0:c0 + m]
     for k in range(m):
         code[k] = 0
-        binary[k] = 0
+        binary[k] = False
         margin[k] = top
         lo[k] = top
         hi[k] = 0
     for j in range(len(pats) // 2):
         pp, qq = pats[2 * j][c0:c0 + m], pats[2 * j + 1][c0:c0 + m]
+        # Selects and the planes' own narrow types (no promotion to int64 as min, max
+        # and arithmetic on numba integers do): the compiler packs 16 or 32 pixels
+        # per vector, 2.7 times faster.
         for k in range(m):
             p, q = pp[k], qq[k]
-            big, small = max(p, q), min(p, q)
-            binary[k] ^= np.uint8(p > q)  # Gray to binary: XOR of the bits down to it
-            code[k] = code[k] + code[k] + binary[k]
-            margin[k] = min(margin[k], big - small)
-            lo[k] = min(lo[k], big)
-            hi[k] = max(hi[k], small)
-    for k in range(m):
+            gt = p > q
+            big = p if gt else q
+            small = q if gt else p
+            b = binary[k] ^ gt  # Gray to binary: XOR of the bits down to it
+            binary[k] = b
+            code[k] = (code[k] << one) | (one if b else zero)
+            d = margin.dtype.type(big - small)  # no wrap (big >= small); the narrow type
+            margin[k] = d if d < margin[k] else margin[k]
+            lo[k] = big if big < lo[k] else lo[k]
+            hi[k] = small if small > hi[k] else hi[k]
+    end, below, foff = off + size, off != 0, f32(off)
+    for k in range(m):  # branch-free ('|', '&', selects): vectorised
+        c = code[k]
         amb = margin[k] < t
-        bad = code[k] >= off + size or (off != 0 and code[k] < off)
-        proj[k] = nan if amb or bad else f32(code[k]) - f32(off)
+        bad = (c >= end) | (below & (c < off))
+        proj[k] = nan if amb | bad else f32(c) - foff
         bfl[k] |= (1 if amb else 0) | (2 if bad else 0)
-        bconf[k] = min(bconf[k], f32(margin[k]))
+        mg = f32(margin[k])
+        bconf[k] = mg if mg < bconf[k] else bconf[k]
 
 
 def _finish(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y,
             pats_x, pats_y, b, t, shadow_t, robust, proj_x, proj_y, mask, conf,
-            direct_o, glob_o, reasons, scale):
+            direct_o, glob_o, reasons, scale, start, stop, base):
     # decode_gray's float32 arithmetic pixel by pixel, in the same order (float32
     # operands give float32 operations; a float64 one is rounded at once, which is
     # exactly float32's result).  On entry proj_x, proj_y hold the codes (NaN where
@@ -119,12 +135,11 @@ def _finish(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y,
     state = np.empty(_BLOCK, np.uint8)
     sure_hi, sure_lo = np.empty(_BLOCK, np.float32), np.empty(_BLOCK, np.float32)
     direct, glob = np.empty(_BLOCK, np.float32), np.empty(_BLOCK, np.float32)
-    n = white.shape[0]
-    for c0 in range(0, n, _BLOCK):
-        c1 = min(c0 + _BLOCK, n)
-        m = c1 - c0
-        wh, bl, hi_, lo_ = white[c0:c1], black[c0:c1], lmax[c0:c1], lmin[c0:c1]
-        ax, bx, ay, by = gmin_x[c0:c1], gmax_x[c0:c1], gmin_y[c0:c1], gmax_y[c0:c1]
+    for c0 in range(start, stop, _BLOCK):
+        c1 = min(c0 + _BLOCK, stop)
+        m, b0, b1 = c1 - c0, c0 - base, c1 - base
+        wh, bl, hi_, lo_ = white[c0:c1], black[c0:c1], lmax[b0:b1], lmin[b0:b1]
+        ax, bx, ay, by = gmin_x[b0:b1], gmax_x[b0:b1], gmin_y[b0:b1], gmax_y[b0:b1]
         for k in range(m):
             w, kk = f32(wh[k]), f32(bl[k])
             # With b = 0 the black-ratio terms are exact no-ops (x * -0 + k = k, x * 1 = x,
@@ -164,7 +179,7 @@ def _finish(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y,
                         st |= 32
                         break
             state[k] = st
-        fl, mk = flags[c0:c1], mask[c0:c1]
+        fl, mk = flags[b0:b1], mask[c0:c1]
         r0, r1, r2 = reasons[0, c0:c1], reasons[1, c0:c1], reasons[2, c0:c1]
         r3, r5 = reasons[3, c0:c1], reasons[5, c0:c1]
         for k in range(m):
@@ -185,6 +200,25 @@ def _finish(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y,
         do, go = direct_o[c0:c1], glob_o[c0:c1]
         for k in range(m):
             do[k], go[k] = direct[k] / sc, glob[k] / sc  # x / 1 = x
+
+
+def _decode(pats_x, pats_y, sep, white, black, t, off_x, size_x, off_y, size_y, b, shadow_t,
+            robust, proj_x, proj_y, mask, conf, direct_o, glob_o, reasons, scale):
+    # _codes then _finish, block by block: the intermediates stay block-sized, in cache,
+    # and are never allocated (nor their pages faulted) at the image's size.
+    dtype = white.dtype
+    lmax, lmin = np.empty(_BLOCK, dtype), np.empty(_BLOCK, dtype)
+    gmin_x, gmax_x = np.empty(_BLOCK, dtype), np.empty(_BLOCK, dtype)
+    gmin_y, gmax_y = np.empty(_BLOCK, dtype), np.empty(_BLOCK, dtype)
+    flags = np.empty(_BLOCK, np.uint8)
+    n = white.shape[0]
+    for c0 in range(0, n, _BLOCK):
+        c1 = min(c0 + _BLOCK, n)
+        _codes(pats_x, pats_y, sep, t, off_x, size_x, off_y, size_y, lmax, lmin, flags,
+               gmin_x, gmax_x, gmin_y, gmax_y, proj_x, proj_y, conf, c0, c1, c0)
+        _finish(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y, pats_x,
+                pats_y, b, t, shadow_t, robust, proj_x, proj_y, mask, conf, direct_o, glob_o,
+                reasons, scale, c0, c1, c0)
 
 
 def _binary(gray):
@@ -243,6 +277,7 @@ if njit is not None:
     _codes = njit(cache=True, nogil=True, error_model="numpy")(_codes)
     _axis_codes = njit(cache=True, nogil=True, error_model="numpy")(_axis_codes)
     _finish = njit(cache=True, nogil=True, error_model="numpy")(_finish)
+    _decode = njit(cache=True, nogil=True, error_model="numpy")(_decode)
     _binary = njit(cache=True, nogil=True, inline="always")(_binary)
     _add_pair = njit(cache=True, nogil=True, error_model="numpy")(_add_pair)
     _assemble = njit(cache=True, nogil=True, error_model="numpy")(_assemble)
@@ -262,7 +297,7 @@ def plane_list(planes: list[np.ndarray]) -> tuple[np.ndarray, ...]:
 
 
 def result_buffers(n: int) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
-    """Written-to (so mapped) output arrays of :func:`finish` for ``n`` pixels.
+    """Written-to (so mapped) output arrays of :func:`decode` and :func:`assemble` for ``n`` pixels.
 
     Returns
     -------
@@ -281,55 +316,31 @@ def result_buffers(n: int) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
     return maps, mask, reasons
 
 
-def codes(pats_x, pats_y, sep, t: float, off_x: int, size_x: int, off_y: int, size_y: int,
-          lmax: np.ndarray, lmin: np.ndarray, flags: np.ndarray, gmin_x: np.ndarray,
-          gmax_x: np.ndarray, gmin_y: np.ndarray, gmax_y: np.ndarray, proj_x: np.ndarray,
-          proj_y: np.ndarray, conf: np.ndarray) -> None:
-    """Per pixel, everything the patterns alone give; all arrays (n,), written in place.
+def decode(pats_x, pats_y, sep, white: np.ndarray, black: np.ndarray, t: float,
+           off_x: int, size_x: int, off_y: int, size_y: int, b: float, shadow_t: float,
+           robust: bool, proj_x: np.ndarray, proj_y: np.ndarray, mask: np.ndarray,
+           conf: np.ndarray, direct: np.ndarray, glob: np.ndarray, reasons: np.ndarray,
+           scale: float) -> None:
+    """decode_gray's maps of integer planes in one compiled pass; arrays (n,) but ``reasons``.
 
     Parameters
     ----------
     pats_x, pats_y : tuples of (n,) planes (:func:`plane_list`)
-        Each axis's pattern and inverse, most significant bit first.
+        Each axis's pattern and inverse, most significant bit first (at most 16 bits).
     sep : tuple of (n,) planes
         The patterns of the light model's separation levels.
-    t : float
-        Contrast threshold, native units: a smaller margin is ambiguous.
-    off_x, size_x, off_y, size_y : int
-        Code of projector column / row 0 and the projector's width / height.
-    lmax, lmin : planes' dtype
-        Out: maximum and minimum over ``sep``.
-    flags : uint8
-        Out: 1 ambiguous (either axis), 2 out of range (either axis).
-    gmin_x, gmax_x, gmin_y, gmax_y : planes' dtype
-        Out: each axis's smallest ``max(p, q)`` and largest ``min(p, q)``.
-    proj_x, proj_y : float32
-        Out: projector column and row, NaN where ambiguous or out of range.
-    conf : float32
-        Out: the smaller margin of the two axes.
-    """
-    _codes(pats_x, pats_y, sep, float(t), off_x, size_x, off_y, size_y, lmax, lmin, flags,
-           gmin_x, gmax_x, gmin_y, gmax_y, proj_x, proj_y, conf)
-
-
-def finish(white: np.ndarray, black: np.ndarray, lmax: np.ndarray, lmin: np.ndarray,
-           flags: np.ndarray, gmin_x: np.ndarray, gmax_x: np.ndarray, gmin_y: np.ndarray,
-           gmax_y: np.ndarray, pats_x, pats_y, b: float, t: float, shadow_t: float,
-           robust: bool, proj_x: np.ndarray, proj_y: np.ndarray, mask: np.ndarray,
-           conf: np.ndarray, direct: np.ndarray, glob: np.ndarray, reasons: np.ndarray,
-           scale: float) -> None:
-    """The light model and the result maps, per pixel; all arrays (n,) but ``reasons``.
-
-    Parameters
-    ----------
     white, black : (n,) planes
         The all-white and all-black captures.
-    lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y, pats_x, pats_y
-        As from :func:`codes`.
-    b, t, shadow_t, robust
-        Black ratio; contrast and shadow thresholds, native units; robust mode.
+    t, shadow_t : float
+        Contrast and shadow thresholds, native units.
+    off_x, size_x, off_y, size_y : int
+        Code of projector column / row 0 and the projector's width / height.
+    b : float
+        Black ratio.
+    robust : bool
+        The value tests of the doubtful pixels (False: sign only).
     proj_x, proj_y, conf : float32
-        In: as from :func:`codes`; out: the result's maps.
+        Out: projector column and row (NaN where invalid), confidence.
     mask : bool
         Out: valid pixels.
     direct, glob : float32
@@ -339,9 +350,9 @@ def finish(white: np.ndarray, black: np.ndarray, lmax: np.ndarray, lmin: np.ndar
     scale : float
         Native units per 8-bit level.
     """
-    _finish(white, black, lmax, lmin, flags, gmin_x, gmax_x, gmin_y, gmax_y, pats_x, pats_y,
-            float(b), float(t), float(shadow_t), bool(robust), proj_x, proj_y, mask, conf,
-            direct, glob, reasons, float(scale))
+    _decode(pats_x, pats_y, sep, white, black, float(t), off_x, size_x, off_y, size_y,
+            float(b), float(shadow_t), bool(robust), proj_x, proj_y, mask, conf, direct, glob,
+            reasons, float(scale))
 
 
 def add_pair(p: np.ndarray, q: np.ndarray, bit: int, gray: np.ndarray,
