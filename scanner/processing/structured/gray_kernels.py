@@ -234,10 +234,12 @@ def _binary(gray):
 def _add_pair(p, q, bit, gray, margin):
     # One bit of one axis in any order: its Gray bit set in place, the margin lowered.
     zero = gray.dtype.type(0)
-    for i in range(p.shape[0]):
+    for i in range(p.shape[0]):  # selects in the narrow types: vectorised (see _axis_codes)
         a, b = p[i], q[i]
-        gray[i] |= bit if a > b else zero
-        margin[i] = min(margin[i], max(a, b) - min(a, b))
+        gt = a > b
+        gray[i] |= bit if gt else zero
+        d = margin.dtype.type((a - b) if gt else (b - a))
+        margin[i] = d if d < margin[i] else margin[i]
 
 
 def _assemble(gray_x, gray_y, margin_x, margin_y, shadow, low, direct, indirect, t,
