@@ -12,6 +12,8 @@ import numpy as np
 
 from scanner.errors import BadFile, InputError
 from scanner.io.atomic import atomic_write_with
+from scanner.io.ply import MAX_COORDINATE_MM, vertex_arrays
+from scanner.io.ply_format import read_elements
 from scanner.models.mesh import Mesh
 from scanner.models.o3d import open3d, quiet
 
@@ -135,6 +137,8 @@ def read_mesh(path: PathLike) -> Mesh:
     suffix = _mesh_suffix(path, "read")
     if not path.is_file():
         raise InputError(f"cannot read mesh {path}: no such file")
+    if suffix == ".ply":
+        return _read_ply_mesh(path)
     o3d = open3d()
     with quiet():
         mesh = o3d.io.read_triangle_mesh(str(path))
@@ -144,7 +148,48 @@ def read_mesh(path: PathLike) -> Mesh:
         with quiet():
             mesh.remove_duplicated_vertices()
         mesh.vertex_normals = o3d.utility.Vector3dVector(np.zeros((0, 3)))
-    out = Mesh.from_open3d(mesh)
-    if not np.isfinite(out.vertices).all():
+    vertices, triangles = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    # Open3D takes faces whose indices point past the vertices, and any coordinates.
+    if triangles.min() < 0 or triangles.max() >= len(vertices):
+        raise BadFile(f"cannot read mesh {path}: triangles refer to vertices beyond the "
+                      f"{len(vertices)} it has (corrupt or truncated)")
+    if not np.isfinite(vertices).all():
         raise BadFile(f"cannot read mesh {path}: non-finite vertex coordinates")
-    return out
+    if np.abs(vertices).max() > MAX_COORDINATE_MM:
+        raise BadFile(f"cannot read mesh {path}: coordinates beyond {MAX_COORDINATE_MM:g} mm "
+                      "(corrupt data)")
+    try:
+        return Mesh.from_open3d(mesh)
+    except ValueError as exc:  # colours or normals that do not fit the vertices
+        raise BadFile(f"cannot read mesh {path}: {exc}") from None
+
+
+def _read_ply_mesh(path: Path) -> Mesh:
+    """A PLY mesh through triscan's own parser (Open3D's crashes on some damaged files);
+    polygons are split into triangle fans."""
+    try:
+        elements = read_elements(path)
+    except OSError as exc:
+        raise InputError(f"cannot read mesh {path}: {exc.strerror or exc}") from exc
+    except BadFile as exc:
+        raise BadFile(f"cannot read mesh {str(exc).removeprefix('cannot read ')}") from None
+    vertex, face = elements.get("vertex"), elements.get("face")
+    faces = None if face is None else \
+        face.data.get("vertex_indices", face.data.get("vertex_index"))
+    if vertex is None or faces is None or face.count == 0:
+        raise BadFile(f"cannot read mesh {path}: no triangles (not a mesh, or unreadable)")
+    points, colors, normals = vertex_arrays(path, vertex, "mesh")
+    if isinstance(faces, np.ndarray):  # every face with one vertex count
+        rows = [faces]
+    else:
+        rows = [np.asarray(f)[None, :] for f in faces]
+    tris = [np.stack([r[:, 0], r[:, k], r[:, k + 1]], axis=1)
+            for r in rows if r.shape[1] >= 3 for k in range(1, r.shape[1] - 1)]
+    if not tris:
+        raise BadFile(f"cannot read mesh {path}: no face has 3 vertices")
+    triangles = np.concatenate(tris).astype(np.int64)
+    if triangles.min() < 0 or triangles.max() >= len(points):
+        raise BadFile(f"cannot read mesh {path}: triangles refer to vertices beyond the "
+                      f"{len(points)} it has (corrupt or truncated)")
+    return Mesh(vertices=points, triangles=triangles, vertex_colors=colors, normals=normals)
+

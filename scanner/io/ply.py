@@ -1,8 +1,12 @@
 """PLY point-cloud files: :func:`write_ply` and :func:`read_ply`.
 
 triscan writes little-endian binary PLY with its own ``laser`` and ``step``
-vertex properties besides positions, normals and colours; it reads those
-files directly with numpy, and any other PLY point cloud through Open3D.
+vertex properties besides positions, normals and colours; it reads any PLY
+point cloud (ASCII, binary of either byte order) with its own parser
+(:mod:`scanner.io.ply_format`; Open3D's crashes on some damaged files).
+Non-finite or absurdly large coordinates (beyond :data:`MAX_COORDINATE_MM`)
+and non-finite normals are refused: what a header whose byte order does not
+match the data gives.
 Coordinates are millimetres in the turntable frame (see
 :mod:`scanner.models.cloud`).
 """
@@ -10,17 +14,16 @@ Coordinates are millimetres in the turntable frame (see
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from scanner.errors import BadFile, InputError
 from scanner.io.atomic import atomic_write
+from scanner.io.ply_format import PlyElement, read_elements
 from scanner.models.cloud import PointCloud
-from scanner.models.o3d import open3d, quiet
 
-__all__ = ["read_ply", "write_ply"]
+__all__ = ["MAX_COORDINATE_MM", "cloud_of_vertices", "read_ply", "vertex_arrays", "write_ply"]
 
 PathLike = str | os.PathLike[str]
 
@@ -79,101 +82,25 @@ def _ply_bytes(cloud: PointCloud) -> bytes:
     return ("\n".join(header) + "\n").encode("ascii") + rows.tobytes()
 
 
-_PLY_NUMPY = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "<i2", "int16": "<i2", "ushort": "<u2", "uint16": "<u2",
-    "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4",
-    "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8",
-}
-_PLY_SIZES = {name: np.dtype(t).itemsize for name, t in _PLY_NUMPY.items()}
+#: Largest plausible coordinate, mm (1000 km): beyond it the data are not what the header
+#: says (most often the wrong byte order, whose values spread over all exponents).
+MAX_COORDINATE_MM = 1e9
 
 
-@dataclass(frozen=True)
-class _PlyLayout:
-    vertices: int
-    header_len: int
-    fmt: str
-    first: bool                       # the vertex element comes first
-    props: tuple[tuple[str, str], ...]  # the vertex element's (type, name); type "list" for lists
-
-
-def _check_ply(path: Path) -> _PlyLayout:
-    """Check a PLY file's header against its size; return the vertex layout.
-
-    Open3D returns zero-filled points for a truncated file instead of failing,
-    so truncation has to be caught here.
-    """
-    with path.open("rb") as f:
-        head = f.read(65536)
-        if not head.startswith(b"ply"):
-            raise BadFile(f"cannot read point cloud {path}: not a PLY file")
-        end = head.find(b"end_header")
-        newline = head.find(b"\n", end)
-        if end < 0 or newline < 0:
-            raise BadFile(f"cannot read point cloud {path}: PLY header has no end_header")
-        header_len = newline + 1
-        fmt = ""
-        elements: list[list] = []  # [name, count, row size in bytes or None for lists, props]
-        for line in head[:end].decode("ascii", errors="replace").splitlines():
-            parts = line.split()
-            if len(parts) >= 2 and parts[0] == "format":
-                fmt = parts[1]
-            elif len(parts) == 3 and parts[0] == "element":
-                try:
-                    elements.append([parts[1], int(parts[2]), 0, []])
-                except ValueError:
-                    break
-            elif len(parts) >= 3 and parts[0] == "property" and elements:
-                size = None if parts[1] == "list" else _PLY_SIZES.get(parts[1])
-                row = elements[-1][2]
-                elements[-1][2] = None if size is None or row is None else row + size
-                elements[-1][3].append((parts[1], parts[-1]))
-        names = [e[0] for e in elements]
-        if "vertex" not in names:
-            raise BadFile(f"cannot read point cloud {path}: PLY header declares no vertices")
-        before = elements[: names.index("vertex") + 1]
-        if fmt.startswith("binary") and all(e[2] is not None for e in before):
-            need = header_len + sum(e[1] * e[2] for e in before)
-            have = path.stat().st_size
-        elif fmt == "ascii":
-            need = sum(e[1] for e in before)
-            f.seek(header_len)
-            have = sum(1 for line in f if line.strip())
-        else:
-            need = have = 0  # list properties before the vertices: leave it to Open3D
-    if have < need:
-        raise BadFile(f"cannot read point cloud {path}: file is truncated")
-    vertex = elements[names.index("vertex")]
-    return _PlyLayout(int(vertex[1]), header_len, fmt, names[0] == "vertex", tuple(vertex[3]))
-
-
-def _read_ply_numpy(path: Path, layout: _PlyLayout) -> PointCloud | None:
-    """The cloud of a little-endian binary PLY with scalar x, y, z and uchar colours
-    (every file triscan writes), read directly; None for any other layout."""
-    types = {name: ply_type for ply_type, name in layout.props}
-    if (layout.fmt != "binary_little_endian" or not layout.first
-            or any(t not in _PLY_NUMPY for t in types.values())
-            or len(types) != len(layout.props) or not {"x", "y", "z"} <= types.keys()
-            or any(types.get(c, "uchar") not in ("uchar", "uint8")
-                   for c in ("red", "green", "blue"))):
-        return None
-    dtype = np.dtype([(name, _PLY_NUMPY[t]) for t, name in layout.props])
-    rows = np.fromfile(path, dtype=dtype, count=layout.vertices, offset=layout.header_len)
-    n = len(rows)
-    points = np.stack([rows[c] for c in "xyz"], axis=1).astype(np.float64)
-    if {"red", "green", "blue"} <= types.keys():
-        colors = np.stack([rows[c] for c in ("red", "green", "blue")], axis=1).astype(np.uint8)
-    else:
-        colors = np.zeros((n, 3), np.uint8)
-    normals = None
-    if {"nx", "ny", "nz"} <= types.keys():
-        normals = np.stack([rows[c] for c in ("nx", "ny", "nz")], axis=1).astype(np.float64)
-    laser = rows["laser"].astype(np.int8) if "laser" in types else np.zeros(n, np.int8)
-    step = rows["step"].astype(np.int32) if "step" in types else np.zeros(n, np.int32)
-    if not np.all(np.isfinite(points)):
-        raise BadFile(f"cannot read point cloud {path}: non-finite coordinates")
-    return PointCloud(points=points, colors=colors, normals=normals,
-                      viewpoints=np.zeros((n, 3)), laser=laser, step=step)
+def _check_finite(path: Path, points: np.ndarray, normals: np.ndarray | None,
+                  what: str) -> None:
+    """Points or normals that are NaN, infinite or absurdly large: the data do not
+    match the header (``what``: the kind of file, for the message)."""
+    bad = None
+    if not np.isfinite(points).all():
+        bad = "non-finite coordinates"
+    elif points.size and np.abs(points).max() > MAX_COORDINATE_MM:
+        bad = f"coordinates beyond {MAX_COORDINATE_MM:g} mm"
+    elif normals is not None and not np.isfinite(normals).all():
+        bad = "non-finite normals"
+    if bad is not None:
+        raise BadFile(f"cannot read {what} {path}: {bad} (corrupt data, or the header's "
+                      "format does not match them)")
 
 
 def read_ply(path: PathLike) -> PointCloud:
@@ -203,30 +130,59 @@ def read_ply(path: PathLike) -> PointCloud:
     if not path.is_file():
         raise InputError(f"cannot read point cloud {path}: not a regular file")
     try:
-        layout = _check_ply(path)
-        if layout.vertices == 0:
-            return PointCloud.empty()
-        cloud = _read_ply_numpy(path, layout)
+        elements = read_elements(path)
     except OSError as exc:
         raise InputError(f"cannot read point cloud {path}: {exc.strerror or exc}") from exc
-    if cloud is not None:
-        return cloud
-    declared = layout.vertices
-    with quiet():
-        pc = open3d().io.read_point_cloud(str(path), format="ply")
-    points = np.asarray(pc.points, dtype=np.float64)
-    if points.shape[0] != declared:
-        raise BadFile(
-            f"cannot read point cloud {path}: header declares {declared} vertices, "
-            f"read {points.shape[0]} (file corrupt or truncated)"
-        )
-    n = points.shape[0]
-    if pc.has_colors():
-        colors = np.clip(np.rint(np.asarray(pc.colors) * 255.0), 0, 255).astype(np.uint8)
-    else:
-        colors = np.zeros((n, 3), np.uint8)
-    normals = np.asarray(pc.normals, dtype=np.float64).copy() if pc.has_normals() else None
-    return PointCloud(
-        points=points.copy(), colors=colors, normals=normals,
-        viewpoints=np.zeros((n, 3)), laser=np.zeros(n, np.int8), step=np.zeros(n, np.int32),
-    )
+    except BadFile as exc:
+        raise BadFile(f"cannot read point cloud {str(exc).removeprefix('cannot read ')}") \
+            from None
+    vertex = elements.get("vertex")
+    if vertex is None:
+        raise BadFile(f"cannot read point cloud {path}: PLY header declares no vertices")
+    return cloud_of_vertices(path, vertex, "point cloud")
+
+
+def vertex_arrays(path: Path, vertex: PlyElement, what: str
+                  ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Points (N, 3) float64 mm, colours (N, 3) uint8 or None and normals (N, 3) or None
+    of a PLY vertex element, checked (``what``: the kind of file, for the message)."""
+    d, n = vertex.data, vertex.count
+    missing = [c for c in "xyz" if c not in d or isinstance(d[c], list) or d[c].ndim != 1]
+    if missing:
+        raise BadFile(f"cannot read {what} {path}: vertices have no scalar "
+                      f"{', '.join(missing)}")
+    with np.errstate(invalid="ignore", over="ignore"):  # damaged values are checked below
+        points = np.stack([d[c] for c in "xyz"], axis=1).astype(np.float64)
+        normals = None
+        if all(c in d and not isinstance(d[c], list) and d[c].ndim == 1
+               for c in ("nx", "ny", "nz")):
+            normals = np.stack([d[c] for c in ("nx", "ny", "nz")], axis=1).astype(np.float64)
+        colors = None
+        if all(c in d and not isinstance(d[c], list) and d[c].ndim == 1
+               for c in ("red", "green", "blue")):
+            rgb = np.stack([d[c] for c in ("red", "green", "blue")], axis=1)
+            if rgb.dtype.kind == "f":  # colours as 0-1 floats
+                rgb = np.nan_to_num(rgb) * 255.0
+            colors = np.clip(np.rint(rgb.astype(np.float64)), 0, 255).astype(np.uint8)
+    _check_finite(path, points, normals, what)
+    assert points.shape == (n, 3)
+    return points, colors, normals
+
+
+def cloud_of_vertices(path: Path, vertex: PlyElement, what: str) -> PointCloud:
+    """The :class:`PointCloud` of a PLY vertex element (see :func:`read_ply`)."""
+    points, colors, normals = vertex_arrays(path, vertex, what)
+    n = len(points)
+    d = vertex.data
+
+    def ints(name: str, dtype: type, low: int, high: int) -> np.ndarray:
+        v = d.get(name)
+        if v is None or isinstance(v, list) or v.ndim != 1:
+            return np.zeros(n, dtype)
+        with np.errstate(invalid="ignore"):
+            return np.clip(np.nan_to_num(v.astype(np.float64)), low, high).astype(dtype)
+
+    return PointCloud(points=points, colors=np.zeros((n, 3), np.uint8) if colors is None
+                      else colors, normals=normals, viewpoints=np.zeros((n, 3)),
+                      laser=ints("laser", np.int8, -128, 127),
+                      step=ints("step", np.int32, -2**31, 2**31 - 1))
