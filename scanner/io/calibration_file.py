@@ -287,7 +287,8 @@ class Calibration:
         tt_doc = v.get(doc, "turntable", dict)
         rot = v.numbers(tt_doc, "rotation", (3, 3), "turntable.")
         v.require(
-            np.allclose(rot @ rot.T, np.eye(3), atol=1e-6) and np.linalg.det(rot) > 0,
+            bool(np.abs(rot).max() <= 1.0 + 1e-6)  # also keeps rot @ rot.T from overflowing
+            and np.allclose(rot @ rot.T, np.eye(3), atol=1e-6) and np.linalg.det(rot) > 0,
             "turntable.rotation",
             "is not a rotation matrix",
         )
@@ -304,12 +305,12 @@ class Calibration:
                       "projector.matrix", "must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], f > 0")
             pdist = v.numbers(pd, "distortion", (5,), "projector.")
             prot = v.numbers(pd, "rotation", (3, 3), "projector.")
-            v.require(np.allclose(prot @ prot.T, np.eye(3), atol=1e-6) and np.linalg.det(prot) > 0,
+            v.require(bool(np.abs(prot).max() <= 1.0 + 1e-6)
+                      and np.allclose(prot @ prot.T, np.eye(3), atol=1e-6)
+                      and np.linalg.det(prot) > 0,
                       "projector.rotation", "is not a rotation matrix")
             ptrans = v.numbers(pd, "translation", (3,), "projector.")
-            prms = pd.get("reprojection_rms_px")
-            v.require(prms is None or isinstance(prms, int | float),
-                      "projector.reprojection_rms_px", "must be a number or null")
+            prms = v.optional_number(pd, "reprojection_rms_px", "projector.")
             projector = ProjectorCalibration(
                 CameraModel(pmat, pdist, (int(psize[0]), int(psize[1]))),
                 RigidTransform(prot, ptrans), prms)
@@ -326,13 +327,13 @@ class Calibration:
             v.require(abs(np.linalg.norm(normal) - 1.0) < 1e-3, pre + "normal",
                       "must be a unit vector")
             distance = float(v.numbers(ld, "distance", (), pre))
-            residual = ld.get("residual_mm")
+            residual = v.optional_number(ld, "residual_mm", pre)
             lasers.append(LaserCalibration(name, output, Plane(normal, distance), residual))
         names = [las.name for las in lasers]
         v.require(len(set(names)) == len(names), "lasers", f"duplicate laser names {names}")
         quality: dict[str, Any] = {
-            "reprojection_rms_px": cam_doc.get("reprojection_rms_px"),
-            "axis_residual_mm": tt_doc.get("axis_residual_mm"),
+            "reprojection_rms_px": v.optional_number(cam_doc, "reprojection_rms_px", "camera."),
+            "axis_residual_mm": v.optional_number(tt_doc, "axis_residual_mm", "turntable."),
         }
         board: dict[str, Any] = {}
         if version >= 2:
@@ -353,13 +354,19 @@ class Calibration:
                 v.get(b, "spec", str, "board.")
                 height = float(v.numbers(b, "origin_height_mm", (), "board."))
                 board = {"spec": b["spec"], "origin_height_mm": height}
+        device = doc.get("device") or {}
+        v.require(isinstance(device, dict), "device", "must be an object or null")
+        for key, value in device.items():  # names of the devices used: text
+            v.require(isinstance(value, str), f"device.{key}", "must be a string")
+        for key in ("source", "created"):
+            v.require(isinstance(doc.get(key, ""), str), key, "must be a string")
         return cls(
             camera=camera,
             table_to_camera=RigidTransform(rot, trans),
             lasers=tuple(lasers),
             source=str(doc.get("source", "unknown")),
             created=str(doc.get("created", "")),
-            device=dict(doc.get("device", {}) or {}),
+            device=dict(device),
             quality=quality,
             board=board,
             projector=projector,
@@ -478,6 +485,15 @@ class _Validator:
     def require(self, ok: bool, where: str, why: str) -> None:
         if not ok:
             self.fail(where, why)
+
+    def optional_number(self, doc: dict, key: str, prefix: str = "") -> float | None:
+        """``doc[key]``: a finite number, or None when absent or null."""
+        value = doc.get(key)
+        self.require(value is None or (isinstance(value, int | float)
+                                       and not isinstance(value, bool)
+                                       and math.isfinite(value)),
+                     prefix + key, "must be a finite number or null")
+        return None if value is None else float(value)
 
     def get(self, doc: dict, key: str, kind: type, prefix: str = "") -> Any:
         if key not in doc:

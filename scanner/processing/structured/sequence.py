@@ -386,8 +386,11 @@ class PatternSequence:
             size = doc["projector"]
             if not (isinstance(size, list) and len(size) == 2):
                 raise InputError(f"{source}: projector must be [width, height]")
+            frames = doc["frames"]
+            if not isinstance(frames, list) or not frames:
+                raise InputError(f"{source}: frames must be a non-empty list of blocks")
             blocks: list[Block] = []
-            for i, f in enumerate(doc["frames"]):
+            for i, f in enumerate(frames):
                 blocks.append(_block_from_dict(f, f"{source}: frames[{i}]"))
             return cls(str(doc.get("name", Path(source).stem)), (size[0], size[1]),
                        tuple(blocks))
@@ -411,7 +414,8 @@ _TYPES = {"axis": str, "bits": int, "inverse": bool, "cell_px": int, "offset": i
 
 
 def _block_from_dict(f: Any, where: str) -> Block:
-    if not isinstance(f, dict) or f.get("kind") not in _FIELDS:
+    if not isinstance(f, dict) or not isinstance(f.get("kind"), str) \
+            or f["kind"] not in _FIELDS:
         raise InputError(f"{where}: \"kind\" must be one of {', '.join(_FIELDS)}")
     cls, names = _FIELDS[f["kind"]]
     unknown = sorted(set(f) - set(names) - {"kind"})
@@ -425,13 +429,15 @@ def _block_from_dict(f: Any, where: str) -> Block:
         want = _TYPES.get(name)
         if name in ("offsets_deg", "colour"):
             if not (isinstance(value, list) and all(isinstance(x, int | float)
-                                                    and not isinstance(x, bool) for x in value)):
-                raise InputError(f"{where}: {name} must be a list of numbers")
+                                                    and not isinstance(x, bool)
+                                                    and math.isfinite(x) for x in value)):
+                raise InputError(f"{where}: {name} must be a list of finite numbers")
             value = tuple(float(x) for x in value) if name == "offsets_deg" else \
                 tuple(int(x) for x in value)
         elif want is float:
-            if not isinstance(value, int | float) or isinstance(value, bool):
-                raise InputError(f"{where}: {name} must be a number, got {value!r}")
+            if not isinstance(value, int | float) or isinstance(value, bool) \
+                    or not math.isfinite(value):
+                raise InputError(f"{where}: {name} must be a finite number, got {value!r}")
             value = float(value)
         elif want is not None and not (isinstance(value, want)
                                        and not (want is int and isinstance(value, bool))):
