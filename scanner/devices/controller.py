@@ -423,7 +423,11 @@ class Controller:
 
     def _read_motion(self) -> None:
         """Read speed, acceleration and position, which give each move's expected duration."""
-        self._motion = (float(self.get_setting("speed")), float(self.get_setting("accel")))
+        speed, accel = (self._float_reply(f"GET {key}", self.get_setting(key))
+                        for key in ("speed", "accel"))
+        if speed <= 0 or accel <= 0:  # a damaged reply: durations would be infinite
+            raise self._parse_error("GET speed/accel", f"{speed} / {accel}")
+        self._motion = (speed, accel)
         self._target = self.position()
 
     def _expect_move(self, start: float, target: float) -> None:

@@ -24,6 +24,7 @@ import time
 
 import serial
 
+from scanner.devices.locks import DeviceLock, busy_holder, guard_port
 from scanner.devices.plugins import register_serial_url_handlers
 from scanner.errors import (
     DeviceError,
@@ -192,6 +193,9 @@ def open_reason(exc: BaseException) -> str:
 def open_port(port: str, baudrate: int, timeout: float) -> serial.SerialBase:
     """Open a serial port or pyserial URL (``sim://``) for this process alone.
 
+    A device is locked (:class:`~scanner.devices.locks.DeviceLock` and
+    ``TIOCEXCL``) until the returned port's ``close()``.
+
     Parameters
     ----------
     port : str
@@ -213,19 +217,37 @@ def open_port(port: str, baudrate: int, timeout: float) -> serial.SerialBase:
     PortPermission
         This user may not open it.
     PortBusy
-        Another program holds it.
+        Another program (or another open in this process) holds it: the
+        message is ``"<port> is in use by PID N (COMMAND)"``, or says that
+        another program is using the port where the PID cannot be known.
     PortError
         Anything else (a bad URL, a baud rate the port refuses); every message
         is one line naming the port.
     """
     register_serial_url_handlers()  # plugin schemes such as sim://
+    # A device node (a pty too) is taken with its lock file first, which names the PID of
+    # a triscan already using it; URLs (sim://) are no devices and have nothing to lock.
+    lock = DeviceLock(port, name=port, error=PortBusy) \
+        if "://" not in port and os.path.exists(port) else None
     try:
-        return serial.serial_for_url(port, baudrate=baudrate, timeout=timeout, exclusive=True)
+        ser = serial.serial_for_url(port, baudrate=baudrate, timeout=timeout, exclusive=True)
     except (serial.SerialException, OSError, ValueError) as exc:
+        if lock is not None:
+            lock.release()
         code = getattr(exc, "errno", None)
         kind = _OPEN_ERRORS[code][0] if isinstance(code, int) and code in _OPEN_ERRORS \
             else PortError
+        # Held by a program without triscan's lock file: named where /proc shows it.
+        if kind is PortBusy and (holder := busy_holder(port)):
+            raise PortBusy(f"{port} is in use by {holder}") from exc
         raise kind(f"cannot open serial port {port}: {open_reason(exc)}") from exc
+    except BaseException:
+        if lock is not None:
+            lock.release()
+        raise
+    if lock is not None:
+        guard_port(ser, lock)
+    return ser
 
 
 class LineLink:

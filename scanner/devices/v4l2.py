@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from scanner.devices.camera import Camera, Control, FormatInfo
+from scanner.devices.locks import DeviceLock
 from scanner.errors import (
     CameraBusy,
     CameraControlMissing,
@@ -102,7 +103,8 @@ class V4L2Camera(Camera):
     NotACaptureDevice
         For a node that does not capture video or cannot stream.
     CameraBusy
-        For a device in use by another program.
+        For a device in use by another program: ``"camera PATH is in use by PID N
+        (COMMAND)"`` where another triscan holds it.
     CameraFormatUnavailable
         For a format or size the camera does not offer, or a camera that
         delivers another format than negotiated.
@@ -129,8 +131,15 @@ class V4L2Camera(Camera):
         self._corrupt = 0
         self._warned_clock = False
         self._exposure: float | bool | None = False  # False: not read since the last change
-        self._dev = self._open(self.path)
+        self._lock: DeviceLock | None = None
+        # V4L2 lets any number of programs open a node (and change its format under a
+        # stream): the lock file keeps a second triscan off and names the one that has it.
+        # Shared within this process, where the driver's EBUSY on a second stream decides.
+        if os.path.exists(self.path):  # a missing node is CameraNotFound below
+            self._lock = DeviceLock(self.path, name=f"camera {self.path}", error=CameraBusy,
+                                    shared=True)
         try:
+            self._dev = self._open(self.path)
             info = self._dev.info
             caps = self._ioctl(lambda d: info.device_capabilities, what="identify itself")
             if _raw.Capability.VIDEO_CAPTURE not in caps:
@@ -503,6 +512,16 @@ class V4L2Camera(Camera):
     # ---------------------------------------------------------------- lifetime
 
     def _release(self) -> None:
+        lock, self._lock = getattr(self, "_lock", None), None
+        if lock is not None:  # after the device below: released on every path
+            try:
+                self._release_device()
+            finally:
+                lock.release()
+            return
+        self._release_device()
+
+    def _release_device(self) -> None:
         if self._dev is None:
             return
         try:
