@@ -30,7 +30,8 @@ from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from scanner.errors import InputError, TriscanError
 from scanner.web.bench import Bench, ControlError
-from scanner.web.security import TokenGuard
+from scanner.web.scans import NAME_RE
+from scanner.web.security import OutsideError, RateLimiter, TokenGuard, contained
 
 log = logging.getLogger(__name__)
 
@@ -105,10 +106,7 @@ def create_app(bench: Bench) -> Starlette:
 
     async def files(request: Request) -> Response:
         rel = request.path_params["path"]
-        root = bench.sessions_dir.resolve()
-        target = (root / rel).resolve()
-        if ".." in Path(rel).parts or not target.is_relative_to(root):
-            return error(403, f"{rel}: outside the sessions folder")
+        target = contained(bench.sessions_dir, rel)
         if not target.is_file():
             return error(404, f"{rel}: no such file in the sessions folder")
         return FileResponse(target)
@@ -120,6 +118,21 @@ def create_app(bench: Bench) -> Starlette:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise InputError(f"{key}: a number of degrees, got {value!r}")
         return float(value)
+
+    def session(name: Any) -> Any:
+        """A session name from a request, checked before the bench uses it: one line
+        (``$`` of NAME_RE also takes a trailing newline) and no link out of the folder."""
+        if isinstance(name, str):
+            if not NAME_RE.fullmatch(name):
+                raise InputError(f"session: {name!r} is not a session name (letters, "
+                                 "digits, '.', '_', '-'; at most 80)")
+            contained(bench.sessions_dir, name, "session")
+        return name
+
+    def scan(body: dict[str, Any]) -> Any:
+        if body.get("session") not in (None, ""):
+            session(body["session"])
+        return bench.start_scan(body)
 
     async def take_control(request: Request) -> Response:
         await _body(request)
@@ -139,7 +152,7 @@ def create_app(bench: Bench) -> Starlette:
         Route("/api/live", control(lambda r, b: bench.set_live(b)), methods=["POST"]),
         Route("/api/profile", control(lambda r, b: bench.save_profile()), methods=["POST"]),
         Route("/api/control", take_control, methods=["POST"]),
-        Route("/api/scan", control(lambda r, b: bench.start_scan(b)), methods=["POST"]),
+        Route("/api/scan", control(lambda r, b: scan(b)), methods=["POST"]),
         Route("/api/job/{action:str}",
               control(lambda r, b: bench.job_action(r.path_params["action"])),
               methods=["POST"]),
@@ -149,9 +162,10 @@ def create_app(bench: Bench) -> Starlette:
               methods=["POST"]),
         Route("/api/sessions", read(lambda: {"sessions": bench.sessions()})),
         Route("/api/sessions/{name:str}/resume",
-              control(lambda r, b: bench.resume(r.path_params["name"])), methods=["POST"]),
+              control(lambda r, b: bench.resume(session(r.path_params["name"]))),
+              methods=["POST"]),
         Route("/api/sessions/{name:str}/reconstruct",
-              control(lambda r, b: bench.reconstruct(r.path_params["name"])),
+              control(lambda r, b: bench.reconstruct(session(r.path_params["name"]))),
               methods=["POST"]),
         Route("/files/{path:path}", files),
         WebSocketRoute("/ws/events", lambda ws: _events(bench, ws)),
@@ -160,7 +174,8 @@ def create_app(bench: Bench) -> Starlette:
     ]
 
     async def triscan_error(request: Request, exc: Exception) -> Response:
-        status = 409 if isinstance(exc, ControlError) else 400
+        status = 409 if isinstance(exc, ControlError) else 403 if isinstance(
+            exc, OutsideError) else 400
         return error(status, str(exc))
 
     async def http_error(request: Request, exc: Exception) -> Response:
@@ -187,12 +202,20 @@ def create_app(bench: Bench) -> Starlette:
     return app
 
 
-def guarded(bench: Bench, token: str) -> TokenGuard:
+def guarded(bench: Bench, token: str, *, limiter: RateLimiter | None = None) -> TokenGuard:
     """The app behind its token guard, with the page's security headers: what the server
-    runs."""
+    runs.
+
+    Parameters
+    ----------
+    bench : Bench
+    token : str
+    limiter : RateLimiter or None
+        Requests per client address (default: the limits of :mod:`scanner.web.security`).
+    """
     headers = {"content-security-policy": _csp(), "x-content-type-options": "nosniff",
                "referrer-policy": "no-referrer", "x-frame-options": "DENY"}
-    return TokenGuard(create_app(bench), token, headers=headers)
+    return TokenGuard(create_app(bench), token, headers=headers, limiter=limiter)
 
 
 async def _pump(ws: WebSocket, queue: asyncio.Queue[str | bytes]) -> None:

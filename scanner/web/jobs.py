@@ -88,10 +88,19 @@ def list_sessions(sessions_dir: Path, running: str | None,
     """
     from scanner.io.session import read_session
 
+    def mtime(path: Path) -> float:
+        # Not following links: a dangling link or a link loop is no session, not an error.
+        return path.stat(follow_symlinks=False).st_mtime
+
     out = []
-    for folder in sorted(sessions_dir.iterdir(), key=lambda p: p.stat().st_mtime,
-                         reverse=True):
-        if not (folder / "session.json").is_file():
+    for folder in sorted(sessions_dir.iterdir(), key=mtime, reverse=True):
+        try:
+            if folder.is_symlink() and not folder.resolve(strict=True).is_relative_to(
+                    sessions_dir.resolve()):
+                continue  # a link out of the folder is not served (security.contained)
+            if not (folder / "session.json").is_file():
+                continue
+        except (OSError, RuntimeError):  # a dangling link or a link loop: no session
             continue
         try:
             session = read_session(folder)
