@@ -142,6 +142,11 @@ class PortGone(PortError):
     """Raised when the serial port is lost while in use (cable pulled)."""
 
 
+class BoardRestarted(DeviceError):
+    """Raised when the board restarted by itself while in use (reset button, power dip,
+    watchdog): its position is 0 again, so the table's angle is lost."""
+
+
 class NoTriscanFirmware(ProtocolError):
     """Raised when something answers on the port but not triscan's firmware (GRBL from
     Horus, Marlin, another sketch); ``firmware`` names it when it could be recognised."""

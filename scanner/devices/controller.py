@@ -39,6 +39,7 @@ from scanner.devices.serial_lines import (
     parse_fields,
 )
 from scanner.errors import (
+    BoardRestarted,
     DeviceError,
     DeviceTimeout,
     FirmwareError,
@@ -270,7 +271,15 @@ class Controller:
         with self._lock:
             self._check_open()
             try:
-                return self._transact(cmd, wait)
+                data = self._transact(cmd, wait)
+                if self._link.restarted:
+                    self._link.restarted = False
+                    self._target = self._move_end = None
+                    raise BoardRestarted(
+                        f"the board on {self.port} restarted by itself (reset button, power "
+                        "dip or watchdog): its position is 0 again, so the table's angle is "
+                        "lost; check the table and resume")
+                return data
             except DeviceError:
                 self._safety_off()
                 raise

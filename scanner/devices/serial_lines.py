@@ -20,6 +20,7 @@ import errno
 import logging
 import os
 import re
+import termios
 import time
 
 import serial
@@ -282,6 +283,8 @@ class LineLink:
         self._rx = bytearray()
         self._heard = bytearray()
         self._listening = False
+        #: Set when the firmware was seen to restart by itself (cleared by its reader).
+        self.restarted = False
 
     # ------------------------------------------------------------------ what was heard
 
@@ -302,7 +305,7 @@ class LineLink:
         """Send bytes; PortGone if the port fails."""
         try:
             self.ser.write(data)
-        except (serial.SerialException, OSError) as exc:
+        except (serial.SerialException, OSError, termios.error) as exc:
             raise self._lost(exc) from exc
 
     def discard_input(self) -> None:
@@ -310,7 +313,7 @@ class LineLink:
         self._rx.clear()
         try:
             self.ser.reset_input_buffer()
-        except (serial.SerialException, OSError) as exc:
+        except (serial.SerialException, OSError, termios.error) as exc:
             raise self._lost(exc) from exc
 
     def read_line(self, deadline: float) -> bytes | None:
@@ -330,7 +333,7 @@ class LineLink:
             try:
                 self.ser.timeout = remaining
                 chunk = self.ser.read(max(1, min(self.ser.in_waiting, RX_LIMIT)))
-            except (serial.SerialException, OSError) as exc:
+            except (serial.SerialException, OSError, termios.error) as exc:
                 raise self._lost(exc) from exc
             if self._listening and len(self._heard) < _HEARD_LIMIT:
                 self._heard += chunk[:_HEARD_LIMIT - len(self._heard)]
@@ -414,7 +417,11 @@ class LineLink:
                 continue
             expected = expected_line(text)
             if expected is not None and number is not None and not resynced:
-                # The firmware did not execute this line; it lost count (restarted?).
+                # The firmware did not execute this line; it lost count.  Expecting line 1
+                # after more were accepted: it restarted (reset, power dip), which the
+                # caller must know (its position is 0 again).
+                if expected == 1 and number > 1:
+                    self.restarted = True
                 log.warning("%s expected line %s but was sent line %d (did the board "
                             "restart?); restarting line numbers", self.name, expected, number)
                 self.resync(timeout, retries)

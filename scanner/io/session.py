@@ -37,6 +37,7 @@ there is room.
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import errno
 import io
@@ -255,6 +256,7 @@ class SessionWriter:
         if step in self.done:
             raise ValueError(f"step {step} is already recorded in {self.folder}")
         written: list[Path] = []
+        end = self._end
         try:
             if self._stuck is not None:
                 raise self._stuck
@@ -274,6 +276,11 @@ class SessionWriter:
             header = _HEADER.pack(_MAGIC, step, len(payload), zlib.crc32(payload))
             self._append(header + payload)
         except BaseException as exc:
+            if self._end > end:
+                # The record is whole in steps.log (an interrupt after it was written):
+                # the step is recorded, frames and all.
+                self.done.add(step)
+                raise
             # Frames of a step the log does not hold would pass for a recorded step's.
             self._remove(written)
             if isinstance(exc, OSError):
@@ -284,14 +291,30 @@ class SessionWriter:
         self.done.add(step)
 
     def _append(self, record: bytes) -> None:
-        """Append a whole record to ``steps.log`` and ``fsync`` it, or leave the log as it was."""
+        """Append a whole record to ``steps.log`` and ``fsync`` it, or leave the log as it was.
+
+        An interrupt (Ctrl-C, SIGTERM) can land at any moment, also after the last byte
+        was written: a record found whole is then kept (and flushed), never cut back.
+        """
         try:
             atomic.write_all(self._log, record)
             os.fsync(self._log.fileno())
-        except BaseException:
+        except BaseException as exc:
+            if not isinstance(exc, OSError) and self._whole(len(record)):
+                self._end += len(record)
+                with contextlib.suppress(OSError):
+                    os.fsync(self._log.fileno())
+                raise
             self._cut_back()
             raise
         self._end += len(record)
+
+    def _whole(self, size: int) -> bool:
+        """Whether ``steps.log`` holds a whole record of ``size`` bytes after the last one."""
+        try:
+            return os.fstat(self._log.fileno()).st_size == self._end + size
+        except OSError:
+            return False
 
     def _cut_back(self) -> None:
         """Cut ``steps.log`` back to its last complete record after a failed append."""

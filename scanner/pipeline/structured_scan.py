@@ -226,7 +226,9 @@ def run_structured_scan(
                 seconds["process"] += time.perf_counter() - t2
                 finish(step, angle, dec, colour, frames)
     except BaseException as exc:
-        stopped_by, error, by_user = stop_reason(exc, tally.done, settings.steps)
+        # A session may hold a step the tally has not counted yet (interrupted between).
+        done = max(tally.done, len(sink.done)) if sink is not None else tally.done
+        stopped_by, error, by_user = stop_reason(exc, done, settings.steps)
     else:
         stopped_by, error, by_user = None, None, False
     finally:

@@ -23,6 +23,7 @@ import serial
 from scanner.devices.controller import ArgumentError, Controller, FirmwareInfo
 from scanner.devices.serial_lines import parse_reply
 from scanner.errors import (
+    BoardRestarted,
     DeviceTimeout,
     FirmwareError,
     InputError,
@@ -382,9 +383,11 @@ def test_board_restart_is_resynchronised(
     with Controller(port, **FAST) as ctl:
         assert ctl.move_to(10) == 10.0125
         fw.restart()  # e.g. a brown-out: line numbers start again at 1
-        with caplog.at_level(logging.WARNING, logger="scanner.devices.controller"):
-            assert ctl.position() == 0.0
-        assert "restart" in caplog.text
+        # The position is 0 again: whoever moves the table must know (a scan stops).
+        with pytest.raises(BoardRestarted, match=f"board on {re.escape(ctl.port)} restarted"):
+            ctl.position()
+        # Line numbers are in step again: the board is usable at once.
+        assert ctl.position() == 0.0
         assert ctl.move_by(10) == 10.0125
         ctl.set_setting("speed", 100)
         ctl.command("SAVE")

@@ -388,3 +388,26 @@ def test_a_scan_that_fills_the_disk_stops_in_one_line_and_resume_finishes_it(
     a, b = read_ply(tmp_path / "ref.ply"), read_ply(tmp_path / "cut.ply")
     assert len(a) > 500 and len(a) == len(b)
     assert np.array_equal(a.points, b.points) and np.array_equal(a.colors, b.colors)
+
+
+def test_an_interrupt_after_a_record_was_written_keeps_it(tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C or SIGTERM landing while a whole record is being flushed: the step is kept
+    (it was cut back out of steps.log once, losing a step the disk held)."""
+    folder = tmp_path / "s"
+    writer = SessionWriter(folder, INFO, calibration_json="{}")
+    writer.record(0, _step(0), {})
+    real_fsync = os.fsync
+
+    def interrupted(fd: int) -> None:
+        real_fsync(fd)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "fsync", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        writer.record(1, _step(1), {})
+    monkeypatch.setattr(os, "fsync", real_fsync)
+    assert writer.done == {0, 1}
+    writer.close()
+    assert sorted(read_session(folder).records) == [0, 1]
+    assert _log_steps(folder) == [0, 1]

@@ -119,8 +119,6 @@ def _wait(cond, what: str, timeout: float = 20.0) -> None:
 # --------------------------------------------------------------------------- simavr
 
 
-@pytest.mark.xfail(strict=False, reason="stops only when the RESET's own 'ok' is taken for "
-                   "MOVE's reply; else the host resyncs and scans on with the table's zero lost")
 def test_board_reset_mid_scan_under_simavr_stops_with_lasers_off(simavr_rig: SimRig) -> None:
     board = simavr_rig.firmware
     assert isinstance(board, SimavrBoard)
@@ -149,8 +147,6 @@ def test_board_reset_mid_scan_under_simavr_stops_with_lasers_off(simavr_rig: Sim
     assert result.cloud.step.max() == result.steps_done - 1
 
 
-@pytest.mark.xfail(strict=True, reason="after a reset without a stray reply the host resyncs "
-                   "('did the board restart?') and scans on with the table's zero lost")
 def test_virtual_board_reset_mid_move_stops_the_scan() -> None:
     rig = create_rig(seed=3, width=320, height=240)
     fw = rig.firmware
@@ -175,8 +171,6 @@ def test_virtual_board_reset_mid_move_stops_the_scan() -> None:
         rig.close()
 
 
-@pytest.mark.xfail(strict=True, raises=Exception, reason="a vanished pty makes tcflush raise "
-                   "termios.error (EIO), which serial_lines.discard_input lets escape the scan")
 def test_serial_cable_pulled_mid_scan_under_simavr(simavr_rig: SimRig) -> None:
     board = simavr_rig.firmware
     assert isinstance(board, SimavrBoard)
@@ -248,8 +242,6 @@ def test_session_directory_deleted_mid_scan(tmp_path: Path, monkeypatch: pytest.
     assert len(read_ply(tmp_path / "d.ply")) > 1000
 
 
-@pytest.mark.xfail(strict=True, reason="triscan has no SIGTERM handler: it dies at once "
-                   "(exit -15) instead of ending like Ctrl-C with one line")
 def test_sigterm_mid_scan_ends_in_one_line_and_leaves_the_session_resumable(
         reference: Path, tmp_path: Path) -> None:
     proc, done = _sigterm_scan(tmp_path)
