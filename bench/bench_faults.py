@@ -101,10 +101,15 @@ def run_case(n: int, sig: signal.Signals, at_s: float, ref: Path, folder: Path) 
     name = sig.name
     term_ok: bool | None = None
     errors = [ln for ln in stderr.splitlines() if ln.startswith("triscan: error:")]
+    note = ""
     if sig == signal.SIGTERM and not finished:
         term_ok = (proc.returncode not in (0, -signal.SIGTERM) and len(errors) == 1
                    and "Traceback" not in stderr)
-    note = ""
+        if proc.returncode == -signal.SIGTERM and not (folder / "s").exists():
+            # Still starting Python (imports) when the signal came: nothing was open yet,
+            # so the default action (the process ends) loses nothing; not a mid-scan case.
+            term_ok = None
+            note = "SIGTERM during start-up, nothing open yet"
     if finished and proc.returncode == 0:
         outcome = "finished first"
         diff = same_cloud(ref, folder / "cut.ply")
@@ -113,7 +118,8 @@ def run_case(n: int, sig: signal.Signals, at_s: float, ref: Path, folder: Path) 
         (folder / "s").exists() and shutil.rmtree(folder / "s")
         redo = subprocess.run(_scan_args(), cwd=folder, env=_env(folder), capture_output=True,
                               text=True, timeout=300)
-        note = "killed before the session was made; scanned again"
+        note = (f"{note}; " if note else "") + "killed before the session was made; " \
+            "scanned again"
         diff = same_cloud(ref, folder / "cut.ply") if redo.returncode == 0 else "rescan failed"
         outcome = "equal" if not diff else "DIFFERENT"
     else:
