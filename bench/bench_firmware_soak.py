@@ -40,11 +40,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--long-wait", type=float, default=0.1,
                     help="weight of the long WAIT+STOP scenario (2.5 s each; mix total ~95)")
     ap.add_argument("--show", type=int, default=20, help="differences to print")
+    ap.add_argument("--stop-at-first", action="store_true",
+                    help="stop at the first difference (or lost, extra, malformed reply, reset) "
+                         "and print the lines sent before it with both replies")
     args = ap.parse_args(argv)
     soak_mod = _soak_module()
     elf, harness = build_firmware()
     with SimavrBoard(elf, harness) as board:
-        soak = soak_mod.Soak(board)  # type: ignore[attr-defined]
+        soak = soak_mod.Soak(board, stop_at_first=args.stop_at_first)  # type: ignore[attr-defined]
         try:
             soak.start()
             r = soak.run(args.commands, args.seed, long_wait=args.long_wait)
@@ -58,6 +61,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"wall {r.wall_s:.1f} s, simulated {r.sim_s:.1f} s, {r.rate():.1f} commands/s")
     for line in r.differences[:args.show] + r.malformed[:args.show] + soak.log[:args.show]:
         print("  " + line)
+    if r.first:
+        print("first fault, after these units (#, kind, bytes, replies of C and virtual):")
+        for line in r.first:
+            print(line)
     bad = r.differences or r.lost or r.extra or r.resets or r.malformed
     return 1 if bad else 0
 

@@ -65,40 +65,61 @@ static inline void set_dir(int8_t d)
         DIR_NEG();
 }
 
+/* a 64-bit value as two 32-bit words (little-endian) */
+typedef union {
+    uint64_t u;
+    struct {
+        uint32_t lo, hi;
+    } p;
+} u64w_t;
+
 ISR(TIMER1_COMPA_vect)
 {
-    int32_t r = m_target - m_pos;
-    uint32_t k = m_k, v = m_vel, a = m_acc, ph = m_phase;
-    uint64_t b = m_brake;
-    union {
-        int64_t s;
-        struct {
-            uint32_t lo;
-            int32_t hi;
-        } p;
-    } d; /* distance left: r steps less the phase, 2^-32 steps */
-    int64_t dist;
+    int32_t r = m_target - m_pos, dh;
+    uint32_t k = m_k, v = m_vel, a = m_acc, ph = m_phase, dl, nl, nh;
+    uint8_t fit_next, fit_now; /* B(k + 1) <= distance left, B(k) <= distance left */
+    u64w_t b;
 
+    /* All 64-bit arithmetic is done on 32-bit words: avr-gcc's 64-bit add,
+     * subtract and compare (libgcc calls) cost nearly the whole tick (800
+     * cycles at 20 kHz) and starved the main loop, so that no line was
+     * answered while the table braked (for minutes, after a retarget behind
+     * it with a small acceleration). */
+    b.u = m_brake;
     if (m_dir < 0)
         r = -r;
-    d.p.hi = ph ? r - 1 : r;
-    d.p.lo = -ph;
-    dist = d.s;
+    /* distance left: r steps less the phase, 2^-32 steps, as (dh, dl) */
+    dh = ph ? r - 1 : r;
+    dl = -ph;
+    /* B(k + 1) = b + v + a as (nh, nl); b < 2^63, so nh does not overflow */
+    nl = b.p.lo + v;
+    nh = b.p.hi + (nl < v);
+    nl += a;
+    nh += (nl < a);
+    if (dh < 0) {
+        fit_next = fit_now = 0;
+    } else {
+        uint32_t uh = (uint32_t)dh;
+        fit_next = nh < uh || (nh == uh && nl <= dl);
+        fit_now = b.p.hi < uh || (b.p.hi == uh && b.p.lo <= dl);
+    }
 
-    if (k < m_kmax && (int64_t)(b + v + a) <= dist) {
+    if (k < m_kmax && fit_next) {
         k++;
-        b += v + a;
+        b.p.lo = nl;
+        b.p.hi = nh;
         v += a;
-    } else if (k > 0 && k <= m_kmax && (int64_t)b <= dist) {
+    } else if (k > 0 && k <= m_kmax && fit_now) {
         /* cruise */
     } else if (k > 0) {
-        b -= v;
+        b.p.hi -= (b.p.lo < v);
+        b.p.lo -= v;
         v -= a;
         k--;
     } else if (r > 0) {
         k = 1; /* creep over the last fraction of a step */
         v = a;
-        b = a;
+        b.u = a;
     }
 
     if (k == 0) {
@@ -122,7 +143,7 @@ ISR(TIMER1_COMPA_vect)
     }
     m_k = k;
     m_vel = v;
-    m_brake = b;
+    m_brake = b.u;
 }
 
 void motion_move(int32_t target, uint32_t a_q, uint32_t v_q)

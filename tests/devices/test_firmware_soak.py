@@ -29,7 +29,7 @@ import re
 import shutil
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -164,6 +164,7 @@ class State:
     last_n: int = 0
     settings: dict[str, float | int] = field(default_factory=dict)
     remaining_virtual: float = 0.0  # simulated seconds the virtual move still runs
+    target: float = 0.0  # microsteps: where the virtual firmware's table stops
     # (line, moving, short_watchdog) of the last accepted numbered line, whose reply a
     # resend replays; `resend` is it while the reply being compared is such a replay
     remembered: tuple[bytes | None, bool, bool] | None = None
@@ -317,7 +318,9 @@ class Generator:
             deg = float(steps) / spd
             start = max(now, st.est_end) if st.moving else now
             st.est_end = start + move_time(float(steps), st.settings) * 1.5 + 0.05
-            return f"MOVEBY {deg:.4f}" if self.chance(0.5) else f"MOVE {deg:.4f}"
+            if self.chance(0.5):
+                return f"MOVEBY {deg:.4f}"
+            return f"MOVE {(st.target + float(steps)) / spd:.4f}"  # as short, from the target
         st.est_end = math.inf
         if how == "edge":  # |target| around 2**24 microsteps (section 5)
             steps = MAX_TARGET + self.pick([-1, 0, 0, 1, 2, -2])  # type: ignore[operator]
@@ -481,6 +484,10 @@ class SoakResult:
     resyncs: int = 0
     wall_s: float = 0.0
     sim_s: float = 0.0
+    first: list[str] = field(default_factory=list)  # the history before the first fault
+
+    def bad(self) -> int:  # differences, lost, extra and malformed replies, resets
+        return len(self.differences) + self.lost + self.extra + self.resets + len(self.malformed)
 
     def rate(self) -> float:
         """Commands per wall second."""
@@ -494,10 +501,14 @@ class Soak:
     ----------
     board : SimavrBoard
         A freshly started harness (factory settings, EEPROM empty).
+    stop_at_first : bool
+        End `run` at the first fault; ``result.first`` keeps the 30 units before it.
     """
 
-    def __init__(self, board: SimavrBoard) -> None:
+    def __init__(self, board: SimavrBoard, *, stop_at_first: bool = False) -> None:
         self.board = board
+        self.stop_at_first = stop_at_first
+        self.history: deque[str] = deque(maxlen=30)
         self.port = serial.Serial(board.port, 115200, timeout=0.05)
         self.c = _Lines()
         self.v = _Lines()
@@ -550,6 +561,7 @@ class Soak:
     def send(self, unit: Unit) -> None:
         """Write one unit to both, read its replies from both and compare them."""
         r = self.result
+        bad = r.bad()
         lines = self.model.feed(unit.data)
         expect = len(lines) if unit.expect is None else unit.expect
         # both boards get the bytes at the same instant; the pty in chunks simavr keeps up with
@@ -569,6 +581,7 @@ class Soak:
                 and 0 < int(m.group(1)) == self.st.last_n
             self.st.resend = self.st.remembered if is_resend else None
             c, v = self.c.get(unit.timeout), self.v.get(unit.timeout)
+            self.history.append(f"  {r.commands:6d} {unit.kind:9s} {unit.data!r}: c={c!r} v={v!r}")
             if c is None or v is None:
                 r.lost += 1
                 self.log.append(f"lost reply to {unit.data!r}: c={c!r} v={v!r}")
@@ -585,7 +598,11 @@ class Soak:
             if extra:
                 r.extra += len(extra)
                 self.log.append(f"extra replies after {unit.data!r}: {extra!r}")
+        if expect == 0:
+            self.history.append(f"  {r.commands:6d} {unit.kind:9s} {unit.data!r} (no reply)")
         self._check_resets()
+        if r.bad() > bad and not r.first:
+            r.first = [*self.history, *r.differences[-1:], *self.log[-3:]]
         self._resync()
 
     def _drain(self) -> None:
@@ -615,6 +632,8 @@ class Soak:
             if st.resend is None:
                 st.last_n = int(m.group(1))
                 st.remembered = (line, st.moving, st.short_watchdog)
+        if st.resend is not None:
+            return  # a resend is answered again, never executed again (PROTOCOL.md 2.4)
         if kw in ("MOVE", "MOVEBY") and ok:
             st.moving = True
             if unit.kind != "move":
@@ -654,6 +673,7 @@ class Soak:
             self.result.resyncs += 1
             self.send(Unit("resync", b"ZERO\n"))
         st.remaining_virtual = self._virtual_remaining()
+        st.target = float(self.vfw._profile.target)
 
     def _virtual_remaining(self) -> float:
         """Simulated seconds until the virtual firmware's table stops (from its event log)."""
@@ -669,6 +689,8 @@ class Soak:
         gen = Generator(seed, long_wait=long_wait)
         t0, s0 = time.monotonic(), self.board.sim_us
         while self.result.commands < commands:
+            if self.stop_at_first and self.result.first:
+                break
             if not self.board.running:
                 self.result.lost += 1
                 self.log.append("the simavr harness stopped")
@@ -758,3 +780,20 @@ def test_soak_detects_a_difference(soak: Soak) -> None:
     soak.v.get(REPLY_S)
     soak.send(Unit("valid", b"GET speed\n"))
     assert len(soak.result.differences) == 1, soak.result.differences
+
+
+def test_resent_stop_is_not_executed(soak: Soak) -> None:
+    soak.send(Unit("numbered", (cs("N1 PING") + "\n").encode()))
+    soak.send(Unit("move", b"MOVE 100000\n"))
+    soak.send(Unit("numbered", (cs("N1 STOP") + "\n").encode()))
+    assert soak.st.moving and soak.result.resyncs == 0
+    soak.send(Unit("valid", b"STOP\n"))
+    assert (soak.result.lost, soak.result.differences) == (0, []), soak.log
+
+
+def test_braking_behind_a_retarget_keeps_answering(soak: Soak) -> None:
+    # C firmware: 64-bit arithmetic in the step interrupt starved the main loop (70 s braking)
+    for line in (b"SET steps_per_deg 1", b"MOVE -16777214", b"STATUS", b"SET accel 10",
+                 b"MOVE 16777216", b"STATUS", b"PING", b"POS", b"STOP"):
+        soak.send(Unit("valid", line + b"\n", timeout=1.0))
+    assert (soak.result.lost, soak.result.extra, soak.result.differences) == (0, 0, []), soak.log
