@@ -35,7 +35,9 @@ Scans
 Sessions
     ``ScanJob(..., session=DIR)`` records every step as it completes;
     :func:`resume_session` continues one, :func:`reconstruct` re-processes one with
-    other settings or calibration, :func:`read_session` reads one.
+    other settings or calibration (:func:`reconstruct_files` also writes its files, as
+    ``triscan reconstruct``), :func:`read_session` reads one; :class:`BatchJob` and
+    :func:`batch_reconstruct` do many on a Dask cluster (``triscan batch``).
 Files and models
     :func:`finish_scan` (cloud, preview, session report, merge, mesh),
     :func:`mesh_cloud`, :func:`register_and_join`, :func:`read_ply`/:func:`write_ply`,
@@ -116,6 +118,7 @@ if TYPE_CHECKING:
     from scanner.io.session import Session, SessionWriter, read_session
     from scanner.models.cloud import PointCloud, estimate_normals
     from scanner.models.mesh import Mesh
+    from scanner.pipeline.batch import BatchJob, BatchOptions, BatchResult, batch_reconstruct
     from scanner.pipeline.job import (
         Event,
         Failed,
@@ -138,12 +141,13 @@ if TYPE_CHECKING:
         register_and_join,
     )
     from scanner.pipeline.plan import Outputs, ScanPlan
-    from scanner.pipeline.reprocess import reconstruct
+    from scanner.pipeline.reprocess import ReconstructOptions, reconstruct
     from scanner.pipeline.scan_job import (
         ScanFiles,
         ScanJob,
         StepDone,
         finish_scan,
+        reconstruct_files,
         resume_session,
     )
     from scanner.pipeline.structured_scan import StructuredSettings
@@ -175,31 +179,34 @@ _LAZY = {
     **dict.fromkeys(("MeshOptions", "ModelSettings", "ModelSteps", "mesh_cloud",
                      "register_and_join"), "scanner.pipeline.models"),
     **dict.fromkeys(("Outputs", "ScanPlan"), "scanner.pipeline.plan"),
-    "reconstruct": "scanner.pipeline.reprocess",
-    **dict.fromkeys(("ScanFiles", "ScanJob", "StepDone", "finish_scan", "resume_session"),
-                    "scanner.pipeline.scan_job"),
+    **dict.fromkeys(("BatchJob", "BatchOptions", "BatchResult", "batch_reconstruct"),
+                    "scanner.pipeline.batch"),
+    **dict.fromkeys(("ReconstructOptions", "reconstruct"), "scanner.pipeline.reprocess"),
+    **dict.fromkeys(("ScanFiles", "ScanJob", "StepDone", "finish_scan", "reconstruct_files",
+                     "resume_session"), "scanner.pipeline.scan_job"),
     "StructuredSettings": "scanner.pipeline.structured_scan",
     "LineParams": "scanner.processing.laser",
     **dict.fromkeys(("render_mesh_preview", "render_preview"), "scanner.report.preview"),
     "write_session_report": "scanner.report.session_report",
 }
 
-__all__ = ["BadCalibrationFile", "BadFile", "Board", "BoardPlacer", "Calibration",
-           "CalibrationError", "Camera", "CameraBusy", "CameraControlMissing", "CameraError",
-           "CameraFormatUnavailable", "CameraFrameTimeout", "CameraGone", "CameraNotFound",
-           "CameraPermission", "Controller", "DeviceError", "DeviceTimeout", "DiskFull", "Event",
-           "Failed", "Finished", "FirmwareError", "Frame", "HardwareOptions", "InputError", "Job",
-           "JobStopped", "LaserCalibration", "LineParams", "Mesh", "MeshOptions", "ModelSettings",
-           "ModelSteps", "NoTriscanFirmware", "NotACaptureDevice", "Outputs", "Paused",
-           "PointCloud", "PortBusy", "PortError", "PortGone", "PortNotFound", "PortPermission",
-           "Progress", "Projector", "ProjectorCalibration", "ProjectorError", "ProjectorGone",
-           "ProtocolError", "Resumed", "Rig", "RigOptions", "ScanFiles", "ScanJob", "ScanPlan",
-           "ScanResult", "ScanSettings", "Session", "SessionWriter", "SimulatorOptions",
-           "Started", "StepDone", "Stopped", "StorageError", "StructuredSettings", "TriscanError",
-           "Warned", "WrongBaud", "estimate_normals", "finish_scan", "load_calibration",
+__all__ = ["BadCalibrationFile", "BadFile", "BatchJob", "BatchOptions", "BatchResult", "Board",
+           "BoardPlacer", "Calibration", "CalibrationError", "Camera", "CameraBusy",
+           "CameraControlMissing", "CameraError", "CameraFormatUnavailable", "CameraFrameTimeout",
+           "CameraGone", "CameraNotFound", "CameraPermission", "Controller", "DeviceError",
+           "DeviceTimeout", "DiskFull", "Event", "Failed", "Finished", "FirmwareError", "Frame",
+           "HardwareOptions", "InputError", "Job", "JobStopped", "LaserCalibration", "LineParams",
+           "Mesh", "MeshOptions", "ModelSettings", "ModelSteps", "NoTriscanFirmware",
+           "NotACaptureDevice", "Outputs", "Paused", "PointCloud", "PortBusy", "PortError",
+           "PortGone", "PortNotFound", "PortPermission", "Progress", "Projector",
+           "ProjectorCalibration", "ProjectorError", "ProjectorGone", "ProtocolError",
+           "ReconstructOptions", "Resumed", "Rig", "RigOptions", "ScanFiles", "ScanJob", "ScanPlan",
+           "ScanResult", "ScanSettings", "Session", "SessionWriter", "SimulatorOptions", "Started",
+           "StepDone", "Stopped", "StorageError", "StructuredSettings", "TriscanError", "Warned",
+           "WrongBaud", "batch_reconstruct", "estimate_normals", "finish_scan", "load_calibration",
            "mesh_cloud", "open_rig", "read_mesh", "read_ply", "read_session", "reconstruct",
-           "register_and_join", "render_mesh_preview", "render_preview", "resume_session",
-           "save_calibration", "write_mesh", "write_ply", "write_session_report"]
+           "reconstruct_files", "register_and_join", "render_mesh_preview", "render_preview",
+           "resume_session", "save_calibration", "write_mesh", "write_ply", "write_session_report"]
 
 
 def load_calibration(path: Any) -> Calibration:

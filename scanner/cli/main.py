@@ -18,6 +18,7 @@ from importlib.metadata import entry_points
 from typing import Any
 
 from scanner.cli import (
+    batch,
     cloud,
     decode,
     devices,
@@ -37,8 +38,8 @@ from scanner.errors import TriscanError
 __all__ = ["build_parser", "main"]
 
 #: The commands of :mod:`scanner` itself, in the order ``--help`` lists them.
-COMMANDS = (scan, resume, reconstruct, mesh, merge, devices, doctor, decode, cloud, laser_cloud,
-            firmware, ui)
+COMMANDS = (scan, resume, reconstruct, batch, mesh, merge, devices, doctor, decode, cloud,
+            laser_cloud, firmware, ui)
 
 
 def build_parser() -> argparse.ArgumentParser:

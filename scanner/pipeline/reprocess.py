@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +26,7 @@ from scanner.pipeline.plan import settings_from_dict
 from scanner.pipeline.structured_scan import StructuredSettings, structured_step_cloud
 from scanner.processing.laser import LineParams
 
-__all__ = ["reconstruct", "session_cloud"]
+__all__ = ["ReconstructOptions", "reconstruct", "reconstruct_session", "session_cloud"]
 
 
 def session_cloud(session: Session, calibration: Calibration,
@@ -126,6 +127,12 @@ def reconstruct(session_dir: str | Path, *, calibration: Calibration | str | Pat
         calibration = Calibration.load(session.calibration_path)
     elif not isinstance(calibration, Calibration):
         calibration = Calibration.load(calibration)
+    return reconstruct_session(session, calibration, changes, progress)
+
+
+def reconstruct_session(session: Session, calibration: Calibration, changes: dict[str, Any],
+                        progress: Callable[[int, int], None] | None = None) -> PointCloud:
+    """:func:`reconstruct` of a session already read, ``changes`` as a dict."""
     line_names = {f.name for f in dataclasses.fields(LineParams)}
     from_frames = any(k in line_names for k in changes)
     if from_frames and session.mode == "laser" and not session.info.get("keep_frames"):
@@ -135,3 +142,77 @@ def reconstruct(session_dir: str | Path, *, calibration: Calibration | str | Pat
     settings = settings_from_dict(session.mode, session.info["settings"], **changes)
     return session_cloud(session, calibration, settings, from_frames=from_frames,
                          progress=progress)
+
+
+@dataclass(frozen=True)
+class ReconstructOptions:
+    """The settings ``triscan reconstruct`` (and ``triscan batch reconstruct``) may
+    change; None (or False) keeps what the session was scanned with.
+
+    Attributes
+    ----------
+    lasers : str or None
+        Laser sessions: the lasers to use, e.g. ``"left"`` or ``"left,right"``.
+    min_z_mm, max_radius_mm, max_height_mm : float or None
+        The working volume: lowest point above the table, farthest from the axis,
+        highest, mm.
+    min_contrast : float or None
+        Laser sessions with kept frames: the stripe's smallest peak, grey levels.
+    max_width : float or None
+        Laser sessions with kept frames: the widest stripe kept, px.
+    translucent : bool
+        Laser sessions with kept frames: correct the stripe centres for light
+        scattered under a translucent surface.
+    max_gap_mm : float or None
+        Structured sessions: the ray gap gate, mm.
+    max_error_px : float or None
+        Structured sessions: the reprojection gate, px.
+    stride : int or None
+        Structured sessions: every N-th pixel.
+    """
+
+    lasers: str | None = None
+    min_z_mm: float | None = None
+    max_radius_mm: float | None = None
+    max_height_mm: float | None = None
+    min_contrast: float | None = None
+    max_width: float | None = None
+    translucent: bool = False
+    max_gap_mm: float | None = None
+    max_error_px: float | None = None
+    stride: int | None = None
+
+    def changes(self, mode: str, calibration: Calibration) -> dict[str, Any]:
+        """The settings to change (see :func:`reconstruct`'s ``changes``) for a session of
+        ``mode`` (``"laser"`` or ``"structured"``) reconstructed with ``calibration``.
+
+        Raises
+        ------
+        InputError
+            For an option of the other mode, or a laser the calibration lacks.
+        """
+        from scanner.pipeline.laser_scan import laser_names
+
+        changes: dict[str, Any] = {k: getattr(self, k) for k in
+                                   ("min_z_mm", "max_radius_mm", "max_height_mm")
+                                   if getattr(self, k) is not None}
+        line: dict[str, Any] = {k: getattr(self, k) for k in ("min_contrast", "max_width")
+                                if getattr(self, k) is not None}
+        if self.translucent:
+            line["subsurface"] = True
+        structured = {k: getattr(self, k) for k in ("max_gap_mm", "max_error_px", "stride")
+                      if getattr(self, k) is not None}
+        if mode == "laser":
+            if structured:
+                raise InputError("--max-gap, --max-error and --stride are for structured "
+                                 "sessions")
+            if self.lasers:
+                changes["lasers"] = laser_names(self.lasers,
+                                                [las.name for las in calibration.lasers])
+            changes.update(line)
+        else:
+            if line or self.lasers:
+                raise InputError("--lasers, --min-contrast, --max-width and --translucent are "
+                                 "for laser sessions")
+            changes.update(structured)
+        return changes

@@ -31,7 +31,7 @@ from scanner.pipeline.job import Job, Progress, Started, Stopped
 from scanner.pipeline.laser_scan import FrameHook, ScanResult, ScanSettings, run_scan
 from scanner.pipeline.models import ModelSettings, ModelSteps
 from scanner.pipeline.plan import Outputs, ScanPlan
-from scanner.pipeline.reprocess import session_cloud
+from scanner.pipeline.reprocess import ReconstructOptions, reconstruct_session, session_cloud
 from scanner.pipeline.structured_scan import StructuredSettings, run_structured_scan
 
 if TYPE_CHECKING:
@@ -39,7 +39,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ScanFiles", "ScanJob", "StepDone", "finish_scan", "resume_session"]
+__all__ = ["ScanFiles", "ScanJob", "StepDone", "finish_scan", "reconstruct_files", "resume_session"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -352,3 +352,59 @@ def finish_scan(result: ScanResult | PointCloud, calibration: Calibration, outpu
             f"`triscan resume {session_dir}` finishes the scan and then makes them)"
             if session_dir is not None else "scan again, with --session to be able to resume)"))
     return files
+
+
+def reconstruct_files(session_dir: str | Path, outputs: Outputs, *,
+                      options: ReconstructOptions | None = None,
+                      calibration: Calibration | str | Path | None = None,
+                      models: ModelSteps | None = None, report_path: Path | None = None,
+                      say: Callable[[str], None] = lambda line: None,
+                      progress: Callable[[int, int], None] | None = None,
+                      written: Callable[[ScanFiles], None] | None = None) -> ScanFiles:
+    """What ``triscan reconstruct`` does: a session's points again, written with their
+    preview, report and the models asked for.
+
+    Parameters
+    ----------
+    session_dir : str or Path
+        The session directory.
+    outputs : Outputs
+        Where the cloud and preview go.
+    options : ReconstructOptions or None
+        The settings to change (None: none).
+    calibration : Calibration, str, Path or None
+        Another calibration; None: the one the scan used.
+    models : ModelSteps or None
+        The mesh (and merge) to make of the cloud.
+    report_path : Path or None
+        The HTML report (default: the cloud's path with ``.html``).
+    say : callable
+        Takes each line worth telling the user (notes on a damaged session).
+    progress : callable or None
+        ``progress(done, total)`` after each step.
+    written : callable or None
+        Called with the files once cloud, preview and report are written.
+
+    Returns
+    -------
+    ScanFiles
+        What was written; ``points`` the cloud (with normals), ``mesh`` the mesh.
+
+    Raises
+    ------
+    InputError, BadFile, StorageError
+        For a damaged session or calibration, an option that does not apply, a file
+        that cannot be written.
+    """
+    session = read_session(session_dir)
+    for problem in session.problems:
+        say(f"note: {problem}")
+    if calibration is None:
+        calibration = Calibration.load(session.calibration_path)
+    elif not isinstance(calibration, Calibration):
+        calibration = Calibration.load(calibration)
+    changes = (options or ReconstructOptions()).changes(session.mode, calibration)
+    cloud = reconstruct_session(session, calibration, changes, progress)
+    return finish_scan(cloud, calibration, outputs, models=models, session_dir=session.folder,
+                       say=say, written=written, title=f"triscan reconstruct {session_dir}",
+                       report_path=report_path or outputs.cloud.with_suffix(".html"))
