@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import shutil
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -31,6 +30,7 @@ from pathlib import Path
 
 import pytest
 import serial
+from toolcheck import simavr_missing
 
 from scanner.errors import DeviceError, InputError
 from sim.firmware import FirmwareState, VirtualFirmware
@@ -39,7 +39,6 @@ from sim.transport import VirtualSerial
 
 BACKENDS = ("virtual", "simavr", "hardware")
 SETTING_KEYS = ("steps_per_deg", "speed", "accel", "watchdog_ms", "lasers")
-SIMAVR_HEADERS = Path("/usr/include/simavr")
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -74,14 +73,6 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         config.hook.pytest_deselected(items=drop)
         items[:] = keep
 
-
-def simavr_missing() -> str | None:
-    """Why the simavr backend cannot run here, or None if its toolchain is installed."""
-    if shutil.which("avr-gcc") is None:
-        return "avr-gcc is not installed (apt install gcc-avr avr-libc; ./install.sh does)"
-    if not SIMAVR_HEADERS.is_dir():
-        return f"{SIMAVR_HEADERS} is missing (apt install libsimavr-dev; ./install.sh does)"
-    return None
 
 
 # --------------------------------------------------------------------------- boards

@@ -28,6 +28,7 @@ import numpy as np
 import pytest
 import serial
 from cliutil import triscan
+from toolcheck import simavr_missing
 
 from scanner.devices.controller import Controller
 from scanner.errors import CameraFrameTimeout
@@ -95,8 +96,6 @@ def simavr_rig(simavr_binaries: tuple[Path, Path]) -> Iterator[SimRig]:
 @pytest.fixture(autouse=True)
 def _ci_needs_simavr(request: pytest.FixtureRequest) -> None:
     """Under CI a missing AVR toolchain fails the simavr cases instead of skipping them."""
-    from conftest import simavr_missing
-
     if "simavr_rig" in request.fixturenames and ON_CI and (why := simavr_missing()):
         pytest.fail(f"CI must run the simavr fault cases: {why}", pytrace=False)
 
