@@ -10,16 +10,19 @@ Makes ``--sessions`` simulated laser sessions (``triscan scan --sim``, 640x480,
   cluster (``--force``: nothing skipped), cluster start-up included, and the
   start-up alone (a cluster started and closed).
 
-Printed: medians; the speed-up of 2 workers over 1; the engine's overhead per
-session, ``(1-worker batch - cluster start-up - alone) / sessions``; each worker
-process's peak resident memory.  With ``--mesh`` every session is meshed too.
+Printed: medians; the speed-up of 2 workers over 1 (with and without the cluster's
+start-up and the workers' first imports, timed on a cluster of their own); the
+engine's overhead per session, ``(1-worker batch - start-up - imports - alone) /
+sessions``; each worker process's peak resident memory.  With ``--mesh`` every
+session is meshed too.
 
-    python bench/bench_batch.py --sessions 8 --steps 60 --repeat 3
+    python bench/bench_batch.py --sessions 8 --steps 60 --repeat 3 --mesh stl
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import subprocess
 import sys
@@ -61,14 +64,29 @@ def alone(sessions: list[Path], work: Path, mesh: str | None) -> float:
     return time.perf_counter() - t0
 
 
-def startup(workers: int) -> float:
-    """Seconds to start and close a local cluster as the batch does (TLS keys included)."""
+def _warm() -> float:
+    """On a worker: seconds to import what a reconstruction needs (its first session pays
+    them)."""
+    t0 = time.perf_counter()
+    import cv2  # noqa: F401
+    import open3d  # noqa: F401
+
+    import scanner.pipeline.scan_job
+    import scanner.processing.laser_kernels  # noqa: F401
+    return time.perf_counter() - t0
+
+
+def startup(workers: int) -> tuple[float, float]:
+    """Seconds to start and close a local cluster as the batch does (TLS keys included),
+    and the median seconds its workers take to import the reconstruction's modules."""
     from scanner.pipeline.batch import _Connection
 
     t0 = time.perf_counter()
     with _Connection(None, None, workers, workers) as client:
         client.scheduler_info()
-    return time.perf_counter() - t0
+        start = time.perf_counter() - t0
+        warm = statistics.median(client.run(_warm).values())
+    return start, warm
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -86,15 +104,17 @@ def main(argv: list[str] | None = None) -> int:
     sessions = make_sessions(args.cache, args.sessions, args.steps, args.resolution)
     print(f"{len(sessions)} sessions of {args.steps} steps at {args.resolution} "
           f"({time.perf_counter() - t0:.0f} s to make or find)")
-    times: dict[str, list[float]] = {"alone": [], "start 1": [], "start 2": [], "1 worker": [],
-                                     "2 workers": []}
+    times: dict[str, list[float]] = {"alone": [], "start 1": [], "warm 1": [], "start 2": [],
+                                     "warm 2": [], "1 worker": [], "2 workers": []}
     peaks: dict[int, list[float]] = {1: [], 2: []}
     points = 0
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.repeat):
             times["alone"].append(alone(sessions, Path(tmp) / f"alone{r}", args.mesh))
             for w in (1, 2):
-                times[f"start {w}"].append(startup(w))
+                start, warm = startup(w)
+                times[f"start {w}"].append(start)
+                times[f"warm {w}"].append(warm)
                 options = BatchOptions(mesh=args.mesh, out_dir=Path(tmp) / f"b{w}-{r}",
                                        force=True)
                 result = BatchJob(sessions, options, workers=w).run()
@@ -114,11 +134,14 @@ def main(argv: list[str] | None = None) -> int:
     for w in (1, 2):
         key = "1 worker" if w == 1 else "2 workers"
         print(f"  batch, {key:9s}        {med[key]:7.1f} s  (cluster start-up "
-              f"{med[f'start {w}']:.1f} s)")
-    print(f"speed-up, 2 workers over 1: {med['1 worker'] / med['2 workers']:.2f}x "
-          f"(2 cores; the ideal is 2.00x less the start-up)")
-    overhead = (med["1 worker"] - med["start 1"] - med["alone"]) / n
-    print(f"engine overhead per session (1 worker - start-up - alone) / {n}: "
+              f"{med[f'start {w}']:.1f} s, then each worker's imports {med[f'warm {w}']:.1f} s)")
+    work = {w: med[k] - med[f"start {w}"] - med[f"warm {w}"]
+            for w, k in ((1, "1 worker"), (2, "2 workers"))}
+    print(f"speed-up, 2 workers over 1: {med['1 worker'] / med['2 workers']:.2f}x; "
+          f"without start-up and imports {work[1] / work[2]:.2f}x ({os.cpu_count()} cores)")
+    print(f"batch on 1 worker over alone: {med['1 worker'] / med['alone']:.2f}x")
+    overhead = (work[1] - med["alone"]) / n
+    print(f"engine overhead per session (1 worker - start-up - imports - alone) / {n}: "
           f"{overhead * 1000:.0f} ms")
     for w in (1, 2):
         if peaks[w]:

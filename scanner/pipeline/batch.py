@@ -181,7 +181,8 @@ class BatchResult:
         widths = [max(len(r[i]) for r in rows) for i in range(5)]
         lines = [("  ".join(c.ljust(w) for c, w in zip(r[:5], widths, strict=True))
                   + f"  {r[5]}").rstrip() for r in rows]
-        lines.append(f"{len(self.outcomes)} sessions: {self.count('done')} done, "
+        n = len(self.outcomes)
+        lines.append(f"{n} session{'s' if n != 1 else ''}: {self.count('done')} done, "
                      f"{self.count('skipped')} skipped (done before), "
                      f"{self.count('failed')} failed"
                      + (f", {self.count('not run')} not run" if self.count("not run") else "")
@@ -495,11 +496,15 @@ class _Connection:
         # and processes keep one session's memory from another's.  Mutual TLS with a
         # key made for this batch: the cluster's ports on 127.0.0.1 run code for whoever
         # connects, and another user of this machine must not be able to.
-        logging.getLogger("distributed").setLevel(logging.WARNING)
+        # Dask's own log (its reconnections and retries, with tracebacks) only with
+        # `triscan -v`: what fails reaches the user as a session's outcome.
+        level = logging.getLogger().getEffectiveLevel()
+        quiet = logging.CRITICAL if level > logging.INFO else level
+        logging.getLogger("distributed").setLevel(quiet)
         self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                     host="127.0.0.1", dashboard_address=None,
                                     security=Security.temporary(), protocol="tls",
-                                    silence_logs=logging.WARNING)
+                                    silence_logs=quiet)
         self.client = Client(self.cluster)
         return self.client
 

@@ -185,3 +185,15 @@ def test_batch_mistakes_are_one_line(sessions: Path, tmp_path: Path) -> None:
         BatchJob([a / "vase"], workers=2, scheduler="tcp://x:1")
     with pytest.raises(InputError, match="mesh format"):
         BatchOptions(mesh="gltf")
+
+
+def test_a_running_scheduler_is_used_by_address(sessions: Path, tmp_path: Path,
+                                                client) -> None:  # type: ignore[no-untyped-def]
+    address = client.scheduler.address  # as `dask scheduler` prints it
+    proc = triscan("batch", "reconstruct", str(sessions / "jug"), "--scheduler", address,
+                   "--out-dir", "out", "--no-progress", cwd=tmp_path, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert "1 session: 1 done" in proc.stdout and "on 2 workers" in proc.stdout
+    row, = csv.DictReader((tmp_path / "out" / "batch-summary.csv").open())
+    pids = set(client.run(os.getpid).values())
+    assert int(row["worker"].rsplit(":", 1)[1]) in pids  # done by the cluster's workers
