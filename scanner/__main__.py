@@ -1,7 +1,5 @@
 """``python -m scanner`` runs the ``triscan`` command line."""
 
-import sys
+from scanner.cli.main import console
 
-from scanner.cli.main import main
-
-sys.exit(main())
+console()

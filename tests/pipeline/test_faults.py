@@ -322,3 +322,52 @@ def test_calibration_whose_camera_stops_delivering_frames(
     assert len(delivered) == 15
     assert len(firmwares) == 1 and _lasers_off(firmwares[0])
     assert not list(tmp_path.glob("cal*.json")), list(tmp_path.iterdir())
+
+
+def test_an_interrupt_turned_into_another_error_is_still_the_interrupt(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    # Open3D's import turns a KeyboardInterrupt into "ImportError: initialization failed"
+    # (found by bench_faults: a SIGTERM during start-up ended in a traceback).
+    import argparse
+
+    import scanner.cli.main as cli_main
+
+    def command(args: argparse.Namespace) -> int:
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler raises here
+        except KeyboardInterrupt:
+            raise ImportError("initialization failed") from None
+        return 0
+
+    def parser() -> argparse.ArgumentParser:
+        p = argparse.ArgumentParser()
+        p.add_argument("-v", "--verbose", action="count", default=0)
+        p.set_defaults(func=command)
+        return p
+
+    monkeypatch.setattr(cli_main, "build_parser", parser)
+    before = signal.getsignal(signal.SIGTERM)
+    assert cli_main.main([]) == 130
+    assert capsys.readouterr().err == "triscan: interrupted\n"
+    assert signal.getsignal(signal.SIGTERM) is before  # handlers put back
+
+
+def test_sigterm_after_the_command_returned_ends_with_its_status(tmp_path: Path) -> None:
+    # Python's teardown after a scan (Open3D's) took up to a second, and a SIGTERM then
+    # killed the process (status -15) although everything was written.
+    code = ("import atexit, os, signal, time\n"
+            "import scanner.cli.main as m\n"
+            "def slow_teardown():\n"
+            "    os.kill(os.getpid(), signal.SIGTERM)\n"
+            "    time.sleep(20)\n"
+            "def command():\n"
+            "    atexit.register(slow_teardown)\n"
+            "    return 7\n"
+            "m.main = command\n"
+            "m.console()\n")
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60, cwd=tmp_path)
+    assert proc.returncode == 7, proc.stderr  # the command's status, not -15
+    assert "Traceback" not in proc.stderr and time.monotonic() - t0 < 15
