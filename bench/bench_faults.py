@@ -100,16 +100,24 @@ def run_case(n: int, sig: signal.Signals, at_s: float, ref: Path, folder: Path) 
         stderr += "\n(did not exit within 60 s of the signal)"
     name = sig.name
     term_ok: bool | None = None
-    errors = [ln for ln in stderr.splitlines() if ln.startswith("triscan: error:")]
+    # One line either way: a scan stopped mid-way says what it kept ("triscan: error:
+    # ..."), a command interrupted before its work began says "triscan: interrupted".
+    errors = [ln for ln in stderr.splitlines()
+              if ln.startswith("triscan: error:") or ln == "triscan: interrupted"]
     note = ""
+    if sig == signal.SIGTERM and not finished and proc.returncode == 0:
+        finished = True  # the signal came as the process was ending, its work done
     if sig == signal.SIGTERM and not finished:
         term_ok = (proc.returncode not in (0, -signal.SIGTERM) and len(errors) == 1
                    and "Traceback" not in stderr)
+        if not term_ok:
+            last = (stderr.strip().splitlines() or ["(nothing on stderr)"])[-1]
+            note = f"exit {proc.returncode}: {last[:120]}"
         if proc.returncode == -signal.SIGTERM and not (folder / "s").exists():
             # Still starting Python (imports) when the signal came: nothing was open yet,
             # so the default action (the process ends) loses nothing; not a mid-scan case.
             term_ok = None
-            note = "SIGTERM during start-up, nothing open yet"
+            note = "SIGTERM during Python's start-up, nothing open yet"
     if finished and proc.returncode == 0:
         outcome = "finished first"
         diff = same_cloud(ref, folder / "cut.ply")
