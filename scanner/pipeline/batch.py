@@ -187,8 +187,9 @@ class BatchResult:
                      f"{self.count('failed')} failed"
                      + (f", {self.count('not run')} not run" if self.count("not run") else "")
                      + f"; {sum(o.points for o in self.outcomes):,} points; "
-                     f"{self.seconds:.1f} s on {self.workers} worker"
-                     + ("s" if self.workers != 1 else ""))
+                     + (f"{self.seconds:.1f} s on {self.workers} worker"
+                        + ("s" if self.workers != 1 else "") if self.workers
+                        else "no cluster needed"))
         return "\n".join(lines)
 
     def csv_text(self) -> str:
@@ -401,6 +402,8 @@ class BatchJob(Job[BatchResult]):
                 todo.append(i)
         total = len(self.sessions)
         self.emit(Started(total, len(outcomes)))
+        if outcomes:  # the sessions done before count as done at once
+            self.emit(Progress(len(outcomes), total, 0.0, None, "done before"))
         stopped = None
         workers = 0
         try:
