@@ -33,8 +33,8 @@ SMALL = ["--sim", "--resolution", "320x240", "--no-progress"]
 def sessions(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Two laser sessions and a structured-light one (different objects' seeds)."""
     folder = tmp_path_factory.mktemp("sessions")
-    for name, extra in (("vase", ["--seed", "1", "--steps", "16"]),
-                        ("jug", ["--seed", "2", "--steps", "12"]),
+    for name, extra in (("vase", ["--seed", "1", "--steps", "10"]),
+                        ("jug", ["--seed", "2", "--steps", "8"]),
                         ("bust", ["--seed", "3", "--mode", "structured", "--steps", "2"])):
         proc = triscan("scan", *SMALL, *extra, "--session", name, "--out", f"{name}.ply",
                        cwd=folder)
@@ -63,8 +63,9 @@ def _copy(sessions: Path, dest: Path, *names: str) -> list[Path]:
 def test_the_batch_equals_reconstruct_of_each_session_alone(sessions: Path,
                                                              tmp_path: Path) -> None:
     names = ("vase", "jug", "bust")
+    mesh = ["--mesh-depth", "6"]  # coarse meshes: the same either way, and quick
     proc = triscan("batch", "reconstruct", *(str(sessions / n) for n in names), "--mesh",
-                   "--out-dir", "out", "--workers", "2", "--no-progress", cwd=tmp_path,
+                   *mesh, "--out-dir", "out", "--workers", "2", "--no-progress", cwd=tmp_path,
                    timeout=600)
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr and "INFO" not in proc.stderr
@@ -75,7 +76,7 @@ def test_the_batch_equals_reconstruct_of_each_session_alone(sessions: Path,
     assert "3 sessions: 3 done, 0 skipped" in proc.stdout
     for name, row in zip(names, rows, strict=True):
         alone = triscan("reconstruct", str(sessions / name), "--out", f"{name}.ply", "--mesh",
-                        f"{name}.stl", "--no-progress", cwd=tmp_path)
+                        f"{name}.stl", *mesh, "--no-progress", cwd=tmp_path)
         assert alone.returncode == 0, alone.stderr
         a, b = read_ply(tmp_path / f"{name}.ply"), read_ply(tmp_path / "out" / name /
                                                             "reconstructed.ply")
