@@ -128,6 +128,7 @@ class SimavrBoard:
         self.step_gap_us = 0.0  # time between the last two ticks with steps
         self.laser_events: list[tuple[float, int, bool]] = []  # (sim us, laser, level)
         self._ticks = 0
+        self._tick_wall: float | None = None  # time.monotonic() the last TICK was written
         # (wall time, steps, lasers) at each change, to answer state_at() for past times.
         self._history: deque[tuple[float, int, tuple[bool, ...]]] = deque(maxlen=50000)
         self._lines: queue.Queue[str] = queue.Queue()
@@ -182,6 +183,8 @@ class SimavrBoard:
                     self.enabled = parts[2] == "1"
                 elif kind == "TICK":
                     self._ticks += 1
+                    if len(parts) > 2:
+                        self._tick_wall = float(parts[2]) / 1e6
                     self._tick.notify_all()
                 if kind in ("STEPS", "LASER"):
                     self._history.append((time.monotonic(), self.steps, tuple(self.lasers)))
@@ -190,12 +193,23 @@ class SimavrBoard:
             self._tick.notify_all()
 
     def _catch_up(self, timeout: float = 1.0) -> None:
-        """Wait for the next TICK: every pin change made before now has then been read."""
+        """Wait for a TICK written after now: every pin change made before now has then
+        been read (a TICK merely read now may have been written before a reply the
+        caller has just read, when this reader lags behind a busy machine)."""
         # (A TICK comes every 2 ms of simulated time, after that interval's STEPS line.)
+        now = time.monotonic()
         with self._tick:
             start = self._ticks
-            deadline = time.monotonic() + timeout
-            while self._ticks == start and self._ticks >= 0:
+            deadline = now + timeout
+
+            def waiting() -> bool:
+                if self._ticks < 0:
+                    return False  # the harness ended
+                if self._tick_wall is not None:
+                    return self._tick_wall < now
+                return self._ticks == start  # an older harness: the next TICK
+
+            while waiting():
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise DeviceError("simavr harness stopped reporting (is it still running?)")

@@ -16,7 +16,9 @@
  *   <us> DIR <0|1>          DIR changed
  *   <us> ENABLE <0|1>       driver enabled (1) or disabled (0); the pin is active low
  *   <us> LASER <i> <0|1>    laser output i changed
- *   <us> TICK               simulated time passed (flushes the lines before it)
+ *   <us> TICK <mono_us>     simulated time passed (flushes the lines before it);
+ *                           mono_us: CLOCK_MONOTONIC when written, so that the host
+ *                           knows which TICK comes after a reply it has read
  * The defaults are the CNC shield pin map of firmware/BOARD.md.
  */
 #define _GNU_SOURCE
@@ -29,6 +31,7 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/prctl.h>
+#include <time.h>
 #include <unistd.h>
 
 #include "avr_ioport.h"
@@ -59,6 +62,13 @@ static long steps_net, steps_pulses;
 static double now_us(void)
 {
     return (double)avr->cycle * 1e6 / (double)avr->frequency;
+}
+
+static double mono_us(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec * 1e6 + (double)ts.tv_nsec / 1e3;
 }
 
 static void emit(const char *fmt, ...) __attribute__((format(printf, 1, 2)));
@@ -127,7 +137,7 @@ static avr_cycle_count_t on_tick(struct avr_t *a, avr_cycle_count_t when, void *
         emit("STEPS %ld %ld", steps_net, steps_pulses);
         steps_net = steps_pulses = 0;
     }
-    emit("TICK");
+    emit("TICK %.0f", mono_us());
     fflush(stdout);
     return when + avr_usec_to_cycles(a, tick_us);
 }
