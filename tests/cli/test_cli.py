@@ -125,16 +125,19 @@ def test_ctrl_c_writes_points_so_far(tmp_path: Path) -> None:
 
     proc = subprocess.Popen(
         [sys.executable, "-m", "scanner", "scan", "--sim", "--resolution", "320x240",
-         "--steps", "2000", "--no-progress", "--out", "c.ply"],
+         "--steps", "2000", "--no-progress", "--out", "c.ply", "--session", "s"],
         cwd=tmp_path, stderr=subprocess.PIPE, text=True,
     )
     assert proc.stderr is not None
-    # Wait until scanning has begun (the calibration line comes just before it).
-    deadline = time.monotonic() + 60
-    for line in proc.stderr:
-        if "calibration written" in line or time.monotonic() > deadline:
+    # Interrupt once a step is recorded: a fixed sleep raced a loaded machine (CI
+    # once interrupted before the first step was done and found an empty cloud).
+    steps_log = tmp_path / "s" / "steps.log"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if steps_log.exists() and steps_log.stat().st_size > 0:  # a step is recorded
             break
-    time.sleep(1.5)
+        time.sleep(0.1)
+    assert proc.poll() is None, "the scan ended before it could be interrupted"
     proc.send_signal(signal.SIGINT)
     rest = proc.stderr.read()
     assert proc.wait(timeout=30) == 130

@@ -209,7 +209,9 @@ def test_camera_contract_passes_on_vivid_in_a_guest(tmp_path: Path) -> None:
     result = run_in_guest(
         # The simulated backends of the contract run on the host already; rendering them
         # under emulation would only cost minutes.
-        [".venv/bin/python", "-m", "pytest", *GUEST_TESTS, "-k", "not sim", "-p",
+        # One process (-n 0): the project's addopts ask xdist for workers, which the
+        # emulated guest brought up so slowly that CI's run hit the deadline.
+        [".venv/bin/python", "-m", "pytest", *GUEST_TESTS, "-k", "not sim", "-n", "0", "-p",
          "no:cacheprovider", "-q", f"--junitxml={GUEST_OUT}/junit.xml"],
         # No JIT in the emulated guest: compiling there costs minutes and the guest tests
         # the V4L2 path, not the kernels (their fallback gives the same results).
