@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import signal
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -39,6 +40,14 @@ from sim.transport import VirtualSerial
 
 BACKENDS = ("virtual", "simavr", "hardware")
 SETTING_KEYS = ("steps_per_deg", "speed", "accel", "watchdog_ms", "lasers")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # A test run started in the background of a script (``pytest &``) inherits an ignored
+    # SIGINT, and so would every triscan it starts: the Ctrl-C tests would see a command
+    # that cannot be interrupted.  The tests stand for a user at a terminal.
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

@@ -16,7 +16,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import struct
 import subprocess
 import sys
 import threading
@@ -24,10 +23,10 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
 import pytest
 import serial
 from cliutil import triscan
+from sessionutil import assert_same_cloud, session_records
 from toolcheck import simavr_missing
 
 from scanner.devices.controller import Controller
@@ -42,31 +41,6 @@ from sim.simavr import SimavrBoard
 ON_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 SMALL = ["--sim", "--resolution", "320x240", "--no-progress", "--seed", "3"]
 STEPS = 12
-
-
-def _records(folder: Path) -> int:
-    """Complete records in a session's steps.log (reads only headers)."""
-    path = folder / "steps.log"
-    try:
-        data = path.read_bytes()
-    except OSError:
-        return 0
-    pos = n = 0
-    while len(data) - pos >= 16:
-        length = struct.unpack_from("<I", data, pos + 8)[0]
-        if len(data) - pos - 16 < length:
-            break
-        pos += 16 + length
-        n += 1
-    return n
-
-
-def _same_cloud(a: Path, b: Path) -> None:
-    ca, cb = read_ply(a), read_ply(b)
-    assert len(ca) > 1000
-    assert len(ca) == len(cb)
-    assert np.array_equal(ca.points, cb.points)
-    assert np.array_equal(ca.colors, cb.colors)
 
 
 def _error_lines(stderr: str) -> list[str]:
@@ -223,7 +197,7 @@ def test_session_directory_deleted_mid_scan(tmp_path: Path, monkeypatch: pytest.
     deleted = threading.Event()
 
     def delete_after_two_steps() -> None:
-        _wait(lambda: _records(session) >= 2, "two steps on disk", 60.0)
+        _wait(lambda: session_records(session) >= 2, "two steps on disk", 60.0)
         shutil.rmtree(session)
         deleted.set()
 
@@ -259,7 +233,7 @@ def test_sigterm_mid_scan_then_resume_gives_the_uninterrupted_cloud(reference: P
     res = triscan("resume", "s", "--no-progress", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     assert f"{done} of {STEPS} steps on disk" in res.stderr
-    _same_cloud(reference / "ref.ply", tmp_path / "cut.ply")
+    assert_same_cloud(reference / "ref.ply", tmp_path / "cut.ply")
 
 
 def _sigterm_scan(tmp_path: Path) -> tuple[subprocess.CompletedProcess, int]:
@@ -270,7 +244,7 @@ def _sigterm_scan(tmp_path: Path) -> tuple[subprocess.CompletedProcess, int]:
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True)
     try:
-        _wait(lambda: _records(tmp_path / "s") >= 2 or proc.poll() is not None,
+        _wait(lambda: session_records(tmp_path / "s") >= 2 or proc.poll() is not None,
               "two steps on disk", 120.0)
         assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
         proc.send_signal(signal.SIGTERM)

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from cliutil import assert_one_line_error, triscan
+from sessionutil import assert_same_cloud, session_records
 
 from scanner.io.mesh_files import read_mesh
 from scanner.io.ply import read_ply
@@ -21,21 +22,6 @@ from scanner.io.session import SessionWriter, read_session
 
 SMALL = ["--sim", "--resolution", "320x240", "--no-progress", "--seed", "3"]
 STEPS = 36
-
-
-def _records(folder: Path) -> int:
-    """Complete records in a session's steps.log (reads only headers)."""
-    path = folder / "steps.log"
-    if not path.exists():
-        return 0
-    data, pos, n = path.read_bytes(), 0, 0
-    while len(data) - pos >= 16:
-        length = struct.unpack_from("<I", data, pos + 8)[0]
-        if len(data) - pos - 16 < length:
-            break
-        pos += 16 + length
-        n += 1
-    return n
 
 
 @pytest.fixture(scope="module")
@@ -48,14 +34,6 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return folder
 
 
-def _same_cloud(a: Path, b: Path) -> None:
-    ca, cb = read_ply(a), read_ply(b)
-    assert len(ca) > 1000
-    assert len(ca) == len(cb)
-    assert np.array_equal(ca.points, cb.points)
-    assert np.array_equal(ca.colors, cb.colors)
-
-
 @pytest.mark.parametrize("kill_after", [1, 11, 29])
 def test_sigkill_then_resume_gives_the_uninterrupted_cloud(reference: Path, tmp_path: Path,
                                                            kill_after: int) -> None:
@@ -65,7 +43,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_cloud(reference: Path, tmp_
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 120
     try:
-        while _records(tmp_path / "s") < kill_after:
+        while session_records(tmp_path / "s") < kill_after:
             assert proc.poll() is None, proc.stderr.read().decode()
             assert time.monotonic() < deadline, "the scan never got that far"
             time.sleep(0.005)
@@ -80,7 +58,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_cloud(reference: Path, tmp_
     res = triscan("resume", "s", "--no-progress", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     assert f"{done} of {STEPS} steps on disk" in res.stderr
-    _same_cloud(reference / "ref.ply", tmp_path / "cut.ply")
+    assert_same_cloud(reference / "ref.ply", tmp_path / "cut.ply")
 
 
 def test_a_record_cut_in_the_middle_loses_only_that_step(reference: Path, tmp_path: Path) -> None:
@@ -104,7 +82,7 @@ def test_a_record_cut_in_the_middle_loses_only_that_step(reference: Path, tmp_pa
     assert "step 19 cut short" in rec.stderr and "from 19 of 36 steps" in rec.stderr
     res = triscan("resume", "s", "--out", "whole.ply", "--no-progress", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
-    _same_cloud(reference / "ref.ply", tmp_path / "whole.ply")
+    assert_same_cloud(reference / "ref.ply", tmp_path / "whole.ply")
 
 
 def test_damaged_bytes_are_named(tmp_path: Path) -> None:
@@ -129,7 +107,7 @@ def test_reconstruct_with_the_scan_settings_is_the_scan(reference: Path, tmp_pat
     proc = triscan("reconstruct", str(reference / "s"), "--out", "again.ply", "--no-progress",
                    cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    _same_cloud(reference / "ref.ply", tmp_path / "again.ply")
+    assert_same_cloud(reference / "ref.ply", tmp_path / "again.ply")
 
 
 def test_a_scan_with_a_bad_calibration_is_repaired_by_reconstruct(reference: Path,
@@ -158,7 +136,7 @@ def test_a_scan_with_a_bad_calibration_is_repaired_by_reconstruct(reference: Pat
     proc = triscan("scan", *SMALL, "--steps", "8", "--calibration", str(good), "--out",
                    "good.ply", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    _same_cloud(tmp_path / "good.ply", tmp_path / "fixed.ply")
+    assert_same_cloud(tmp_path / "good.ply", tmp_path / "fixed.ply")
     proc = triscan("reconstruct", "s", "--calibration", str(good), "--lasers", "right",
                    "--out", "right.ply", "--no-progress", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
@@ -217,7 +195,7 @@ def test_structured_session_resumes_and_reconstructs(tmp_path: Path) -> None:
     log.write_bytes(data[:pos + 7])
     res = triscan("resume", "s", "--out", "resumed.ply", "--no-progress", cwd=tmp_path)
     assert res.returncode == 0, res.stderr
-    _same_cloud(tmp_path / "whole.ply", tmp_path / "resumed.ply")
+    assert_same_cloud(tmp_path / "whole.ply", tmp_path / "resumed.ply")
     rec = triscan("reconstruct", "s", "--stride", "2", "--out", "half.ply", "--no-progress",
                   cwd=tmp_path)
     assert rec.returncode == 0, rec.stderr
@@ -249,7 +227,7 @@ def test_a_board_that_hangs_stops_the_scan_and_resume_finishes_it(reference: Pat
     (tmp_path / "elsewhere").mkdir()
     res = triscan("resume", str(tmp_path / "s"), "--no-progress", cwd=tmp_path / "elsewhere")
     assert res.returncode == 0, res.stderr
-    _same_cloud(reference / "ref.ply", tmp_path / "h.ply")
+    assert_same_cloud(reference / "ref.ply", tmp_path / "h.ply")
     assert read_mesh(tmp_path / "h.stl").is_watertight()
     assert (tmp_path / "h.png").is_file() and not list((tmp_path / "elsewhere").iterdir())
     assert '"triangle_count"' in (tmp_path / "s" / "report.html").read_text()

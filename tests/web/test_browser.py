@@ -4,7 +4,8 @@ Each test drives the page as a person does (clicks, form fields) in headless Chr
 against ``triscan ui --sim --resolution 640x480`` in a subprocess (``conftest.py``), and
 checks what the page shows against what the server and the files on disk say.  Every
 page's traffic is recorded: nothing may leave the server's origin, fail, or log a console
-error.  The tests write the README's screenshots to ``screenshots/``.
+error.  With ``TRISCAN_SCREENSHOTS=tests/web/screenshots`` the tests rewrite the README's
+screenshots; otherwise they go to a temporary folder, so a test run leaves the checkout alone.
 """
 
 from __future__ import annotations
@@ -19,10 +20,12 @@ import socket
 import struct
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import cv2
 import numpy as np
 import pytest
 
@@ -33,7 +36,8 @@ if TYPE_CHECKING:
     from playwright.sync_api import Page
 
 ON_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
-SCREENSHOTS = Path(__file__).with_name("screenshots")
+SCREENSHOTS = Path(os.environ.get("TRISCAN_SCREENSHOTS")
+                   or Path(tempfile.gettempdir()) / f"triscan-screenshots-{os.getuid()}")
 
 #: Keep the camera view's picture now (``window.triscanTestDark``): the view to compare to.
 KEEP_VIEW_JS = """() => {
@@ -104,12 +108,16 @@ def wait_ready(page: Page, timeout_s: float = 30.0) -> None:
 
 
 def screenshot(page: Page, name: str) -> Path:
-    """Write ``screenshots/NAME.png`` of the page scrolled to its top (the README shows
-    them)."""
-    SCREENSHOTS.mkdir(exist_ok=True)
+    """Write ``SCREENSHOTS/NAME.png`` of the page scrolled to its top (the README shows
+    them) and check it is a picture of the page's size."""
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
     path = SCREENSHOTS / f"{name}.png"
     page.evaluate("() => window.scrollTo(0, 0)")
     page.screenshot(path=str(path))
+    shot = cv2.imread(str(path))
+    size = page.viewport_size
+    assert shot is not None and size is not None, path
+    assert shot.shape[:2] == (size["height"], size["width"]), path
     return path
 
 
