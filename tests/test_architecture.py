@@ -206,3 +206,16 @@ def test_import_scanner_loads_nothing_heavy() -> None:
     assert run.returncode == 0, run.stderr
     loaded = run.stdout.split()
     assert not loaded, f"`import scanner` loads {', '.join(loaded)} (import them on first use)"
+
+
+def test_the_command_line_parser_loads_nothing_heavy() -> None:
+    # Every command's parser (plugins included) is built on each `triscan ...`: what it
+    # imports is paid by `triscan --help` and by every command before it starts work.
+    code = ("import sys; from scanner.cli.main import build_parser; build_parser(); "
+            f"print(' '.join(m for m in {(*HEAVY, 'dask', 'distributed', 'numba')!r} "
+            "if m in sys.modules))")
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120, check=False)
+    assert run.returncode == 0, run.stderr
+    loaded = run.stdout.split()
+    assert not loaded, f"building triscan's parser loads {', '.join(loaded)}"

@@ -20,7 +20,6 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from scanner.models.o3d import open3d, quiet
 
@@ -252,6 +251,7 @@ def estimate_normals(
 
     # Open3D returns an arbitrary (0, 0, 1) when a point has too few neighbours.
     # Third-nearest (self included) beyond the radius means fewer than 3 points in it.
+    from scipy.spatial import cKDTree  # not at the top: it costs the CLI 0.3 s
     third, _ = cKDTree(cloud.points).query(cloud.points, k=[3], distance_upper_bound=radius_mm)
     lonely = ~np.isfinite(third[:, 0])
     normals[lonely] = toward[lonely]
@@ -387,6 +387,7 @@ def clean(
             if r_mm is None:
                 # Scale-free: a scan's spacing varies a lot (surfaces seen at a grazing angle
                 # are sparse), so judge against nearly the sparsest real points.
+                from scipy.spatial import cKDTree  # not at the top: it costs the CLI 0.3 s
                 d, _ = cKDTree(cur.points).query(cur.points, k=[2])
                 r_mm = 4.0 * float(np.percentile(d[:, 0], 95))
             # Open3D counts the point itself among the neighbours.
@@ -509,6 +510,7 @@ def _propagate_orientation(points: np.ndarray, normals: np.ndarray) -> np.ndarra
 
     n = len(points)
     k = min(11, n)
+    from scipy.spatial import cKDTree  # not at the top: it costs the CLI 0.3 s
     _, nb = cKDTree(points).query(points, k=k)
     i = np.repeat(np.arange(n), k - 1)
     j = nb[:, 1:].ravel()

@@ -5,7 +5,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from scanner.models.cloud import PointCloud, to_open3d
 from scanner.models.mesh.core import Mesh
@@ -42,6 +41,8 @@ def ball_pivot_mesh(cloud: PointCloud, radii_mm: Sequence[float] | None = None) 
     """
     cloud = oriented_input(cloud)
     if radii_mm is None:
+        from scipy.spatial import cKDTree  # here: scipy.spatial costs the CLI's start-up 0.3 s
+
         d, _ = cKDTree(cloud.points).query(cloud.points, k=[5])
         s = float(np.median(d[:, 0]))
         radii_mm = [s, 2 * s, 4 * s]

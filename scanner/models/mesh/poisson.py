@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from scanner.errors import InputError
 from scanner.models.cloud import PointCloud, to_open3d
@@ -145,6 +144,7 @@ def poisson_mesh(
         # measure there as if at the height of the lowest points.
         probe = v.copy()
         probe[:, 2] = np.maximum(probe[:, 2], cloud.points[:, 2].min())
+        from scipy.spatial import cKDTree  # not at the top: it costs the CLI 0.3 s
         tree = cKDTree(cloud.points)
         # "Near": within 3 cells, or twice the points' own spacing (the gaps between a scan's
         # stripes can be wider than a fine cell).

@@ -16,7 +16,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from scanner.errors import InputError
 from scanner.models.cloud import PointCloud, orient_normals
@@ -241,6 +240,7 @@ def repair_triangles(v: np.ndarray, t: np.ndarray, attrs: dict[str, np.ndarray],
     v = np.asarray(v, dtype=np.float64)
     t = np.asarray(t, dtype=np.int64).reshape(-1, 3)
     if eps > 0 and len(v):
+        from scipy.spatial import cKDTree  # not at the top: it costs the CLI 0.3 s
         pairs = cKDTree(v).query_pairs(eps, output_type="ndarray")
         if len(pairs):
             graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
@@ -307,6 +307,7 @@ def finish_mesh(v: np.ndarray, t: np.ndarray, colors: np.ndarray | None,
     # Outward: each piece's vertex normals should agree with the nearest points' normals.
     normals = _vertex_normals(v, t)
     if reference.normals is not None and len(reference):
+        from scipy.spatial import cKDTree  # not at the top: it costs the CLI 0.3 s
         _, near = cKDTree(reference.points).query(v)
         agree = np.einsum("ij,ij->i", normals, reference.normals[near])
         e = directed_edges(t)
