@@ -210,9 +210,11 @@ def test_camera_contract_passes_on_vivid_in_a_guest(tmp_path: Path) -> None:
         # The simulated backends of the contract run on the host already; rendering them
         # under emulation would only cost minutes.
         # One process (-n 0): the project's addopts ask xdist for workers, which the
-        # emulated guest brought up so slowly that CI's run hit the deadline.
-        [".venv/bin/python", "-m", "pytest", *GUEST_TESTS, "-k", "not sim", "-n", "0", "-p",
-         "no:cacheprovider", "-q", f"--junitxml={GUEST_OUT}/junit.xml"],
+        # emulated guest brought up so slowly that CI's run hit the deadline.  Hypothesis's
+        # plugin is not needed there and costs the emulated guest 12 s.
+        [".venv/bin/python", "-m", "pytest", *GUEST_TESTS, "-k", "not sim", "-n", "0",
+         "-p", "no:cacheprovider", "-p", "no:hypothesispytest", "-q",
+         f"--junitxml={GUEST_OUT}/junit.xml"],
         # No JIT in the emulated guest: compiling there costs minutes and the guest tests
         # the V4L2 path, not the kernels (their fallback gives the same results).
         env={"TRISCAN_V4L2_DEVICE": "/dev/video0", "TRISCAN_JIT": "0"},
