@@ -80,8 +80,23 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             keep.append(item)
     if drop:
         config.hook.pytest_deselected(items=drop)
-        items[:] = keep
+    # Longest files first, so that xdist's workers (one file at a time) finish together
+    # instead of one starting the vivid guest near the end while the other sits idle.
+    rank = {name: k for k, name in enumerate(LONG_POLES)}
+    keep.sort(key=lambda item: rank.get(Path(str(item.path)).relative_to(
+        config.rootpath).as_posix(), len(rank)))
+    items[:] = keep
 
+
+#: The files that take longest (``--durations``, two workers, seconds), longest first.
+LONG_POLES = (
+    "tests/devices/test_vivid.py",  # 240-370: qemu guest
+    "tests/calibration/test_calibration_sim.py",  # 200
+    "tests/pipeline/test_session.py",  # 140
+    "tests/cli/test_calibrate_cli.py",  # 130
+    "tests/pipeline/test_batch.py",  # 120
+    "tests/web/test_browser.py",  # 110
+)
 
 
 # --------------------------------------------------------------------------- boards
