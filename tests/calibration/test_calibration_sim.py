@@ -89,13 +89,19 @@ def test_lasers_are_off_after_calibration(calibrated) -> None:
     assert not any(lasers_after)
 
 
+ARC_STEPS = 80
+
+
 def test_scan_with_the_calibrated_file(calibrated, tmp_path) -> None:
     _, outcome, _ = calibrated
     path = tmp_path / "calibration.json"
     outcome.calibration.save(path)
 
     class Steps:  # keeps each step's stripe pixels, to triangulate with both files
-        done: set[int] = set()  # noqa: RUF012 - one scan, never resumed
+        # A 144-degree arc of a 200-step scan (the others count as done, as on a resume):
+        # full density, where the left/right agreement needs it, in 40 % of the time; the
+        # whole turn is bench/bench_calibration.py's.
+        done: set[int] = set(range(ARC_STEPS, 200))  # noqa: RUF012 - one scan
         keep_frames = False
         records: dict[int, dict] = {}  # noqa: RUF012
 
@@ -116,13 +122,15 @@ def test_scan_with_the_calibrated_file(calibrated, tmp_path) -> None:
             results[name] = (evaluate(rig.rig, rig.obj, cloud.points), laser_agreement(cloud))
     finally:
         rig.close()
-    assert len(steps.records) == 200
-    truth_acc, _ = results["truth"]
+    assert sorted(steps.records) == list(range(ARC_STEPS))
+    truth_acc, (truth_agree, _) = results["truth"]
     acc, (agree_rms, overlap) = results["calibrated"]
-    print(f"truth: {truth_acc.summary()}\ncalibrated: {acc.summary()}; "
-          f"left/right {agree_rms:.4f} mm over {100 * overlap:.0f} %")
+    print(f"truth: {truth_acc.summary()}; left/right {truth_agree:.4f} mm\n"
+          f"calibrated: {acc.summary()}; left/right {agree_rms:.4f} mm over "
+          f"{100 * overlap:.0f} %")
     assert acc.rms_mm <= 1.5 * truth_acc.rms_mm
-    assert acc.rms_mm <= 0.15 and acc.p95_mm <= 0.25 and acc.coverage >= 0.9
+    assert acc.rms_mm <= 0.15 and acc.p95_mm <= 0.25
+    assert acc.coverage >= 0.98 * truth_acc.coverage  # nothing lost to the calibrated planes
     assert agree_rms < 0.1 and overlap > 0.5
 
 
