@@ -155,15 +155,24 @@ def test_the_job_reports_each_session_and_stops(sessions: Path, tmp_path: Path,
         f"session {tmp_path / 'nowhere'} does not exist"]
     assert [o.status for o in result.outcomes] == ["done", "failed", "done"]
     assert (tmp_path / "s.csv").read_text().count("\n") == 4
-    # Stopped after the first session: the rest are not run, the summary says so.
-    stopping = BatchJob(paths, BatchOptions(out_dir=tmp_path / "out2"), client=client)
+    # Stopped after the first session: the rest are not run, the summary says so.  More
+    # sessions than the two workers hold in flight (two each), so some are still waiting
+    # when the stop comes (with fewer, all may finish in the same poll: then nothing was
+    # left to stop and the batch is complete).
+    many = []
+    for k in range(6):
+        shutil.copytree(sessions / "vase", tmp_path / "many" / f"s{k}")
+        many.append(tmp_path / "many" / f"s{k}")
+    stopping = BatchJob(many, BatchOptions(out_dir=tmp_path / "out2"), client=client)
     stopping.subscribe(lambda e: stopping.stop() if isinstance(e, Progress) else None)
     partial = stopping.run()
     assert partial.stopped == "stopped by the user"
-    assert partial.count("done") >= 1 and partial.count("done") + partial.count("not run") == 2
-    record = json.loads((tmp_path / "out2" / "vase" / MARKER).read_text()) if (
-        tmp_path / "out2" / "vase" / MARKER).exists() else None
-    assert record is None or record["points"] == result.outcomes[0].points
+    assert partial.count("done") >= 1 and partial.count("not run") >= 2
+    assert partial.count("done") + partial.count("not run") == len(many)
+    for o in partial.outcomes:
+        if o.status == "done":
+            record = json.loads((tmp_path / "out2" / o.name / MARKER).read_text())
+            assert record["points"] == result.outcomes[0].points == o.points
 
 
 def test_batch_mistakes_are_one_line(sessions: Path, tmp_path: Path) -> None:
