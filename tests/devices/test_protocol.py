@@ -506,18 +506,22 @@ WAITING: list[Step] = [
 ]
 
 # Real time on the firmware's clock, with small values: the watchdog switches the lasers
-# off, lines restart it, blank lines do not, 0 disables it and WAIT suspends it.
+# off, lines restart it, blank lines do not, 0 disables it and WAIT suspends it.  simavr's
+# clock runs on while this process waits for a core, so each step that must come *before*
+# a deadline has at least 0.18 s to spare (a busy test machine has stalled it 0.1 s).
 WATCHDOG: list[Step] = [
-    ("SET watchdog_ms 200", "ok"),
+    ("SET watchdog_ms 300", "ok"),
     ("LASER 0 1", "ok"),
     ("LASER 1 1", "ok"),
     Elapse(0.12),
     ("LASER 0", "ok 1"),
     Elapse(0.12),
-    ("LASER 1", "ok 1"),  # 0.24 s after switching on, 0.12 s after the last line
+    ("LASER 1", "ok 1"),
+    Elapse(0.12),
+    ("LASER 0", "ok 1"),  # 0.36 s after switching on, 0.12 s after the last line
     Check("lasers on while lines come", lambda s: s.lasers[:2] == (True, True)),
-    Elapse(0.35),
-    Check("lasers off after 200 ms without a line", lambda s: not any(s.lasers)),
+    Elapse(0.5),
+    Check("lasers off after 300 ms without a line", lambda s: not any(s.lasers)),
     Comment("# watchdog: lasers off"),
     ("LASER 0", "ok 0"),
     ("LASER 1", "ok 0"),
@@ -526,7 +530,7 @@ WATCHDOG: list[Step] = [
     Send(""),
     Elapse(0.12),
     Send(" \t"),
-    Elapse(0.23),
+    Elapse(0.3),
     Check("lasers off despite blank lines", lambda s: not any(s.lasers)),
     Comment("# watchdog: lasers off"),
     ("LASER 0", "ok 0"),
@@ -536,28 +540,28 @@ WATCHDOG: list[Step] = [
     Elapse(0.5),
     ("LASER 0", "ok 1"),
     # it leaves motion alone, is suspended during WAIT and restarts when WAIT answers
-    ("SET watchdog_ms 200", "ok"),
-    ("SET speed 90", "ok"),
+    ("SET watchdog_ms 300", "ok"),
+    ("SET speed 45", "ok"),
     ("SET accel 900", "ok"),
-    ("MOVE 45", "ok 45.0000"),  # 0.6 s: 0.1 s accelerating, 0.4 s at 90 deg/s, 0.1 s braking
+    ("MOVE 45", "ok 45.0000"),  # 1.05 s: 0.05 s accelerating, 0.95 s at 45 deg/s, 0.05 s braking
     Send("WAIT"),
-    Elapse(0.4),
+    Elapse(0.45),
     Check("lasers on during a WAIT longer than watchdog_ms",
           lambda s: s.moving and s.lasers[:2] == (True, False)),
     Reply("ok"),
     ("LASER 0", "ok 1"),
     ("POS", "ok 45.0000"),
-    Elapse(0.35),
-    Check("lasers off 0.35 s after WAIT", lambda s: not any(s.lasers)),
+    Elapse(0.45),
+    Check("lasers off 0.45 s after WAIT", lambda s: not any(s.lasers)),
     Comment("# watchdog: lasers off"),
     ("LASER 0", "ok 0"),
     # ... and a move goes on to its end when the watchdog runs out
     ("LASER 0 1", "ok"),
     ("MOVE 0", "ok 0.0000"),
-    Elapse(0.35),
+    Elapse(0.45),
     Check("still moving, lasers off", lambda s: s.moving and not any(s.lasers)),
     Comment("# watchdog: lasers off"),
-    Elapse(0.35),
+    Elapse(0.8),
     ("POS", "ok 0.0000"),
 ]
 
