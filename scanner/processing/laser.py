@@ -56,7 +56,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 
 from scanner.processing import laser_kernels
 from scanner.processing.stripe_fit import (
@@ -573,6 +572,8 @@ def _horus_sgf(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         return cols
     # Horus splits at rows without a point (zero row sum), so a gap in the stripe is
     # never smoothed across.
+    from scipy.ndimage import gaussian_filter1d  # here: scipy.ndimage costs every command's start
+
     breaks = np.flatnonzero(np.diff(rows) != 1) + 1
     out = np.empty_like(cols)
     for a, b in zip(np.r_[0, breaks], np.r_[breaks, cols.size], strict=True):

@@ -23,7 +23,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.ndimage import correlate1d
 
 from scanner.processing import laser_kernels
 
@@ -89,6 +88,8 @@ def smooth_along(rows: np.ndarray, cols: np.ndarray, runs: np.ndarray,
         return laser_kernels.smooth_along(np.asarray(rows, np.int64), cols,
                                           np.asarray(runs, np.int64),
                                           np.exp(-0.5 * (t / sigma) ** 2), cols.mean())
+    from scipy.ndimage import correlate1d  # here: scipy.ndimage costs every command's start
+
     # Lay the points out on one axis, runs separated by empty slots, so one
     # correlation serves every run without mixing them.
     pos = rows - rows[0] + runs * (2 * radius + 1)
