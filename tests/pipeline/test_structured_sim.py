@@ -23,7 +23,9 @@ def _angle_deg(r: np.ndarray) -> float:
 
 
 def test_projector_calibration_matches_truth(tmp_path) -> None:
-    rig = create_rig(seed=21, projector=True)
+    # A 640x480 camera: a third of the time, and still well inside every bound (seeds 5, 21
+    # and 33: focal length within 3.4e-4, translation 3.1e-4, rotation 0.03 deg, 0.057 px).
+    rig = create_rig(seed=21, projector=True, width=640, height=480)
     try:
         board = BoardSpec.parse("chessboard:9x6:15mm")
         placer = rig.board_placer(board, views=6, for_projector=True)
