@@ -191,7 +191,7 @@ def test_garbage_before_replies_is_ignored() -> None:
 def test_lost_reply_is_resent_and_executed_once(
         board: tuple[VirtualFirmware, VirtualSerial]) -> None:
     fw, port = board
-    with Controller(port, timeout=0.2, move_timeout=0.5) as ctl:
+    with Controller(port, timeout=0.2, move_timeout=2.0) as ctl:
         lines = fw.lines_received
         fw.drop_next = 1  # the reply to MOVEBY
         assert ctl.move_by(10) == 10.0125  # moved once, not twice
@@ -200,9 +200,9 @@ def test_lost_reply_is_resent_and_executed_once(
         fw.drop_next = 1  # the reply to WAIT
         t0 = time.monotonic()
         ctl.wait_moves()
-        # The resend goes out when the move should be over (plus the reply timeout),
-        # not after the whole move_timeout.
-        assert time.monotonic() - t0 < 0.45
+        # The resend goes out when the move should be over (plus the reply timeout, about
+        # 0.3 s in all), not after the whole move_timeout (2 s; room for a busy machine).
+        assert time.monotonic() - t0 < 1.0
         assert ctl.position() == 20.025
 
 
