@@ -219,3 +219,14 @@ def test_the_command_line_parser_loads_nothing_heavy() -> None:
     assert run.returncode == 0, run.stderr
     loaded = run.stdout.split()
     assert not loaded, f"building triscan's parser loads {', '.join(loaded)}"
+
+
+def test_the_scan_loops_load_no_scipy_ndimage_before_they_need_it() -> None:
+    # A scan's start (and a refusal of its options) imports the scan loops; scipy.ndimage,
+    # used only by numpy fallbacks, costs 0.2 s here and seconds on a small board computer.
+    code = ("import sys; import scanner.pipeline.laser_scan, scanner.pipeline.structured_scan; "
+            "print('scipy.ndimage' in sys.modules)")
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120, check=False)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "False", "the scan loops import scipy.ndimage at start"
