@@ -355,7 +355,9 @@ def test_stop_mid_scan_leaves_lasers_off_and_a_resumable_session(
     assert row.query_selector("button.resume") is not None
     row.query_selector("button.resume").click()
     wait_text(page, "#job-status", r"^resume running", 30)
-    assert page.evaluate("() => location.hash") == "#scan"
+    # The page turns to the Scan tab when the resume request answers, which can come
+    # after the websocket has already said the job runs.
+    wait_js(page, "() => location.hash === '#scan'", 10, "the Scan tab after Resume")
     page.wait_for_selector("#scan-downloads a.download[data-kind=cloud]",
                            timeout=SCAN_TIMEOUT_S * 1000)
     job = server.state()["job"]
