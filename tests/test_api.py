@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -59,8 +60,8 @@ def test_job_pauses_resumes_and_stops_from_another_thread(tmp_path: Path,
                                                           timing: str | None) -> None:
     # Untimed: the wait-for-each-frame loop; webcam30: the paced loop with its worker.
     events: list[scanner.Event] = []
-    at_step = {3: threading.Event(), 6: threading.Event()}
-    paused = threading.Event()
+    at_step = {3: threading.Event()}
+    paused, resumed = threading.Event(), threading.Event()
 
     def listen(event: scanner.Event) -> None:
         events.append(event)
@@ -68,6 +69,11 @@ def test_job_pauses_resumes_and_stops_from_another_thread(tmp_path: Path,
             at_step[event.done].set()
         if isinstance(event, scanner.Paused):
             paused.set()
+        if isinstance(event, scanner.Resumed):
+            resumed.set()
+
+    def steps_done() -> int:
+        return sum(isinstance(e, scanner.StepDone) for e in events)
 
     with scanner.open_rig(_sim(timing=timing)) as rig:
         job = scanner.ScanJob(rig, rig.exact_calibration(), scanner.ScanSettings(steps=40),
@@ -78,12 +84,20 @@ def test_job_pauses_resumes_and_stops_from_another_thread(tmp_path: Path,
         job.pause()
         assert paused.wait(30)
         assert job.state == "paused"
-        seen = sum(isinstance(e, scanner.StepDone) for e in events)
+        seen = steps_done()
+        print(f"[{timing}] paused after {seen} steps")
         threading.Event().wait(0.5)  # nothing moves while paused
-        assert sum(isinstance(e, scanner.StepDone) for e in events) == seen
+        assert steps_done() == seen
         assert not any(rig.firmware.state_at().lasers)
         job.resume()
-        assert at_step[6].wait(60)
+        assert resumed.wait(30)
+        # Three more steps after the pause.  Counted from the pause, not by step number:
+        # the paced loop's worker may finish steps captured before the pause took hold
+        # (then a stop right after resume() would rightly stop the job still paused).
+        deadline = time.monotonic() + 60
+        while steps_done() < seen + 3:
+            assert time.monotonic() < deadline, "no three steps within 60 s of resume()"
+            time.sleep(0.01)
         job.stop()
         result = job.wait(60)
         assert not any(rig.firmware.state_at().lasers)
