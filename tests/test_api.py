@@ -60,13 +60,12 @@ def test_job_pauses_resumes_and_stops_from_another_thread(tmp_path: Path,
                                                           timing: str | None) -> None:
     # Untimed: the wait-for-each-frame loop; webcam30: the paced loop with its worker.
     events: list[scanner.Event] = []
-    at_step = {3: threading.Event()}
-    paused, resumed = threading.Event(), threading.Event()
+    third, paused, resumed = threading.Event(), threading.Event(), threading.Event()
 
     def listen(event: scanner.Event) -> None:
         events.append(event)
-        if isinstance(event, scanner.StepDone) and event.done in at_step:
-            at_step[event.done].set()
+        if isinstance(event, scanner.StepDone) and event.done == 3:
+            third.set()
         if isinstance(event, scanner.Paused):
             paused.set()
         if isinstance(event, scanner.Resumed):
@@ -80,7 +79,7 @@ def test_job_pauses_resumes_and_stops_from_another_thread(tmp_path: Path,
                               session=tmp_path / "s")
         job.subscribe(listen)
         job.start()
-        assert at_step[3].wait(60)
+        assert third.wait(60)
         job.pause()
         assert paused.wait(30)
         assert job.state == "paused"

@@ -195,38 +195,35 @@ def _defines_lazy_api(init: Path) -> bool:
                for node in tree.body)
 
 
+def _loaded_by(statements: str, modules: tuple[str, ...]) -> list[str]:
+    """Which of ``modules`` a fresh interpreter has loaded after running ``statements``."""
+    code = (f"import sys; {statements}; "
+            f"print(' '.join(m for m in {modules!r} if m in sys.modules))")
+    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120, check=False)
+    assert run.returncode == 0, run.stderr
+    return run.stdout.split()
+
+
 def test_import_scanner_loads_nothing_heavy() -> None:
     init = ROOT / "scanner" / "__init__.py"
     if not _defines_lazy_api(init):
         pytest.skip("scanner/__init__.py gives no lazy API (no module __getattr__)")
-    code = ("import sys, scanner; "
-            f"print(' '.join(m for m in {HEAVY!r} if m in sys.modules))")
-    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
-                         text=True, timeout=120, check=False)
-    assert run.returncode == 0, run.stderr
-    loaded = run.stdout.split()
+    loaded = _loaded_by("import scanner", HEAVY)
     assert not loaded, f"`import scanner` loads {', '.join(loaded)} (import them on first use)"
 
 
 def test_the_command_line_parser_loads_nothing_heavy() -> None:
     # Every command's parser (plugins included) is built on each `triscan ...`: what it
     # imports is paid by `triscan --help` and by every command before it starts work.
-    code = ("import sys; from scanner.cli.main import build_parser; build_parser(); "
-            f"print(' '.join(m for m in {(*HEAVY, 'dask', 'distributed', 'numba')!r} "
-            "if m in sys.modules))")
-    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
-                         text=True, timeout=120, check=False)
-    assert run.returncode == 0, run.stderr
-    loaded = run.stdout.split()
+    loaded = _loaded_by("from scanner.cli.main import build_parser; build_parser()",
+                        (*HEAVY, "dask", "distributed", "numba"))
     assert not loaded, f"building triscan's parser loads {', '.join(loaded)}"
 
 
 def test_the_scan_loops_load_no_scipy_ndimage_before_they_need_it() -> None:
     # A scan's start (and a refusal of its options) imports the scan loops; scipy.ndimage,
     # used only by numpy fallbacks, costs 0.2 s here and seconds on a small board computer.
-    code = ("import sys; import scanner.pipeline.laser_scan, scanner.pipeline.structured_scan; "
-            "print('scipy.ndimage' in sys.modules)")
-    run = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
-                         text=True, timeout=120, check=False)
-    assert run.returncode == 0, run.stderr
-    assert run.stdout.strip() == "False", "the scan loops import scipy.ndimage at start"
+    loaded = _loaded_by("import scanner.pipeline.laser_scan, scanner.pipeline.structured_scan",
+                        ("scipy.ndimage",))
+    assert not loaded, "the scan loops import scipy.ndimage at start"
